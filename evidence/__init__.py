@@ -1,0 +1,1 @@
+"""Laplace-approximate Bayesian model evidence of policy classes (imported as ``wtfg.evidence``)."""

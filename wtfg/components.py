@@ -1,0 +1,161 @@
+"""The components of an AICON graph: sensors, recursive estimators, actions and goals.
+
+Interconnections, the edges, live in :mod:`wtfg.interconnection`. Every component is a small
+immutable description; the :class:`wtfg.Graph` builder wires them and the built
+:class:`wtfg.AiconGraph` owns the running state (one GTSAM smoother per estimator).
+"""
+
+from __future__ import annotations
+
+import abc
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import torch
+
+from wtfg.belief import DTYPE, Belief, as_tensor
+from wtfg.interconnection import _covariance, autograd_jacobians
+
+
+@dataclass(frozen=True)
+class Sensor:
+    """A named measurement with its noise, fed each step by a driver (or missing).
+
+    Args:
+        name: unique name in the graph.
+        dim: measurement dimension.
+        noise: ``(dim, dim)`` covariance, ``(dim,)`` variances or a scalar variance.
+    """
+
+    name: str
+    dim: int
+    noise: object = 1.0
+    cov: torch.Tensor = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self):
+        object.__setattr__(self, "cov", _covariance(self.noise, self.dim, f"sensor '{self.name}' noise"))
+
+
+@dataclass(frozen=True)
+class Action:
+    """An actuation signal: its dimension and box bounds.
+
+    Args:
+        name: unique name in the graph.
+        dim: number of action components.
+        low, high: bounds (scalars or ``(dim,)``); ``None`` for unbounded.
+    """
+
+    name: str
+    dim: int
+    low: object = None
+    high: object = None
+
+    def clip(self, value: torch.Tensor) -> torch.Tensor:
+        """Clip ``value`` ``(dim,)`` to the bounds."""
+        lo = None if self.low is None else as_tensor(self.low)
+        hi = None if self.high is None else as_tensor(self.high)
+        if lo is None and hi is None:
+            return value
+        return torch.clamp(value, min=lo, max=hi)
+
+    def zero(self) -> torch.Tensor:
+        return torch.zeros(self.dim, dtype=DTYPE)
+
+
+@dataclass(frozen=True)
+class Goal:
+    """A task cost over beliefs, whose gradients drive the actions.
+
+    Args:
+        name: unique name in the graph.
+        inputs: names of the estimators the cost reads.
+        cost: ``(*beliefs) -> scalar tensor``; differentiable in the beliefs' means (and
+            covariances, where the cost uses them).
+        available: optional ``(*beliefs) -> bool``; an unavailable goal exposes no paths this step.
+    """
+
+    name: str
+    inputs: tuple[str, ...]
+    cost: Callable[..., torch.Tensor]
+    available: Callable[..., bool] | None = None
+
+    def __post_init__(self):
+        object.__setattr__(self, "inputs", tuple(self.inputs))
+
+
+class ProcessModel(abc.ABC):
+    """A recursive estimator's motion model ``x_t = f(x_{t-1}, u_1, ..., u_c)``.
+
+    Args:
+        controls: names of the actions that drive it, in the order :meth:`predict` takes them.
+    """
+
+    def __init__(self, controls: Sequence[str] = ()):
+        self.controls = tuple(controls)
+
+    @abc.abstractmethod
+    def predict(self, x: torch.Tensor, *controls: torch.Tensor) -> torch.Tensor:
+        """Args: ``x`` ``(B, n)``, each control ``(B, c_k)``. Returns ``(B, n)``."""
+
+    def jacobians(self, x: torch.Tensor, *controls: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """``(B, n, n)`` w.r.t. ``x`` then ``(B, n, c_k)`` per control (autograd by default)."""
+        return autograd_jacobians(self.predict, (x, *controls))
+
+
+class Static(ProcessModel):
+    """The quantity does not move on its own: ``f(x) = x``."""
+
+    def predict(self, x, *controls):
+        return x
+
+    def jacobians(self, x, *controls):
+        B, n = x.shape
+        return (torch.eye(n, dtype=x.dtype).expand(B, n, n),)
+
+
+@dataclass(frozen=True)
+class RecursiveEstimator:
+    """A recursive estimator (RE) of one world quantity.
+
+    Each RE becomes one GTSAM incremental fixed-lag smoother (:class:`wtfg.GtsamEstimator`)
+    holding its own chain of states, a process factor per step and one custom factor per
+    incident interconnection whose inputs are available.
+
+    Args:
+        name: unique name in the graph.
+        dim: state dimension ``n``.
+        prior: initial belief (a :class:`Belief`, or ``(mean, cov)``).
+        process: the motion model (default :class:`Static`).
+        process_noise: ``(n, n)`` covariance per step (or variances, or a scalar variance).
+        lag: smoother lag, in steps.
+        reanchor_every: every this many steps the smoother restarts from the marginal of its
+            latest state, so memory and per-step work stay bounded on any run length.
+    """
+
+    name: str
+    dim: int
+    prior: object
+    process: ProcessModel = field(default_factory=Static)
+    process_noise: object = 1e-6
+    lag: int = 10
+    reanchor_every: int = 200
+    Q: torch.Tensor = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self):
+        prior = self.prior if isinstance(self.prior, Belief) else Belief.of(*self.prior)
+        if prior.dim != self.dim:
+            raise ValueError(f"estimator '{self.name}': prior has dimension {prior.dim}, expected {self.dim}")
+        _covariance(prior.cov, self.dim, f"estimator '{self.name}' prior covariance")
+        if torch.linalg.eigvalsh(prior.cov).min() <= 0:
+            raise ValueError(f"estimator '{self.name}': prior covariance must be positive definite")
+        object.__setattr__(self, "prior", prior)
+        Q = _covariance(self.process_noise, self.dim, f"estimator '{self.name}' process noise")
+        if torch.linalg.eigvalsh(Q).min() <= 0:
+            raise ValueError(
+                f"estimator '{self.name}': process noise must be positive definite "
+                "(use a small variance such as 1e-9 for a quantity that does not move)"
+            )
+        object.__setattr__(self, "Q", Q)
+        if self.lag < 1 or self.reanchor_every < self.lag:
+            raise ValueError(f"estimator '{self.name}': need lag >= 1 and reanchor_every >= lag")

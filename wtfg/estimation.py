@@ -1,0 +1,188 @@
+"""Recursive estimation on GTSAM: one incremental fixed-lag smoother per estimator.
+
+Per step an estimator adds its new state, a process factor to the previous state and one
+``gtsam.CustomFactor`` per incident interconnection whose inputs are available. The other
+inputs of an interconnection are bound to their current values and their uncertainty is folded
+into the factor's noise (:func:`wtfg.interconnection.folded_noise`), so each estimator sees only
+its own variables: estimation is decentralised and asynchronous.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from functools import partial
+
+import numpy as np
+import torch
+
+from wtfg.belief import Belief
+from wtfg.components import RecursiveEstimator
+from wtfg.interconnection import Interconnection
+
+
+class EstimationError(RuntimeError):
+    """An estimator update failed (ill-posed system, non-finite result)."""
+
+
+@dataclass(frozen=True)
+class BoundFactor:
+    """One interconnection's evidence for one estimator in one step.
+
+    Attributes:
+        interconnection: the AI.
+        slot: index of this estimator among the AI's inputs.
+        values: ``(1, n_k)`` value of every input (``values[slot]`` is replaced by the state).
+        noise: ``(m, m)`` effective covariance (own noise plus folded input uncertainty).
+    """
+
+    interconnection: Interconnection
+    slot: int
+    values: tuple[torch.Tensor, ...]
+    noise: torch.Tensor
+
+
+def _unary_error(ic: Interconnection, slot: int, values: list, this, v, H):
+    x = torch.from_numpy(v.atVector(this.keys()[0])).unsqueeze(0)
+    args = list(values)
+    args[slot] = x
+    with torch.no_grad():
+        r = ic.residual(*args)[0]
+        if H is not None:
+            H[0] = ic.jacobians(*args)[slot][0].numpy()
+    return r.numpy()
+
+
+def _process_error(spec: RecursiveEstimator, controls: list, this, v, H):
+    keys = this.keys()
+    x_prev = torch.from_numpy(v.atVector(keys[0])).unsqueeze(0)
+    x = v.atVector(keys[1])
+    with torch.no_grad():
+        pred = spec.process.predict(x_prev, *controls)[0].numpy()
+        if H is not None:
+            F = spec.process.jacobians(x_prev, *controls)[0][0].numpy()
+            H[0] = -F
+            H[1] = np.eye(spec.dim)
+    return x - pred
+
+
+class GtsamEstimator:
+    """The running state of one :class:`RecursiveEstimator`: a GTSAM fixed-lag smoother.
+
+    Args:
+        spec: the estimator description.
+        relinearize_threshold: iSAM2 relinearisation threshold.
+    """
+
+    def __init__(self, spec: RecursiveEstimator, *, relinearize_threshold: float = 1e-3):
+        import gtsam  # imported here so `import wtfg` stays light
+
+        self._gtsam = gtsam
+        self.spec = spec
+        self._params = gtsam.ISAM2Params()
+        self._params.setRelinearizeThreshold(relinearize_threshold)
+        self._params.relinearizeSkip = 1
+        self._q_noise = gtsam.noiseModel.Gaussian.Covariance(spec.Q.numpy())
+        self.reset()
+
+    @property
+    def name(self) -> str:
+        return self.spec.name
+
+    def reset(self, prior: Belief | None = None) -> None:
+        """Restart from ``prior`` (default: the spec's prior)."""
+        self.step = 0
+        self._key = 0
+        self.belief = self.spec.prior if prior is None else prior
+        self._anchor(self.belief)
+
+    def _anchor(self, belief: Belief) -> None:
+        gtsam = self._gtsam
+        self._smoother = gtsam.IncrementalFixedLagSmoother(float(self.spec.lag), self._params)
+        graph, values, stamps = gtsam.NonlinearFactorGraph(), gtsam.Values(), gtsam.FixedLagSmootherKeyTimestampMap()
+        mean, cov = belief.numpy()
+        graph.add(gtsam.PriorFactorVector(self._key, mean, gtsam.noiseModel.Gaussian.Covariance(cov)))
+        values.insert(self._key, mean)
+        stamps.insert((self._key, float(self.step)))
+        self._smoother.update(graph, values, stamps)
+        self._since_anchor = 0
+
+    def predict_mean(self, controls: Sequence[torch.Tensor]) -> torch.Tensor:
+        """``(n,)`` the motion model applied to the current mean."""
+        with torch.no_grad():
+            u = [c.reshape(1, -1) for c in controls]
+            return self.spec.process.predict(self.belief.mean.unsqueeze(0), *u)[0]
+
+    def update(self, controls: Sequence[torch.Tensor], factors: Sequence[BoundFactor]) -> Belief:
+        """Advance one step: process factor with ``controls``, then the bound factors.
+
+        Args:
+            controls: ``(c_k,)`` value of each action driving the process model.
+            factors: the interconnections' evidence available this step (may be empty).
+
+        Returns:
+            the belief over the new state (mean and marginal covariance).
+        """
+        gtsam = self._gtsam
+        if self._since_anchor >= self.spec.reanchor_every:
+            self._anchor(self.belief)
+        prev, key = self._key, self._key + 1
+        u = [c.detach().reshape(1, -1) for c in controls]
+        graph, values, stamps = gtsam.NonlinearFactorGraph(), gtsam.Values(), gtsam.FixedLagSmootherKeyTimestampMap()
+        graph.add(gtsam.CustomFactor(self._q_noise, [prev, key], partial(_process_error, self.spec, u)))
+        for f in factors:
+            graph.add(gtsam.CustomFactor(self._noise_model(f), [key], partial(_unary_error, f.interconnection, f.slot, list(f.values))))
+        values.insert(key, self.predict_mean(u).numpy())
+        stamps.insert((key, float(self.step + 1)))
+        try:
+            self._smoother.update(graph, values, stamps)
+            mean = self._smoother.calculateEstimate().atVector(key)
+            cov = self._smoother.marginalCovariance(key)
+        except RuntimeError as err:
+            raise EstimationError(self._describe_failure(factors, err)) from err
+        if not (np.isfinite(mean).all() and np.isfinite(cov).all()):
+            raise EstimationError(self._describe_failure(factors, "non-finite estimate"))
+        self._key, self.step = key, self.step + 1
+        self._since_anchor += 1
+        self.belief = Belief(torch.from_numpy(mean.copy()), torch.from_numpy(0.5 * (cov + cov.T)))
+        return self.belief
+
+    def _noise_model(self, f: BoundFactor):
+        gtsam = self._gtsam
+        S = f.noise.detach().numpy()
+        try:
+            np.linalg.cholesky(S)
+        except np.linalg.LinAlgError:
+            raise EstimationError(
+                f"estimator '{self.name}': interconnection '{f.interconnection.name}' has a noise "
+                f"covariance that is not positive definite (eigenvalues {np.linalg.eigvalsh(S)}). "
+                "Give the interconnection a noise, or its sensor a noise."
+            ) from None
+        model = gtsam.noiseModel.Gaussian.Covariance(S)
+        if f.interconnection.robust is not None:
+            huber = gtsam.noiseModel.mEstimator.Huber.Create(float(f.interconnection.robust))
+            model = gtsam.noiseModel.Robust.Create(huber, model)
+        return model
+
+    def _describe_failure(self, factors, err) -> str:
+        names = ["process"] + [f"interconnection '{f.interconnection.name}'" for f in factors]
+        return (
+            f"estimator '{self.name}' (dim {self.spec.dim}) could not be updated at step {self.step + 1}: "
+            f"{err}. Factors in this update: {', '.join(names)}. The system is ill-posed: check that "
+            "these factors constrain the state and that their noise is positive definite."
+        )
+
+    @property
+    def factor_count(self) -> int:
+        """Number of live (non-marginalised) factors inside the smoother."""
+        graph = self._smoother.getFactors()
+        return sum(1 for i in range(graph.size()) if graph.at(i) is not None)
+
+    @property
+    def factor_slots(self) -> int:
+        """Size of the smoother's factor array, marginalised slots included."""
+        return self._smoother.getFactors().size()
+
+    @property
+    def variable_count(self) -> int:
+        return self._smoother.calculateEstimate().size()

@@ -1,0 +1,454 @@
+"""The :class:`Graph` builder and the built, running :class:`AiconGraph`.
+
+A graph is built from components (:class:`Sensor`, :class:`RecursiveEstimator`,
+:class:`Interconnection`, :class:`Action`, :class:`Goal`). Adding a component never modifies an
+existing one: the update order of the existing estimators and the gradient paths that do not
+pass through the new component stay as they were, the path set only grows.
+
+One control step (:meth:`AiconGraph.step`): the estimators update in order on GTSAM, each with
+the evidence of its incident interconnections whose inputs are available; then the torch twin
+of every update that lies on a gradient path is evaluated and the per-path gradients
+``∇ᵖ_a g_k`` are chained (:mod:`wtfg.paths`).
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from wtfg.belief import DTYPE, Belief, as_tensor
+from wtfg.components import Action, Goal, RecursiveEstimator, Sensor
+from wtfg.estimation import BoundFactor, GtsamEstimator
+from wtfg.interconnection import Interconnection, folded_noise
+
+
+class GraphError(ValueError):
+    """The graph is malformed; the message lists every problem found and how to fix it."""
+
+
+_KINDS = (Sensor, RecursiveEstimator, Interconnection, Action, Goal)
+
+
+class Graph:
+    """Builder of an AICON graph.
+
+    Example:
+        >>> g = Graph()
+        >>> g.add(Action("v", 2), RecursiveEstimator("x", 2, ([0, 0], [1, 1]), Velocity("v", 0.1)))
+        >>> world = g.add(goal).build()
+    """
+
+    def __init__(self):
+        self._components: dict[str, object] = {}
+
+    def add(self, *components) -> "Graph":
+        """Add components (any kind). Names are unique across the whole graph."""
+        for c in components:
+            if not isinstance(c, _KINDS):
+                raise GraphError(
+                    f"cannot add {c!r}: a graph holds Sensor, RecursiveEstimator, Interconnection, "
+                    "Action and Goal objects"
+                )
+            if not isinstance(getattr(c, "name", None), str) or not c.name:
+                raise GraphError(f"{type(c).__name__} {c!r} needs a non-empty string name")
+            if c.name in self._components:
+                raise GraphError(
+                    f"duplicate name '{c.name}': a {type(self._components[c.name]).__name__} already has it; "
+                    "names are unique across sensors, estimators, interconnections, actions and goals"
+                )
+            self._components[c.name] = c
+        return self
+
+    def __contains__(self, name: str) -> bool:
+        return name in self._components
+
+    def __getitem__(self, name: str):
+        return self._components[name]
+
+    def of_kind(self, kind) -> dict[str, object]:
+        return {n: c for n, c in self._components.items() if isinstance(c, kind)}
+
+    def build(self) -> "AiconGraph":
+        """Validate and build the running graph (raises :class:`GraphError`)."""
+        return AiconGraph(_Structure.resolve(self))
+
+
+@dataclass
+class _Structure:
+    """The validated wiring of a graph (names, kinds, update order, dependencies)."""
+
+    sensors: dict[str, Sensor]
+    estimators: dict[str, RecursiveEstimator]
+    interconnections: dict[str, Interconnection]
+    actions: dict[str, Action]
+    goals: dict[str, Goal]
+    order: tuple[str, ...] = ()
+    feeds: dict[str, list[tuple[Interconnection, int]]] = field(default_factory=dict)
+    depends: dict[str, tuple[str, ...]] = field(default_factory=dict)
+    drives: dict[str, tuple[str, ...]] = field(default_factory=dict)
+
+    @classmethod
+    def resolve(cls, graph: Graph) -> "_Structure":
+        s = cls(
+            graph.of_kind(Sensor), graph.of_kind(RecursiveEstimator), graph.of_kind(Interconnection),
+            graph.of_kind(Action), graph.of_kind(Goal),
+        )
+        problems = s._check_names()
+        if problems:
+            raise GraphError(_report(problems))
+        problems += s._check_dimensions()
+        s._wire()
+        problems += s._check_reach()
+        if problems:
+            raise GraphError(_report(problems))
+        return s
+
+    def dim(self, name: str) -> int:
+        for table in (self.sensors, self.estimators, self.actions):
+            if name in table:
+                return table[name].dim
+        raise KeyError(name)
+
+    def _check_names(self) -> list[str]:
+        problems = []
+        quantities = {**self.sensors, **self.estimators, **self.actions}
+        for ic in self.interconnections.values():
+            for n in ic.inputs:
+                if n not in quantities:
+                    problems.append(_unknown(f"interconnection '{ic.name}'", n, quantities, "an input"))
+            ests = [n for n in ic.inputs if n in self.estimators]
+            if not ests:
+                problems.append(
+                    f"interconnection '{ic.name}' connects no estimator (inputs {list(ic.inputs)}): "
+                    "an interconnection must feed at least one recursive estimator"
+                )
+            for n in ic.updates or ():
+                if n not in ests:
+                    problems.append(
+                        f"interconnection '{ic.name}' updates '{n}', which is not one of its estimator "
+                        f"inputs {ests}"
+                    )
+            if ic.updates is not None and not ic.updates:
+                problems.append(f"interconnection '{ic.name}' updates no estimator (updates=())")
+        for e in self.estimators.values():
+            for a in e.process.controls:
+                if a not in self.actions:
+                    problems.append(_unknown(f"estimator '{e.name}' process model", a, self.actions, "a control"))
+        for g in self.goals.values():
+            if not g.inputs:
+                problems.append(f"goal '{g.name}' reads no estimator: give it inputs")
+            for n in g.inputs:
+                if n not in self.estimators:
+                    problems.append(_unknown(f"goal '{g.name}'", n, self.estimators, "an input estimator"))
+        return problems
+
+    def _check_dimensions(self) -> list[str]:
+        problems = []
+        for ic in self.interconnections.values():
+            dims = {n: self.dim(n) for n in ic.inputs}
+            zeros = [torch.zeros(1, d, dtype=DTYPE) for d in dims.values()]
+            where = f"interconnection '{ic.name}' ({type(ic).__name__}) with input dims {dims}"
+            try:
+                with torch.no_grad():
+                    r = ic.residual(*zeros)
+                    jac = ic.jacobians(*zeros)
+                    R = ic.noise_cov(*zeros)
+            except Exception as err:  # noqa: BLE001 - reported with context
+                problems.append(f"{where} fails on zero inputs: {type(err).__name__}: {err}")
+                continue
+            if tuple(r.shape) != (1, ic.dim):
+                problems.append(f"{where} returns a residual of shape {tuple(r.shape)}, expected (1, {ic.dim})")
+            for n, J in zip(ic.inputs, jac):
+                if tuple(J.shape) != (1, ic.dim, dims[n]):
+                    problems.append(
+                        f"{where}: Jacobian w.r.t. '{n}' has shape {tuple(J.shape)}, expected (1, {ic.dim}, {dims[n]})"
+                    )
+            if R.shape[-2:] != (ic.dim, ic.dim):
+                problems.append(f"{where}: noise covariance has shape {tuple(R.shape)}, expected ({ic.dim}, {ic.dim})")
+        for e in self.estimators.values():
+            u = [torch.zeros(1, self.actions[a].dim, dtype=DTYPE) for a in e.process.controls]
+            where = f"estimator '{e.name}' (dim {e.dim}) process model {type(e.process).__name__}"
+            try:
+                with torch.no_grad():
+                    x = e.process.predict(e.prior.mean.unsqueeze(0), *u)
+            except Exception as err:  # noqa: BLE001
+                problems.append(f"{where} fails: {type(err).__name__}: {err}")
+                continue
+            if tuple(x.shape) != (1, e.dim):
+                problems.append(f"{where} returns shape {tuple(x.shape)}, expected (1, {e.dim})")
+        for g in self.goals.values():
+            try:
+                c = g.cost(*(self.estimators[n].prior for n in g.inputs))
+            except Exception as err:  # noqa: BLE001
+                problems.append(f"goal '{g.name}' fails on its inputs' priors: {type(err).__name__}: {err}")
+                continue
+            if not isinstance(c, torch.Tensor) or c.numel() != 1:
+                problems.append(f"goal '{g.name}' must return a scalar tensor, got {type(c).__name__}")
+        for s in self.sensors.values():
+            if not any(s.name in ic.inputs for ic in self.interconnections.values()):
+                warnings.warn(f"sensor '{s.name}' feeds no interconnection; its measurements are unused", stacklevel=4)
+        return problems
+
+    def _wire(self) -> None:
+        names = list(self.estimators)
+        self.feeds = {n: [] for n in names}
+        for ic in self.interconnections.values():
+            ests = [n for n in ic.inputs if n in self.estimators]
+            for n in ic.updates if ic.updates is not None else ests:
+                self.feeds[n].append((ic, ic.inputs.index(n)))
+        reads = {
+            n: {k for ic, _ in self.feeds[n] for k in ic.inputs if k in self.estimators and k != n} for n in names
+        }
+        self.order = _order(names, reads)
+        rank = {n: i for i, n in enumerate(self.order)}
+        self.depends = {n: tuple(k for k in self.order if k in reads[n] and rank[k] < rank[n]) for n in names}
+        self.drives = {}
+        for n in names:
+            acts = list(self.estimators[n].process.controls)
+            acts += [a for ic, _ in self.feeds[n] for a in ic.inputs if a in self.actions and a not in acts]
+            self.drives[n] = tuple(acts)
+
+    def _check_reach(self) -> list[str]:
+        from wtfg.paths import enumerate_paths
+
+        paths = enumerate_paths(self)
+        problems = []
+        for g in self.goals:
+            if not any(p.goal == g for p in paths):
+                problems.append(
+                    f"goal '{g}' reaches no action: no chain of estimators from its inputs "
+                    f"{list(self.goals[g].inputs)} leads to an estimator driven by an action (through its "
+                    "process model or an interconnection that reads the action)"
+                )
+        for a in self.actions:
+            if not any(p.action == a for p in paths):
+                problems.append(
+                    f"action '{a}' is reached by no goal: drive an estimator with it (process model "
+                    "controls) and give a goal that reads that estimator or one downstream of it"
+                )
+        return problems
+
+
+def _order(names: list[str], reads: dict[str, set[str]]) -> tuple[str, ...]:
+    """Topological order of the estimators (k before i when i reads k), ties and cycles broken
+    by insertion order, so appending a downstream estimator leaves the others in place."""
+    index = {n: i for i, n in enumerate(names)}
+    remaining, order = list(names), []
+    while remaining:
+        ready = [n for n in remaining if not (reads[n] & set(remaining))]
+        pick = min(ready or remaining, key=index.__getitem__)
+        order.append(pick)
+        remaining.remove(pick)
+    return tuple(order)
+
+
+def _unknown(where: str, name: str, known: Mapping, what: str) -> str:
+    import difflib
+
+    close = difflib.get_close_matches(name, list(known), n=1)
+    hint = f" (did you mean '{close[0]}'?)" if close else f" (known: {sorted(known)})"
+    return f"{where} names '{name}' as {what}, but the graph has no such component{hint}"
+
+
+def _report(problems: list[str]) -> str:
+    return "the graph is not valid:\n  - " + "\n  - ".join(problems)
+
+
+@dataclass(frozen=True)
+class StepResult:
+    """What one control step produced.
+
+    Attributes:
+        step: step index (1 after the first step).
+        beliefs: belief of every estimator after this step.
+        goal_costs: cost of every goal (evaluated on the twin, consistent with the gradients).
+        goal_available: availability of every goal.
+        paths: the per-path gradients w.r.t. the actions applied in this step (``None`` when
+            gradients were not requested).
+    """
+
+    step: int
+    beliefs: dict[str, Belief]
+    goal_costs: dict[str, float]
+    goal_available: dict[str, bool]
+    paths: object | None
+
+
+class AiconGraph:
+    """A built AICON graph: GTSAM estimators, the torch twin and the gradient paths."""
+
+    def __init__(self, structure: _Structure):
+        from wtfg.paths import enumerate_paths
+
+        self.structure = structure
+        self.order = structure.order
+        self.estimators = {n: GtsamEstimator(structure.estimators[n]) for n in self.order}
+        self.paths = enumerate_paths(structure)
+        self._on_path = {n for p in self.paths for n in p.trace[1:-1]}
+        self.reset()
+
+    @property
+    def sensors(self) -> dict[str, Sensor]:
+        return self.structure.sensors
+
+    @property
+    def actions(self) -> dict[str, Action]:
+        return self.structure.actions
+
+    @property
+    def goals(self) -> dict[str, Goal]:
+        return self.structure.goals
+
+    def reset(self, priors: Mapping[str, Belief] | None = None) -> None:
+        """Restart every estimator from its prior (or the given ones)."""
+        priors = priors or {}
+        for n, e in self.estimators.items():
+            e.reset(priors.get(n))
+        self.step_count = 0
+        self._last = None
+        self._last_z = {}
+
+    @property
+    def beliefs(self) -> dict[str, Belief]:
+        return {n: e.belief for n, e in self.estimators.items()}
+
+    def step(
+        self,
+        measurements: Mapping[str, object],
+        actions: Mapping[str, object] | None = None,
+        *,
+        gradients: bool = True,
+    ) -> StepResult:
+        """Run one control step.
+
+        Args:
+            measurements: sensor name -> ``(dim,)`` value; an absent or ``None`` entry is a
+                missing measurement (its interconnections are skipped this step). A NaN or
+                infinite measurement is rejected with a warning and treated as missing.
+            actions: action name -> ``(dim,)`` value applied since the previous step (absent
+                actions are zero).
+            gradients: compute the gradient paths (turn off for pure estimation).
+        """
+        z = self._measurements(measurements)
+        u = self._actions(actions or {})
+        records = {}
+        for n in self.order:
+            records[n] = self._update(n, z, u)
+        self.step_count += 1
+        self._last = (records, z, u)
+        self._last_z = z
+        beliefs = self.beliefs
+        if gradients and self.paths:
+            from wtfg.paths import compute_paths
+
+            result = compute_paths(self, records, u)
+            costs, avail, paths = result.costs, result.available, result.gradients
+        else:
+            avail = {g.name: _available(g, beliefs) for g in self.goals.values()}
+            with torch.no_grad():
+                costs = {g.name: float(g.cost(*(beliefs[n] for n in g.inputs))) for g in self.goals.values()}
+            paths = None
+        return StepResult(self.step_count, beliefs, costs, avail, paths)
+
+    def total_gradients(self) -> dict[tuple[str, str], torch.Tensor]:
+        """Full autograd gradient of every goal w.r.t. every action, for the last step.
+
+        The reference that a goal's path gradients sum to (``PathGradients.goal_total``).
+        """
+        from wtfg.paths import compute_paths
+
+        if getattr(self, "_last", None) is None:
+            raise RuntimeError("total_gradients() needs a step first: call step()")
+        records, _, u = self._last
+        return compute_paths(self, records, u, connected=True).totals
+
+    def _update(self, name: str, z: dict, u: dict):
+        est = self.estimators[name]
+        prior = est.belief
+        controls = [u[a] for a in est.spec.process.controls]
+        mean_pred = est.predict_mean(controls).unsqueeze(0)
+        bound, used = [], []
+        for ic, slot in self.structure.feeds[name]:
+            if any(n in self.sensors and n not in z for n in ic.inputs):
+                continue
+            values, covs = self._inputs(ic, z, u)
+            values[slot] = mean_pred
+            bound.append(BoundFactor(ic, slot, tuple(values), folded_noise(ic, slot, values, covs)))
+            used.append((ic, slot))
+        belief = est.update(controls, bound)
+        return _Record(prior, tuple(used), belief.mean)
+
+    def _inputs(self, ic: Interconnection, z: dict, u: dict):
+        values, covs = [], []
+        for n in ic.inputs:
+            if n in self.sensors:
+                values.append(z[n])
+                covs.append(self.sensors[n].cov)
+            elif n in self.actions:
+                values.append(u[n].unsqueeze(0))
+                covs.append(None)
+            else:
+                b = self.estimators[n].belief
+                values.append(b.mean.unsqueeze(0))
+                covs.append(b.cov)
+        return values, covs
+
+    def _measurements(self, measurements: Mapping[str, object]) -> dict[str, torch.Tensor]:
+        out = {}
+        for n, v in measurements.items():
+            if n not in self.sensors:
+                raise KeyError(_unknown("a measurement", n, self.sensors, "a sensor"))
+            if v is None:
+                continue
+            t = as_tensor(v, name=f"sensor '{n}'").reshape(-1)
+            if t.numel() != self.sensors[n].dim:
+                raise ValueError(f"sensor '{n}' expects {self.sensors[n].dim} values, got {t.numel()}")
+            if not torch.isfinite(t).all():
+                warnings.warn(
+                    f"sensor '{n}': measurement {t.numpy()} is not finite; rejected (treated as missing)",
+                    stacklevel=3,
+                )
+                continue
+            out[n] = t.unsqueeze(0)
+        return out
+
+    def _actions(self, actions: Mapping[str, object]) -> dict[str, torch.Tensor]:
+        out = {n: a.zero() for n, a in self.actions.items()}
+        for n, v in actions.items():
+            if n not in self.actions:
+                raise KeyError(_unknown("an action value", n, self.actions, "an action"))
+            t = as_tensor(v, name=f"action '{n}'").reshape(-1).detach()
+            if t.numel() != self.actions[n].dim:
+                raise ValueError(f"action '{n}' expects {self.actions[n].dim} values, got {t.numel()}")
+            if not torch.isfinite(t).all():
+                raise ValueError(f"action '{n}' is not finite: {t.numpy()}; refusing to drive the estimators with it")
+            out[n] = t
+        return out
+
+    def __repr__(self) -> str:
+        s = self.structure
+        return (
+            f"AiconGraph({len(s.estimators)} estimators, {len(s.interconnections)} interconnections, "
+            f"{len(s.sensors)} sensors, {len(s.actions)} actions, {len(s.goals)} goals, {len(self.paths)} paths)"
+        )
+
+
+@dataclass(frozen=True)
+class _Record:
+    """What the twin needs to replay one estimator update."""
+
+    prior: Belief
+    used: tuple[tuple[Interconnection, int], ...]
+    linearization: torch.Tensor
+
+
+def _available(goal: Goal, beliefs: Mapping[str, Belief]) -> bool:
+    return True if goal.available is None else bool(goal.available(*(beliefs[n] for n in goal.inputs)))
+
+
+def numpy_beliefs(beliefs: Mapping[str, Belief]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    return {n: b.numpy() for n, b in beliefs.items()}

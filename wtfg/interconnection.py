@@ -1,0 +1,164 @@
+"""Active interconnections: regularities ``h(x_1, ..., x_l) = 0`` between world quantities.
+
+An :class:`Interconnection` is written once, as a pure batched torch function. The GTSAM adapter
+(:mod:`wtfg.estimation`) wraps it in a ``gtsam.CustomFactor``; the torch twin
+(:mod:`wtfg.surrogate`) calls it directly, so estimation and gradients use one definition.
+"""
+
+from __future__ import annotations
+
+import abc
+from collections.abc import Callable, Sequence
+
+import torch
+
+from wtfg.belief import DTYPE, as_tensor
+
+
+def autograd_jacobians(fn: Callable[..., torch.Tensor], values: Sequence[torch.Tensor]) -> tuple[torch.Tensor, ...]:
+    """Jacobians of a batched function by reverse-mode autodiff.
+
+    Args:
+        fn: maps inputs ``(B, n_k)`` to ``(B, m)``; rows must be independent.
+        values: the inputs, each ``(B, n_k)``.
+
+    Returns:
+        one ``(B, m, n_k)`` Jacobian per input. Differentiable w.r.t. ``values``.
+    """
+
+    def single(*row):
+        return fn(*(r.unsqueeze(0) for r in row)).squeeze(0)
+
+    argnums = tuple(range(len(values)))
+    jac = torch.func.vmap(torch.func.jacrev(single, argnums=argnums))(*values)
+    return tuple(jac)
+
+
+class Interconnection(abc.ABC):
+    """An active interconnection (AI) between estimators, sensors and actions.
+
+    Subclasses implement :meth:`residual` (and, on hot paths, :meth:`jacobians`).
+
+    Args:
+        name: unique name in the graph.
+        inputs: names of the connected quantities, in the order :meth:`residual` takes them.
+        dim: dimension ``m`` of the residual.
+        noise: ``(m, m)`` covariance (or ``(m,)`` variances, or a scalar variance) of the
+            regularity itself; the uncertainty of every other input is added to it to first
+            order (``J_k Σ_k J_kᵀ``). ``None`` means exact (zero).
+        updates: names of the estimators this AI feeds. ``None``: every estimator it reads.
+            An AI that feeds only a new estimator leaves the existing ones untouched (the
+            graph's structural compositionality).
+        robust: Huber threshold (in standard deviations) for the GTSAM factor, or ``None``.
+    """
+
+    def __init__(
+        self,
+        name: str,
+        inputs: Sequence[str],
+        dim: int,
+        *,
+        noise=None,
+        updates: Sequence[str] | None = None,
+        robust: float | None = None,
+    ):
+        if not inputs:
+            raise ValueError(f"interconnection '{name}' connects no quantities: give it inputs")
+        if len(set(inputs)) != len(inputs):
+            raise ValueError(f"interconnection '{name}' lists an input twice: {list(inputs)}")
+        self.name = name
+        self.inputs = tuple(inputs)
+        self.dim = int(dim)
+        self.updates = None if updates is None else tuple(updates)
+        self.robust = robust
+        self._noise = _covariance(noise, self.dim, f"interconnection '{name}' noise")
+
+    @abc.abstractmethod
+    def residual(self, *values: torch.Tensor) -> torch.Tensor:
+        """The regularity. Args: one ``(B, n_k)`` tensor per input. Returns ``(B, m)``."""
+
+    def jacobians(self, *values: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """``(B, m, n_k)`` Jacobian of the residual w.r.t. each input (autograd by default).
+
+        Override with analytic Jacobians where the factor is hot; the factor tests check
+        them against autograd, finite differences and GTSAM's linearisation.
+        """
+        return autograd_jacobians(self.residual, values)
+
+    def noise_cov(self, *values: torch.Tensor) -> torch.Tensor:
+        """``(m, m)`` or ``(B, m, m)`` covariance of the regularity (constant by default)."""
+        return self._noise
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self.name!r}, inputs={list(self.inputs)})"
+
+
+class FunctionInterconnection(Interconnection):
+    """An interconnection from a plain batched function (handy in notebooks and tests).
+
+    Args:
+        residual: ``(*values (B, n_k)) -> (B, m)``.
+        jacobians: optional analytic Jacobians, same contract as :meth:`Interconnection.jacobians`.
+    """
+
+    def __init__(self, name, inputs, dim, residual: Callable[..., torch.Tensor], *, jacobians=None, **kw):
+        super().__init__(name, inputs, dim, **kw)
+        self._fn = residual
+        self._jac = jacobians
+
+    def residual(self, *values):
+        return self._fn(*values)
+
+    def jacobians(self, *values):
+        return self._jac(*values) if self._jac is not None else super().jacobians(*values)
+
+
+def folded_noise(
+    ic: Interconnection,
+    slot: int,
+    values: Sequence[torch.Tensor],
+    covs: Sequence[torch.Tensor | None],
+    jacobians: Sequence[torch.Tensor] | None = None,
+) -> torch.Tensor:
+    """Noise of ``ic`` seen by the estimator at input ``slot``: ``R + Σ_{k≠slot} J_k Σ_k J_kᵀ``.
+
+    This is the first-order fold of the other inputs' uncertainty (AICON's ``update_ekf``).
+
+    Args:
+        values: ``(1, n_k)`` input values (``values[slot]`` is the linearisation point).
+        covs: ``(n_k, n_k)`` covariance of each input, ``None`` for exact inputs (actions).
+        jacobians: precomputed ``(1, m, n_k)`` Jacobians at ``values``, if at hand.
+
+    Returns:
+        ``(m, m)`` covariance.
+    """
+    jac = ic.jacobians(*values) if jacobians is None else jacobians
+    noise = ic.noise_cov(*values)
+    if noise.ndim == 3:
+        noise = noise[0]
+    total = noise
+    for k, (J, C) in enumerate(zip(jac, covs)):
+        if k == slot or C is None:
+            continue
+        Jk = J[0]
+        total = total + Jk @ C @ Jk.transpose(0, 1)
+    return 0.5 * (total + total.transpose(0, 1))
+
+
+def _covariance(noise, dim: int, what: str) -> torch.Tensor:
+    if noise is None:
+        return torch.zeros(dim, dim, dtype=DTYPE)
+    c = as_tensor(noise, name=what)
+    if c.ndim == 0:
+        c = c * torch.eye(dim, dtype=DTYPE)
+    elif c.ndim == 1:
+        c = torch.diag(c)
+    if c.shape != (dim, dim):
+        raise ValueError(f"{what}: shape {tuple(c.shape)} does not match dimension {dim}")
+    if not torch.isfinite(c).all():
+        raise ValueError(f"{what}: contains NaN or inf")
+    if not torch.allclose(c, c.T):
+        raise ValueError(f"{what}: covariance is not symmetric")
+    if torch.linalg.eigvalsh(c).min() < -1e-12:
+        raise ValueError(f"{what}: covariance is not positive semi-definite")
+    return c

@@ -1,0 +1,264 @@
+"""Gradient paths: every chain goal → estimates → … → action, and its gradient per step.
+
+A gradient path ``p`` (paper eq. ``chain``) is a simple path through the step's dependency DAG:
+a goal reads estimator ``i_1``; the update of ``i_j`` reads ``i_{j+1}`` (an earlier estimator in
+the update order, through an interconnection); the update of ``i_N`` is driven by the action
+(through its process model or an interconnection reading it). Its gradient is the product of
+the local Jacobians along it,
+
+.. math:: ∇^p_a g_k = ∂g_k/∂x_{i_1} · ∂x_{i_1}/∂x_{i_2} ⋯ ∂x_{i_N}/∂a ,
+
+evaluated by chained vector–Jacobian products through the torch twin (beliefs carry mean and
+covariance, so covariance-dependent goals get their share). Because the step is a DAG, the sum
+of a goal's path gradients equals its full autograd gradient w.r.t. the action (tested).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import torch
+
+from wtfg.belief import Belief
+from wtfg.surrogate import TwinFactor, twin_update
+
+
+@dataclass(frozen=True)
+class GradientPath:
+    """One gradient path: ``trace = (goal, estimator, ..., estimator, action)``."""
+
+    trace: tuple[str, ...]
+
+    @property
+    def goal(self) -> str:
+        return self.trace[0]
+
+    @property
+    def action(self) -> str:
+        return self.trace[-1]
+
+    @property
+    def estimators(self) -> tuple[str, ...]:
+        return self.trace[1:-1]
+
+    def passes(self, name: str) -> bool:
+        return name in self.trace
+
+    def __str__(self) -> str:
+        return " → ".join(self.trace)
+
+
+def enumerate_paths(structure) -> tuple[GradientPath, ...]:
+    """All gradient paths of a wired graph, goal by goal, depth first (a stable order)."""
+
+    def walk(est: str, trace: tuple[str, ...]) -> Iterator[tuple[str, ...]]:
+        for a in structure.drives[est]:
+            yield trace + (est, a)
+        for k in structure.depends[est]:
+            yield from walk(k, trace + (est,))
+
+    out = []
+    for g in structure.goals.values():
+        for n in g.inputs:
+            if n in structure.estimators:
+                out.extend(GradientPath(t) for t in walk(n, (g.name,)))
+    return tuple(out)
+
+
+@dataclass(frozen=True)
+class ActionPaths:
+    """The paths ending in one action, stacked.
+
+    Attributes:
+        paths: the ``P_a`` paths.
+        gradients: ``(P_a, d_a)`` their gradients ``∇ᵖ_a g``.
+        available: ``(P_a,)`` bool, False where the path's goal is unavailable this step.
+    """
+
+    action: str
+    paths: tuple[GradientPath, ...]
+    gradients: torch.Tensor
+    available: torch.Tensor
+
+    def __len__(self) -> int:
+        return len(self.paths)
+
+
+@dataclass(frozen=True)
+class PathGradients:
+    """Per-step gradients of every path of a graph, aligned with :attr:`AiconGraph.paths`."""
+
+    paths: tuple[GradientPath, ...]
+    gradients: tuple[torch.Tensor, ...]
+    available: tuple[bool, ...]
+
+    def for_action(self, action: str) -> ActionPaths:
+        idx = [i for i, p in enumerate(self.paths) if p.action == action]
+        if not idx:
+            raise KeyError(f"no gradient path ends in action '{action}'")
+        return ActionPaths(
+            action,
+            tuple(self.paths[i] for i in idx),
+            torch.stack([self.gradients[i] for i in idx]),
+            torch.tensor([self.available[i] for i in idx]),
+        )
+
+    def actions(self) -> tuple[str, ...]:
+        return tuple(dict.fromkeys(p.action for p in self.paths))
+
+    def goal_total(self, goal: str, action: str) -> torch.Tensor:
+        """Sum of the gradients of ``goal``'s paths into ``action``."""
+        sel = [g for p, g in zip(self.paths, self.gradients) if p.goal == goal and p.action == action]
+        return torch.stack(sel).sum(0)
+
+
+@dataclass(frozen=True)
+class _Result:
+    costs: dict[str, float]
+    available: dict[str, bool]
+    gradients: PathGradients | None
+    totals: dict[tuple[str, str], torch.Tensor] | None = None
+
+
+def _leaf(t: torch.Tensor) -> torch.Tensor:
+    return t.detach().clone().requires_grad_(True)
+
+
+def compute_paths(graph, records, u: dict[str, torch.Tensor], *, connected: bool = False) -> _Result:
+    """Evaluate the twin of the last step and the gradient of every path.
+
+    Args:
+        graph: the :class:`wtfg.AiconGraph` that just stepped.
+        records: its per-estimator records of that step.
+        u: ``(d_a,)`` the actions applied in that step.
+        connected: instead of per-path gradients, return the full autograd gradient of each
+            goal w.r.t. each action (``totals``), the reference the paths must sum to.
+    """
+    s = graph.structure
+    rank = {n: i for i, n in enumerate(s.order)}
+    on_path = graph._on_path
+    posterior = {n: e.belief for n, e in graph.estimators.items()}
+    shared_u = {a: _leaf(v) for a, v in u.items()} if connected else None
+    twin: dict[str, Belief] = {}
+    leaves: dict[str, dict[str, object]] = {}
+
+    def value_of(k: str, reader: str, store: dict) -> Belief:
+        if rank[k] >= rank[reader]:
+            return records[k].prior
+        if k not in on_path:
+            return posterior[k]
+        if connected:
+            return twin[k]
+        if k not in store:
+            store[k] = Belief(_leaf(twin[k].mean), _leaf(twin[k].cov))
+        return store[k]
+
+    for n in s.order:
+        if n not in on_path:
+            continue
+        store: dict[str, object] = {}
+        act = shared_u if connected else {a: _leaf(u[a]) for a in s.drives[n]}
+        if not connected:
+            store.update(act)
+        factors = []
+        for ic, slot in records[n].used:
+            values, covs = [], []
+            for k in ic.inputs:
+                if k in graph.sensors:
+                    values.append(graph._last_z[k])
+                    covs.append(graph.sensors[k].cov)
+                elif k in graph.actions:
+                    values.append(act[k].unsqueeze(0) if k in act else u[k].unsqueeze(0))
+                    covs.append(None)
+                elif k == n:
+                    values.append(None)
+                    covs.append(None)
+                else:
+                    b = value_of(k, n, store)
+                    values.append(b.mean.unsqueeze(0))
+                    covs.append(b.cov)
+            factors.append(TwinFactor(ic, slot, tuple(values), tuple(covs)))
+        controls = [act[a] for a in s.estimators[n].process.controls]
+        twin[n] = twin_update(s.estimators[n], records[n].prior, controls, factors, records[n].linearization)
+        leaves[n] = store
+
+    costs, avail, goal_inputs = {}, {}, {}
+    for g in s.goals.values():
+        store = {}
+        args = []
+        for k in g.inputs:
+            if k in on_path:
+                if connected:
+                    args.append(twin[k])
+                else:
+                    store[k] = Belief(_leaf(twin[k].mean), _leaf(twin[k].cov))
+                    args.append(store[k])
+            else:
+                args.append(posterior[k])
+        cost = g.cost(*args).reshape(())
+        with torch.no_grad():
+            avail[g.name] = True if g.available is None else bool(g.available(*(a.detach() for a in args)))
+        costs[g.name] = float(cost.detach())
+        if not torch.isfinite(cost.detach()):
+            raise FloatingPointError(f"goal '{g.name}' evaluated to {costs[g.name]} at step {graph.step_count}")
+        goal_inputs[g.name] = (cost, store)
+
+    if connected:
+        totals = {}
+        for g, (cost, _) in goal_inputs.items():
+            for a, leaf in shared_u.items():
+                (grad,) = torch.autograd.grad(cost, leaf, retain_graph=True, allow_unused=True)
+                totals[(g, a)] = torch.zeros_like(leaf) if grad is None else grad
+        return _Result(costs, avail, None, totals)
+
+    grads: dict[tuple[str, ...], torch.Tensor] = {}
+
+    def descend(n: str, cot: tuple, trace: tuple[str, ...]) -> None:
+        store = leaves[n]
+        keys = list(store)
+        tensors = []
+        for k in keys:
+            v = store[k]
+            tensors += [v.mean, v.cov] if isinstance(v, Belief) else [v]
+        got = _vjp(twin[n], cot, tensors)
+        i = 0
+        for k in keys:
+            if isinstance(store[k], Belief):
+                sub = (got[i], got[i + 1])
+                i += 2
+                if sub != (None, None):
+                    descend(k, sub, trace + (k,))
+            else:
+                if got[i] is not None:
+                    grads[trace + (k,)] = got[i]
+                i += 1
+
+    for g, (cost, store) in goal_inputs.items():
+        if not avail[g] or not store:
+            continue
+        keys = list(store)
+        tensors = [t for k in keys for t in (store[k].mean, store[k].cov)]
+        got = torch.autograd.grad(cost, tensors, retain_graph=True, allow_unused=True)
+        for j, k in enumerate(keys):
+            cot = (got[2 * j], got[2 * j + 1])
+            if cot != (None, None):
+                descend(k, cot, (g, k))
+
+    gradients = []
+    for p in graph.paths:
+        gr = grads.get(p.trace)
+        gradients.append(torch.zeros(s.actions[p.action].dim, dtype=torch.float64) if gr is None else gr.detach())
+    flags = tuple(avail[p.goal] for p in graph.paths)
+    return _Result(costs, avail, PathGradients(graph.paths, tuple(gradients), flags))
+
+
+def _vjp(out: Belief, cot: tuple, tensors: list[torch.Tensor]):
+    outs, gos = [], []
+    for o, c in zip((out.mean, out.cov), cot):
+        if c is not None and o.requires_grad:
+            outs.append(o)
+            gos.append(c)
+    if not outs or not tensors:
+        return [None] * len(tensors)
+    return torch.autograd.grad(outs, tensors, gos, retain_graph=True, allow_unused=True)

@@ -1,0 +1,95 @@
+"""The differentiable torch twin of one estimator update.
+
+The twin is an EKF-form step built from the *same* process model and interconnection residuals
+as the GTSAM factors, linearised at the GTSAM estimate ``x̂``:
+
+.. math::
+
+    μ^- = f(μ_{t-1}, u), \\quad P^- = F P F^T + Q, \\quad
+    r_j = h_j(x̂, v_j) + H_j (μ^- - x̂), \\quad
+    K = P^- H^T (H P^- H^T + R)^{-1}, \\quad
+    μ^+ = μ^- - K r, \\quad P^+ = (I - KH) P^- (I - KH)^T + K R K^T,
+
+with ``R`` the folded noise of each factor. On a linear-Gaussian graph this is the Kalman filter
+and agrees with GTSAM to round-off; in general it gives the local sensitivities
+``∂x_i'/∂x_k`` (through ``v_j`` and ``R``) and ``∂x_i'/∂a`` (through ``f``) that the gradient
+paths chain together.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+
+from wtfg.belief import Belief
+from wtfg.components import RecursiveEstimator
+from wtfg.interconnection import Interconnection, folded_noise
+
+
+@dataclass(frozen=True)
+class TwinFactor:
+    """One interconnection's evidence for the twin of one estimator update.
+
+    Attributes:
+        interconnection: the AI.
+        slot: index of the updated estimator among the AI's inputs.
+        values: ``(1, n_k)`` input values (differentiable; ``values[slot]`` is ignored).
+        covs: ``(n_k, n_k)`` input covariances (``None`` for exact inputs such as actions).
+    """
+
+    interconnection: Interconnection
+    slot: int
+    values: tuple[torch.Tensor, ...]
+    covs: tuple[torch.Tensor | None, ...]
+
+
+def twin_update(
+    spec: RecursiveEstimator,
+    prior: Belief,
+    controls: Sequence[torch.Tensor],
+    factors: Sequence[TwinFactor],
+    linearization: torch.Tensor,
+) -> Belief:
+    """One differentiable estimator update.
+
+    Args:
+        spec: the estimator.
+        prior: belief after the previous step (a constant).
+        controls: ``(c_k,)`` actions driving the process model (differentiable).
+        factors: the available interconnections' evidence.
+        linearization: ``(n,)`` the GTSAM estimate of the new state (a constant).
+
+    Returns:
+        the updated belief; its mean and covariance carry the autograd graph.
+    """
+    x_prev = prior.mean.unsqueeze(0)
+    u = [c.reshape(1, -1) for c in controls]
+    mean_pred = spec.process.predict(x_prev, *u)[0]
+    F = spec.process.jacobians(x_prev, *u)[0][0]
+    cov_pred = F @ prior.cov @ F.T + spec.Q
+    if not factors:
+        return Belief(mean_pred, cov_pred)
+    x_hat = linearization.detach().unsqueeze(0)
+    Hs, rs, Rs = [], [], []
+    for f in factors:
+        ic = f.interconnection
+        at_hat = list(f.values)
+        at_hat[f.slot] = x_hat
+        H = ic.jacobians(*at_hat)[f.slot][0]
+        r = ic.residual(*at_hat)[0] + H @ (mean_pred - x_hat[0])
+        at_pred = list(f.values)
+        at_pred[f.slot] = mean_pred.unsqueeze(0)
+        Hs.append(H)
+        rs.append(r)
+        Rs.append(folded_noise(ic, f.slot, at_pred, f.covs))
+    H = torch.cat(Hs, 0)
+    r = torch.cat(rs, 0)
+    R = torch.block_diag(*Rs)
+    S = H @ cov_pred @ H.T + R
+    K = torch.linalg.solve(S, H @ cov_pred).T
+    mean = mean_pred - K @ r
+    A = torch.eye(spec.dim, dtype=mean.dtype) - K @ H
+    cov = A @ cov_pred @ A.T + K @ R @ K.T
+    return Belief(mean, 0.5 * (cov + cov.T))
