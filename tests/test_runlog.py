@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 import textwrap
@@ -15,9 +14,8 @@ import pytest
 import torch
 from mcap.reader import make_reader
 
+from wtfg import runlog
 from wtfg.runlog import RunLogReader, RunLogWriter
-
-REPO = Path(__file__).resolve().parents[1]
 
 
 def _write_example(path: Path) -> None:
@@ -115,10 +113,13 @@ def test_close_is_idempotent_and_runs_on_interrupt(tmp_path: Path) -> None:
 
 
 KILLED_WRITER = textwrap.dedent("""
-    import os, signal, sys
+    import importlib.util, os, signal, sys
     import numpy as np
-    from wtfg.runlog import RunLogWriter
-    log = RunLogWriter(sys.argv[1], metadata={"run": "killed"})
+    # Load wtfg/runlog.py alone (it imports nothing else from wtfg): a fast start.
+    spec = importlib.util.spec_from_file_location("runlog", sys.argv[3])
+    runlog = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(runlog)
+    log = runlog.RunLogWriter(sys.argv[1], metadata={"run": "killed"})
     for k in range(int(sys.argv[2])):
         log.write("/sensors/gps", k, {"value": np.full(2, float(k))})
         log.write("/beliefs/pose", k, {"mean": [float(k)], "cov": [[1.0]]})
@@ -130,8 +131,7 @@ KILLED_WRITER = textwrap.dedent("""
 
 def test_log_of_a_killed_run_keeps_every_ended_step(tmp_path: Path) -> None:
     path, steps = tmp_path / "killed.mcap", 40
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
-    proc = subprocess.run([sys.executable, "-c", KILLED_WRITER, str(path), str(steps)], env=env,
+    proc = subprocess.run([sys.executable, "-c", KILLED_WRITER, str(path), str(steps), runlog.__file__],
                           capture_output=True, timeout=60)
     assert proc.returncode == -9, proc.stderr.decode()
     with pytest.warns(UserWarning, match="not closed"):

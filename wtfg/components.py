@@ -100,7 +100,7 @@ class ProcessModel(abc.ABC):
 
     def jacobians(self, x: torch.Tensor, *controls: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """``(B, n, n)`` w.r.t. ``x`` then ``(B, n, c_k)`` per control (autograd by default)."""
-        return autograd_jacobians(self.predict, (x, *controls))
+        return autograd_jacobians(self.predict, (x, *controls), x.shape[1])
 
 
 class Static(ProcessModel):
@@ -138,7 +138,7 @@ class RecursiveEstimator:
     prior: object
     process: ProcessModel = field(default_factory=Static)
     process_noise: object = 1e-6
-    lag: int = 10
+    lag: int = 5
     reanchor_every: int = 200
     Q: torch.Tensor = field(init=False, repr=False, compare=False)
 

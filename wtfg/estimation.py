@@ -74,7 +74,7 @@ class GtsamEstimator:
         relinearize_threshold: iSAM2 relinearisation threshold.
     """
 
-    def __init__(self, spec: RecursiveEstimator, *, relinearize_threshold: float = 1e-3):
+    def __init__(self, spec: RecursiveEstimator, *, relinearize_threshold: float = 0.1):
         import gtsam  # imported here so `import wtfg` stays light
 
         self._gtsam = gtsam

@@ -15,23 +15,37 @@ import torch
 from wtfg.belief import DTYPE, as_tensor
 
 
-def autograd_jacobians(fn: Callable[..., torch.Tensor], values: Sequence[torch.Tensor]) -> tuple[torch.Tensor, ...]:
-    """Jacobians of a batched function by reverse-mode autodiff.
+def autograd_jacobians(
+    fn: Callable[..., torch.Tensor], values: Sequence[torch.Tensor], m: int
+) -> tuple[torch.Tensor, ...]:
+    """Jacobians of a batched function by one reverse-mode pass over replicated rows.
+
+    Each input row is repeated ``m`` times and the ``i``-th copy is seeded with ``e_i``, so a
+    single ``autograd.grad`` call gives every row of every Jacobian. The result stays
+    differentiable w.r.t. inputs that require grad (the torch twin differentiates through it).
 
     Args:
         fn: maps inputs ``(B, n_k)`` to ``(B, m)``; rows must be independent.
         values: the inputs, each ``(B, n_k)``.
+        m: output dimension.
 
     Returns:
-        one ``(B, m, n_k)`` Jacobian per input. Differentiable w.r.t. ``values``.
+        one ``(B, m, n_k)`` Jacobian per input.
     """
-
-    def single(*row):
-        return fn(*(r.unsqueeze(0) for r in row)).squeeze(0)
-
-    argnums = tuple(range(len(values)))
-    jac = torch.func.vmap(torch.func.jacrev(single, argnums=argnums))(*values)
-    return tuple(jac)
+    B = values[0].shape[0]
+    need_graph = any(v.requires_grad for v in values)
+    with torch.enable_grad():
+        reps = []
+        for v in values:
+            r = v.repeat_interleave(m, dim=0)
+            reps.append(r if r.requires_grad else r.requires_grad_(True))
+        out = fn(*reps)
+        seed = torch.eye(m, dtype=out.dtype).repeat(B, 1)
+        grads = torch.autograd.grad(out, reps, seed, create_graph=need_graph, allow_unused=True)
+    return tuple(
+        torch.zeros(B, m, v.shape[1], dtype=out.dtype) if g is None else g.reshape(B, m, v.shape[1])
+        for g, v in zip(grads, values)
+    )
 
 
 class Interconnection(abc.ABC):
@@ -83,7 +97,7 @@ class Interconnection(abc.ABC):
         Override with analytic Jacobians where the factor is hot; the factor tests check
         them against autograd, finite differences and GTSAM's linearisation.
         """
-        return autograd_jacobians(self.residual, values)
+        return autograd_jacobians(self.residual, values, self.dim)
 
     def noise_cov(self, *values: torch.Tensor) -> torch.Tensor:
         """``(m, m)`` or ``(B, m, m)`` covariance of the regularity (constant by default)."""

@@ -205,7 +205,7 @@ class RunLogWriter:
         finally:
             self._file.close()
 
-    def __enter__(self) -> "RunLogWriter":
+    def __enter__(self) -> RunLogWriter:
         return self
 
     def __exit__(self, *exc_info: object) -> None:
@@ -244,8 +244,13 @@ class RunLogReader:
     Args:
         path: The ``.mcap`` file.
 
+    Attributes:
+        complete: Whether the file was finished by :meth:`RunLogWriter.close`
+            (footer and summary present).
+
     Raises:
         ValueError: If the file is not MCAP.
+        FileNotFoundError: If there is no such file.
     """
 
     def __init__(self, path: str | os.PathLike) -> None:
