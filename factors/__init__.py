@@ -2,5 +2,19 @@
 
 from wtfg.factors.action_state import Displacement, Velocity
 from wtfg.factors.direct import DirectMeasurement
+from wtfg.factors.distance import Distance, RangeBearing2D
+from wtfg.factors.frames import Abs2Rel2D, Abs2Rel3D
+from wtfg.factors.likelihood import LikelihoodFromDistance
+from wtfg.factors.switching import SwitchedCoupling
 
-__all__ = ["DirectMeasurement", "Displacement", "Velocity"]
+__all__ = [
+    "Abs2Rel2D",
+    "Abs2Rel3D",
+    "DirectMeasurement",
+    "Displacement",
+    "Distance",
+    "LikelihoodFromDistance",
+    "RangeBearing2D",
+    "SwitchedCoupling",
+    "Velocity",
+]

@@ -1,0 +1,103 @@
+"""The ``wtfg`` command line. A thin face: each command imports what it needs when it runs."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from pathlib import Path
+
+
+def add_config_arguments(parser: argparse.ArgumentParser, config_cls) -> None:
+    """One ``--option`` per field of a config dataclass, with its default and help."""
+    for f in dataclasses.fields(config_cls):
+        flag = "--" + f.name.replace("_", "-")
+        help_ = f.metadata.get("help", "")
+        if f.type in (bool, "bool"):
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default, help=help_)
+        else:
+            kind = {"int": int, "float": float, "str": str}.get(f.type if isinstance(f.type, str) else f.type.__name__, str)
+            parser.add_argument(flag, type=kind, default=f.default, help=f"{help_} (default: %(default)s)")
+
+
+def config_from_args(config_cls, args: argparse.Namespace):
+    return config_cls(**{f.name: getattr(args, f.name) for f in dataclasses.fields(config_cls)})
+
+
+def _demo(args) -> int:
+    from wtfg.demo import DemoConfig, run_demo
+
+    config = config_from_args(DemoConfig, args)
+    s = run_demo(config, Path(args.out), progress=not args.quiet)
+    reached = f"reached at step {s.reached_at}" if s.reached_at is not None else "NOT reached"
+    print(f"wtfg demo: point robot → target, {s.steps} steps at {1 / config.dt:.0f} Hz, target {reached}")
+    print(f"  final distance robot–target (true): {s.final_distance:.4f} m")
+    print(f"  final error of the target estimate:  {s.target_error:.4f} m")
+    print(f"  final error of the robot estimate:   {s.robot_error:.4f} m")
+    print(f"  control steps/s (median step, GTSAM + gradient paths + rule): {s.steps_per_second:.0f}")
+    print(f"  log:  {s.log}  (MCAP, opens in Foxglove; `wtfg replay {s.log}` re-runs its estimation)")
+    print(f"  plot: {s.plot}")
+    return 0 if s.reached_at is not None else 1
+
+
+def _replay(args) -> int:
+    from wtfg.replay import replay_log
+
+    r = replay_log(args.log, progress=not args.quiet)
+    print(f"wtfg replay: {r.log}, {r.steps} steps re-estimated from the logged sensors and actions")
+    width = max(map(len, r.mean_diff), default=9)
+    print(f"  {'estimator':<{width}}  max |Δ mean|   max |Δ cov|")
+    for n in r.mean_diff:
+        print(f"  {n:<{width}}  {r.mean_diff[n]:.3e}     {r.cov_diff[n]:.3e}")
+    ok = r.max_mean_diff <= args.tolerance and r.max_cov_diff <= args.tolerance
+    print(f"  {'identical' if ok else 'DIFFERENT'} within tolerance {args.tolerance:g}")
+    return 0 if ok else 1
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from wtfg import __version__
+
+    parser = argparse.ArgumentParser(
+        prog="wtfg",
+        description="wtfg: world/task factorization for robot learning. The world factor is an AICON graph "
+        "(recursive estimators on GTSAM joined by active interconnections); the task factor modulates "
+        "its gradient paths.",
+    )
+    parser.add_argument("--version", action="version", version=f"wtfg {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    from wtfg.demo import DemoConfig
+
+    demo = sub.add_parser(
+        "demo", help="run a small self-contained AICON graph (point robot reaches a target)",
+        description="A 2-D point robot with a noisy position sensor reaches a target it sees through a noisy "
+        "range-bearing sensor, driven by AICON's steepest gradient path. Writes an MCAP log and a PNG plot.",
+    )
+    add_config_arguments(demo, DemoConfig)
+    demo.add_argument("--out", default="runs/demo", help="output folder (default: %(default)s)")
+    demo.add_argument("--quiet", action="store_true", help="no progress bar")
+    demo.set_defaults(func=_demo)
+
+    replay = sub.add_parser(
+        "replay", help="re-run estimation from a run log and report the difference to the logged beliefs",
+        description="Feeds the sensor and action topics of an MCAP run log back into the graph the log names "
+        "and compares the re-estimated beliefs with the logged ones.",
+    )
+    replay.add_argument("log", help="an MCAP run log written by wtfg")
+    replay.add_argument("--tolerance", type=float, default=1e-9, help="largest accepted difference (default: %(default)s)")
+    replay.add_argument("--quiet", action="store_true", help="no progress bar")
+    replay.set_defaults(func=_replay)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 2
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
