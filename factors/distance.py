@@ -5,8 +5,8 @@ from __future__ import annotations
 import math
 
 import torch
-
 from wtfg.factors.frames import _check_width, _infer_heading
+
 from wtfg.interconnection import Interconnection
 
 

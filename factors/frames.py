@@ -174,7 +174,9 @@ class Abs2Rel3D(Interconnection):
 
     def _parts(self, values):
         if len(values) != len(self.inputs):
-            raise ValueError(f"'{self.name}': expected {len(self.inputs)} inputs {list(self.inputs)}, got {len(values)}")
+            raise ValueError(
+                f"'{self.name}': expected {len(self.inputs)} inputs {list(self.inputs)}, got {len(values)}"
+            )
         for n, v in zip(self.inputs, values):
             _check_width(f"'{self.name}' input '{n}'", v, 3)
         rel, pos, world = values[:3]

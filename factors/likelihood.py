@@ -59,4 +59,4 @@ class LikelihoodFromDistance(Interconnection):
 
     def jacobians(self, p, d):
         sg = self._sigma(p, d)
-        return torch.ones_like(p).unsqueeze(2), (self._sign / self.scale * (sg * (1 - sg)).detach()).unsqueeze(2)
+        return torch.ones_like(p).unsqueeze(2), (self._sign / self.scale * sg * (1 - sg)).unsqueeze(2)

@@ -10,8 +10,6 @@ import gtsam
 import numpy as np
 import pytest
 import torch
-
-from wtfg.estimation import _unary_error
 from wtfg.factors import (
     Abs2Rel2D,
     Abs2Rel3D,
@@ -23,6 +21,8 @@ from wtfg.factors import (
     SwitchedCoupling,
     Velocity,
 )
+
+from wtfg.estimation import _unary_error
 from wtfg.interconnection import Interconnection, autograd_jacobians
 
 DT = torch.float64

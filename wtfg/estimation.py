@@ -139,8 +139,10 @@ class GtsamEstimator:
             mean = self._smoother.calculateEstimate().atVector(key)
             cov = self._smoother.marginalCovariance(key)
         except RuntimeError as err:
+            self._anchor(self.belief)  # the smoother holds the failed step: restart from the last good belief
             raise EstimationError(self._describe_failure(factors, err)) from err
         if not (np.isfinite(mean).all() and np.isfinite(cov).all()):
+            self._anchor(self.belief)
             raise EstimationError(self._describe_failure(factors, "non-finite estimate"))
         self._key, self.step = key, self.step + 1
         self._since_anchor += 1

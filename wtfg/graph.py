@@ -27,7 +27,14 @@ from wtfg.interconnection import Interconnection, folded_noise
 
 
 class GraphError(ValueError):
-    """The graph is malformed; the message lists every problem found and how to fix it."""
+    """The graph is malformed, or a step was given input that does not fit it; the message lists
+    every problem found and how to fix it."""
+
+
+class _UnknownNameError(GraphError, KeyError):
+    """A step named a sensor or action the graph does not have (also a ``KeyError``)."""
+
+    __str__ = Exception.__str__  # no KeyError quoting of the message
 
 
 _KINDS = (Sensor, RecursiveEstimator, Interconnection, Action, Goal)
@@ -401,12 +408,12 @@ class AiconGraph:
         out = {}
         for n, v in measurements.items():
             if n not in self.sensors:
-                raise KeyError(_unknown("a measurement", n, self.sensors, "a sensor"))
+                raise _UnknownNameError(_unknown("a measurement", n, self.sensors, "a sensor"))
             if v is None:
                 continue
             t = as_tensor(v, name=f"sensor '{n}'").reshape(-1)
             if t.numel() != self.sensors[n].dim:
-                raise ValueError(f"sensor '{n}' expects {self.sensors[n].dim} values, got {t.numel()}")
+                raise GraphError(f"sensor '{n}' expects {self.sensors[n].dim} values, got {t.numel()}")
             if not torch.isfinite(t).all():
                 warnings.warn(
                     f"sensor '{n}': measurement {t.numpy()} is not finite; rejected (treated as missing)",
@@ -420,12 +427,12 @@ class AiconGraph:
         out = {n: a.zero() for n, a in self.actions.items()}
         for n, v in actions.items():
             if n not in self.actions:
-                raise KeyError(_unknown("an action value", n, self.actions, "an action"))
+                raise _UnknownNameError(_unknown("an action value", n, self.actions, "an action"))
             t = as_tensor(v, name=f"action '{n}'").reshape(-1).detach()
             if t.numel() != self.actions[n].dim:
-                raise ValueError(f"action '{n}' expects {self.actions[n].dim} values, got {t.numel()}")
+                raise GraphError(f"action '{n}' expects {self.actions[n].dim} values, got {t.numel()}")
             if not torch.isfinite(t).all():
-                raise ValueError(f"action '{n}' is not finite: {t.numpy()}; refusing to drive the estimators with it")
+                raise GraphError(f"action '{n}' is not finite: {t.numpy()}; refusing to drive the estimators with it")
             out[n] = t
         return out
 

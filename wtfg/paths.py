@@ -60,7 +60,7 @@ def enumerate_paths(structure) -> tuple[GradientPath, ...]:
 
     out = []
     for g in structure.goals.values():
-        for n in g.inputs:
+        for n in dict.fromkeys(g.inputs):  # a goal reading an estimator twice has one path set through it
             if n in structure.estimators:
                 out.extend(GradientPath(t) for t in walk(n, (g.name,)))
     return tuple(out)
@@ -108,9 +108,14 @@ class PathGradients:
         return tuple(dict.fromkeys(p.action for p in self.paths))
 
     def goal_total(self, goal: str, action: str) -> torch.Tensor:
-        """Sum of the gradients of ``goal``'s paths into ``action``."""
+        """Sum of the gradients of ``goal``'s paths into ``action`` (zero where none connects them)."""
+        if not any(p.goal == goal for p in self.paths):
+            raise KeyError(f"no gradient path starts at goal '{goal}'")
+        into = [g for p, g in zip(self.paths, self.gradients) if p.action == action]
+        if not into:
+            raise KeyError(f"no gradient path ends in action '{action}'")
         sel = [g for p, g in zip(self.paths, self.gradients) if p.goal == goal and p.action == action]
-        return torch.stack(sel).sum(0)
+        return torch.stack(sel).sum(0) if sel else torch.zeros_like(into[0])
 
 
 @dataclass(frozen=True)
@@ -192,7 +197,8 @@ def compute_paths(graph, records, u: dict[str, torch.Tensor], *, connected: bool
                 if connected:
                     args.append(twin[k])
                 else:
-                    store[k] = Belief(_leaf(twin[k].mean), _leaf(twin[k].cov))
+                    if k not in store:
+                        store[k] = Belief(_leaf(twin[k].mean), _leaf(twin[k].cov))
                     args.append(store[k])
             else:
                 args.append(posterior[k])
