@@ -16,7 +16,8 @@ def add_config_arguments(parser: argparse.ArgumentParser, config_cls) -> None:
         if f.type in (bool, "bool"):
             parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default, help=help_)
         else:
-            kind = {"int": int, "float": float, "str": str}.get(f.type if isinstance(f.type, str) else f.type.__name__, str)
+            type_name = f.type if isinstance(f.type, str) else f.type.__name__
+            kind = {"int": int, "float": float, "str": str}.get(type_name, str)
             parser.add_argument(flag, type=kind, default=f.default, help=f"{help_} (default: %(default)s)")
 
 
@@ -84,7 +85,8 @@ def build_parser() -> argparse.ArgumentParser:
         "and compares the re-estimated beliefs with the logged ones.",
     )
     replay.add_argument("log", help="an MCAP run log written by wtfg")
-    replay.add_argument("--tolerance", type=float, default=1e-9, help="largest accepted difference (default: %(default)s)")
+    replay.add_argument("--tolerance", type=float, default=1e-9,
+                        help="largest accepted difference (default: %(default)s)")
     replay.add_argument("--quiet", action="store_true", help="no progress bar")
     replay.set_defaults(func=_replay)
     return parser
