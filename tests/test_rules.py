@@ -5,8 +5,15 @@ import torch
 
 from wtfg.paths import ActionPaths, GradientPath
 from wtfg.rules import (
-    candidate_directions, descend, modulated_step, nullspace_directions, selector_step, simplex, spd,
-    steepest, steepest_step,
+    candidate_directions,
+    descend,
+    modulated_step,
+    nullspace_directions,
+    selector_step,
+    simplex,
+    spd,
+    steepest,
+    steepest_step,
 )
 
 

@@ -34,7 +34,7 @@ class Belief:
     cov: torch.Tensor
 
     @classmethod
-    def of(cls, mean, cov) -> "Belief":
+    def of(cls, mean, cov) -> Belief:
         """Build a belief from array-likes, checking the shapes agree."""
         m = as_tensor(mean, name="mean").reshape(-1)
         c = as_tensor(cov, name="cov")
@@ -56,7 +56,7 @@ class Belief:
         """``(n,)`` marginal standard deviations."""
         return torch.sqrt(torch.diagonal(self.cov).clamp_min(0.0))
 
-    def detach(self) -> "Belief":
+    def detach(self) -> Belief:
         return Belief(self.mean.detach(), self.cov.detach())
 
     def numpy(self) -> tuple[np.ndarray, np.ndarray]:

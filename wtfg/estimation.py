@@ -66,6 +66,19 @@ def _process_error(spec: RecursiveEstimator, controls: list, this, v, H):
     return x - pred
 
 
+def _finite_at(f: BoundFactor, x0: np.ndarray) -> bool:
+    """Whether ``f``'s residual and Jacobian are finite with the state at ``x0``."""
+    args = list(f.values)
+    args[f.slot] = torch.from_numpy(x0).unsqueeze(0)
+    try:
+        with torch.no_grad():
+            r = f.interconnection.residual(*args)
+            J = f.interconnection.jacobians(*args)[f.slot]
+    except Exception:  # noqa: BLE001 - a factor that raises is diagnosed by the error it raised
+        return True
+    return bool(torch.isfinite(r).all() and torch.isfinite(J).all())
+
+
 class GtsamEstimator:
     """The running state of one :class:`RecursiveEstimator`: a GTSAM fixed-lag smoother.
 
@@ -131,8 +144,10 @@ class GtsamEstimator:
         graph, values, stamps = gtsam.NonlinearFactorGraph(), gtsam.Values(), gtsam.FixedLagSmootherKeyTimestampMap()
         graph.add(gtsam.CustomFactor(self._q_noise, [prev, key], partial(_process_error, self.spec, u)))
         for f in factors:
-            graph.add(gtsam.CustomFactor(self._noise_model(f), [key], partial(_unary_error, f.interconnection, f.slot, list(f.values))))
-        values.insert(key, self.predict_mean(u).numpy())
+            error = partial(_unary_error, f.interconnection, f.slot, list(f.values))
+            graph.add(gtsam.CustomFactor(self._noise_model(f), [key], error))
+        x0 = self.predict_mean(u).numpy()
+        values.insert(key, x0)
         stamps.insert((key, float(self.step + 1)))
         try:
             self._smoother.update(graph, values, stamps)
@@ -140,10 +155,10 @@ class GtsamEstimator:
             cov = self._smoother.marginalCovariance(key)
         except RuntimeError as err:
             self._anchor(self.belief)  # the smoother holds the failed step: restart from the last good belief
-            raise EstimationError(self._describe_failure(factors, err)) from err
+            raise EstimationError(self._describe_failure(factors, err, x0)) from err
         if not (np.isfinite(mean).all() and np.isfinite(cov).all()):
             self._anchor(self.belief)
-            raise EstimationError(self._describe_failure(factors, "non-finite estimate"))
+            raise EstimationError(self._describe_failure(factors, "non-finite estimate", x0))
         self._key, self.step = key, self.step + 1
         self._since_anchor += 1
         self.belief = Belief(torch.from_numpy(mean.copy()), torch.from_numpy(0.5 * (cov + cov.T)))
@@ -166,12 +181,19 @@ class GtsamEstimator:
             model = gtsam.noiseModel.Robust.Create(huber, model)
         return model
 
-    def _describe_failure(self, factors, err) -> str:
+    def _describe_failure(self, factors, err, x0: np.ndarray) -> str:
         names = ["process"] + [f"interconnection '{f.interconnection.name}'" for f in factors]
+        bad = [f"'{f.interconnection.name}'" for f in factors if not _finite_at(f, x0)]
+        cause = (
+            f"interconnection {', '.join(bad)} returns a non-finite residual or Jacobian at the predicted "
+            "state: fix that factor or its inputs."
+            if bad else
+            "The system is ill-posed: check that these factors constrain the state and that their noise "
+            "is positive definite."
+        )
         return (
             f"estimator '{self.name}' (dim {self.spec.dim}) could not be updated at step {self.step + 1}: "
-            f"{err}. Factors in this update: {', '.join(names)}. The system is ill-posed: check that "
-            "these factors constrain the state and that their noise is positive definite."
+            f"{err}. Factors in this update: {', '.join(names)}. {cause}"
         )
 
     @property

@@ -52,7 +52,7 @@ class Graph:
     def __init__(self):
         self._components: dict[str, object] = {}
 
-    def add(self, *components) -> "Graph":
+    def add(self, *components) -> Graph:
         """Add components (any kind). Names are unique across the whole graph."""
         for c in components:
             if not isinstance(c, _KINDS):
@@ -79,7 +79,7 @@ class Graph:
     def of_kind(self, kind) -> dict[str, object]:
         return {n: c for n, c in self._components.items() if isinstance(c, kind)}
 
-    def build(self) -> "AiconGraph":
+    def build(self) -> AiconGraph:
         """Validate and build the running graph (raises :class:`GraphError`)."""
         return AiconGraph(_Structure.resolve(self))
 
@@ -99,7 +99,7 @@ class _Structure:
     drives: dict[str, tuple[str, ...]] = field(default_factory=dict)
 
     @classmethod
-    def resolve(cls, graph: Graph) -> "_Structure":
+    def resolve(cls, graph: Graph) -> _Structure:
         s = cls(
             graph.of_kind(Sensor), graph.of_kind(RecursiveEstimator), graph.of_kind(Interconnection),
             graph.of_kind(Action), graph.of_kind(Goal),
@@ -162,13 +162,15 @@ class _Structure:
             try:
                 with torch.no_grad():
                     r = ic.residual(*zeros)
+                if tuple(r.shape) != (1, ic.dim):  # before the Jacobians, which would fail obscurely
+                    problems.append(f"{where} returns a residual of shape {tuple(r.shape)}, expected (1, {ic.dim})")
+                    continue
+                with torch.no_grad():
                     jac = ic.jacobians(*zeros)
                     R = ic.noise_cov(*zeros)
             except Exception as err:  # noqa: BLE001 - reported with context
                 problems.append(f"{where} fails on zero inputs: {type(err).__name__}: {err}")
                 continue
-            if tuple(r.shape) != (1, ic.dim):
-                problems.append(f"{where} returns a residual of shape {tuple(r.shape)}, expected (1, {ic.dim})")
             for n, J in zip(ic.inputs, jac):
                 if tuple(J.shape) != (1, ic.dim, dims[n]):
                     problems.append(
