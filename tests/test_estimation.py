@@ -371,6 +371,32 @@ def test_estimator_stays_usable_after_a_failed_update(make_broken):
         assert torch.allclose(a.mean, b.mean, atol=1e-12, rtol=0) and torch.allclose(a.cov, b.cov, atol=1e-12, rtol=0)
 
 
+def test_a_failed_graph_step_leaves_every_estimator_as_it_was():
+    """All or nothing: when a later estimator fails, the ones already updated go back."""
+    world = Graph().add(
+        Action("v", 2),
+        Sensor("ok", 2, 0.2),
+        Sensor("z", 2, 0.1),
+        RecursiveEstimator("x", 2, ([0.0, 0.0], [1.0, 1.0]), Velocity("v", DT), 1e-3),
+        RecursiveEstimator("y", 2, ([0.0, 0.0], [1.0, 1.0]), process_noise=1e-3),
+        DirectMeasurement("fine", "x", "ok", 2),
+        FunctionInterconnection("broken", ("y", "x", "z"), 2, lambda y, x, z: y - x - z + float("nan"),
+                                jacobians=lambda y, x, z: (torch.eye(2, dtype=F64).expand(y.shape[0], 2, 2),
+                                                           -torch.eye(2, dtype=F64).expand(y.shape[0], 2, 2),
+                                                           -torch.eye(2, dtype=F64).expand(y.shape[0], 2, 2)),
+                                updates=["y"]),
+        Goal("g", ("y",), lambda b: (b.mean**2).sum()),
+    ).build()
+    assert world.order == ("x", "y")
+    world.step({"ok": [0.1, 0.2]}, {"v": [1.0, 0.0]})
+    before = world.beliefs
+    with pytest.raises(EstimationError, match="estimator 'y'"):
+        world.step({"ok": [0.3, 0.2], "z": [0.0, 0.0]}, {"v": [1.0, 0.0]})
+    assert world.step_count == 1
+    assert all(world.beliefs[n] is before[n] for n in before)
+    assert all(e.step == 1 for e in world.estimators.values())
+
+
 @pytest.mark.parametrize("bad", [[float("nan"), 0.1], [0.2, float("inf")]])
 def test_non_finite_measurement_is_rejected_and_treated_as_missing(bad):
     data = cv_data(12, seed=5)

@@ -357,6 +357,8 @@ def test_unavailable_goal_exposes_zero_gradients():
         assert torch.equal(pg.goal_total("maybe", a), torch.zeros(world.actions[a].dim, dtype=F64))
         torch.testing.assert_close(pg.goal_total("reach", a), res_ref.paths.goal_total("reach", a), atol=0, rtol=0)
         assert res_ref.paths.goal_total("maybe", a).abs().max() > 0  # available, it would have a gradient
+        # the full-gradient reference agrees: an unavailable goal drives nothing
+        assert torch.equal(world.total_gradients()[("maybe", a)], torch.zeros(world.actions[a].dim, dtype=F64))
     gate["open"] = True
     res = world.step(z, u)
     assert res.goal_available["maybe"] and all(res.paths.available)

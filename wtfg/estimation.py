@@ -109,6 +109,12 @@ class GtsamEstimator:
         self.belief = self.spec.prior if prior is None else prior
         self._anchor(self.belief)
 
+    def restore(self, belief: Belief) -> None:
+        """Undo the last update: restart from ``belief`` (the one before it), one step back."""
+        self.step -= 1
+        self.belief = belief
+        self._anchor(belief)
+
     def _anchor(self, belief: Belief) -> None:
         gtsam = self._gtsam
         self._smoother = gtsam.IncrementalFixedLagSmoother(float(self.spec.lag), self._params)

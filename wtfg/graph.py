@@ -13,11 +13,11 @@ of every update that lies on a gradient path is evaluated and the per-path gradi
 
 from __future__ import annotations
 
+import math
 import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 
-import numpy as np
 import torch
 
 from wtfg.belief import DTYPE, Belief, as_tensor
@@ -274,8 +274,9 @@ class StepResult:
     Attributes:
         step: step index (1 after the first step).
         beliefs: belief of every estimator after this step.
-        goal_costs: cost of every goal (evaluated on the twin, consistent with the gradients).
-        goal_available: availability of every goal.
+        goal_costs: cost of every goal on the beliefs.
+        goal_available: availability of every goal on the beliefs (an unavailable goal's
+            paths carry zero gradients).
         paths: the per-path gradients w.r.t. the actions applied in this step (``None`` when
             gradients were not requested).
     """
@@ -345,23 +346,38 @@ class AiconGraph:
         z = self._measurements(measurements)
         u = self._actions(actions or {})
         records = {}
-        for n in self.order:
-            records[n] = self._update(n, z, u)
+        try:
+            for n in self.order:
+                records[n] = self._update(n, z, u)
+        except Exception:
+            for n, r in records.items():  # all or nothing: the estimators already updated go back
+                self.estimators[n].restore(r.prior)
+            raise
         self.step_count += 1
         self._last = (records, z, u)
         self._last_z = z
         beliefs = self.beliefs
+        costs, avail = self._goal_values(beliefs)
+        paths = None
         if gradients and self.paths:
             from wtfg.paths import compute_paths
 
-            result = compute_paths(self, records, u)
-            costs, avail, paths = result.costs, result.available, result.gradients
-        else:
-            avail = {g.name: _available(g, beliefs) for g in self.goals.values()}
-            with torch.no_grad():
-                costs = {g.name: float(g.cost(*(beliefs[n] for n in g.inputs))) for g in self.goals.values()}
-            paths = None
+            paths = compute_paths(self, records, u, avail)
         return StepResult(self.step_count, beliefs, costs, avail, paths)
+
+    def _goal_values(self, beliefs: Mapping[str, Belief]) -> tuple[dict[str, float], dict[str, bool]]:
+        costs, avail = {}, {}
+        with torch.no_grad():
+            for g in self.goals.values():
+                args = [beliefs[n] for n in g.inputs]
+                avail[g.name] = True if g.available is None else bool(g.available(*args))
+                costs[g.name] = float(g.cost(*args))
+                if not math.isfinite(costs[g.name]):
+                    raise FloatingPointError(
+                        f"goal '{g.name}' evaluated to {costs[g.name]} at step {self.step_count}: check its cost "
+                        "function on these beliefs (a division by a vanishing distance or covariance?)"
+                    )
+        return costs, avail
 
     def total_gradients(self) -> dict[tuple[str, str], torch.Tensor]:
         """Full autograd gradient of every goal w.r.t. every action, for the last step.
@@ -373,7 +389,8 @@ class AiconGraph:
         if getattr(self, "_last", None) is None:
             raise RuntimeError("total_gradients() needs a step first: call step()")
         records, _, u = self._last
-        return compute_paths(self, records, u, connected=True).totals
+        _, avail = self._goal_values(self.beliefs)
+        return compute_paths(self, records, u, avail, connected=True)
 
     def _update(self, name: str, z: dict, u: dict):
         est = self.estimators[name]
@@ -453,11 +470,3 @@ class _Record:
     prior: Belief
     used: tuple[tuple[Interconnection, int], ...]
     linearization: torch.Tensor
-
-
-def _available(goal: Goal, beliefs: Mapping[str, Belief]) -> bool:
-    return True if goal.available is None else bool(goal.available(*(beliefs[n] for n in goal.inputs)))
-
-
-def numpy_beliefs(beliefs: Mapping[str, Belief]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    return {n: b.numpy() for n, b in beliefs.items()}

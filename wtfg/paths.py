@@ -118,27 +118,23 @@ class PathGradients:
         return torch.stack(sel).sum(0) if sel else torch.zeros_like(into[0])
 
 
-@dataclass(frozen=True)
-class _Result:
-    costs: dict[str, float]
-    available: dict[str, bool]
-    gradients: PathGradients | None
-    totals: dict[tuple[str, str], torch.Tensor] | None = None
-
-
 def _leaf(t: torch.Tensor) -> torch.Tensor:
     return t.detach().clone().requires_grad_(True)
 
 
-def compute_paths(graph, records, u: dict[str, torch.Tensor], *, connected: bool = False) -> _Result:
+def compute_paths(
+    graph, records, u: dict[str, torch.Tensor], available: dict[str, bool], *, connected: bool = False
+) -> PathGradients | dict[tuple[str, str], torch.Tensor]:
     """Evaluate the twin of the last step and the gradient of every path.
 
     Args:
         graph: the :class:`wtfg.AiconGraph` that just stepped.
         records: its per-estimator records of that step.
         u: ``(d_a,)`` the actions applied in that step.
+        available: goal name -> whether the goal is available this step; an unavailable
+            goal's paths get zero gradients (and zero totals).
         connected: instead of per-path gradients, return the full autograd gradient of each
-            goal w.r.t. each action (``totals``), the reference the paths must sum to.
+            goal w.r.t. each action, ``{(goal, action): (d_a,)}``, the reference the paths sum to.
     """
     s = graph.structure
     rank = {n: i for i, n in enumerate(s.order)}
@@ -188,8 +184,10 @@ def compute_paths(graph, records, u: dict[str, torch.Tensor], *, connected: bool
         twin[n] = twin_update(s.estimators[n], records[n].prior, controls, factors, records[n].linearization)
         leaves[n] = store
 
-    costs, avail, goal_inputs = {}, {}, {}
+    goal_inputs = {}
     for g in s.goals.values():
+        if not available[g.name]:
+            continue
         store = {}
         args = []
         for k in g.inputs:
@@ -202,21 +200,17 @@ def compute_paths(graph, records, u: dict[str, torch.Tensor], *, connected: bool
                     args.append(store[k])
             else:
                 args.append(posterior[k])
-        cost = g.cost(*args).reshape(())
-        with torch.no_grad():
-            avail[g.name] = True if g.available is None else bool(g.available(*(a.detach() for a in args)))
-        costs[g.name] = float(cost.detach())
-        if not torch.isfinite(cost.detach()):
-            raise FloatingPointError(f"goal '{g.name}' evaluated to {costs[g.name]} at step {graph.step_count}")
-        goal_inputs[g.name] = (cost, store)
+        goal_inputs[g.name] = (g.cost(*args).reshape(()), store)
 
     if connected:
         totals = {}
-        for g, (cost, _) in goal_inputs.items():
+        for g in s.goals:
             for a, leaf in shared_u.items():
-                (grad,) = torch.autograd.grad(cost, leaf, retain_graph=True, allow_unused=True)
+                grad = None
+                if g in goal_inputs:
+                    (grad,) = torch.autograd.grad(goal_inputs[g][0], leaf, retain_graph=True, allow_unused=True)
                 totals[(g, a)] = torch.zeros_like(leaf) if grad is None else grad
-        return _Result(costs, avail, None, totals)
+        return totals
 
     grads: dict[tuple[str, ...], torch.Tensor] = {}
 
@@ -241,7 +235,7 @@ def compute_paths(graph, records, u: dict[str, torch.Tensor], *, connected: bool
                 i += 1
 
     for g, (cost, store) in goal_inputs.items():
-        if not avail[g] or not store:
+        if not store:
             continue
         keys = list(store)
         tensors = [t for k in keys for t in (store[k].mean, store[k].cov)]
@@ -254,9 +248,14 @@ def compute_paths(graph, records, u: dict[str, torch.Tensor], *, connected: bool
     gradients = []
     for p in graph.paths:
         gr = grads.get(p.trace)
+        if gr is not None and not bool(torch.isfinite(gr).all()):
+            raise FloatingPointError(
+                f"gradient path {p} is not finite at step {graph.step_count}: {gr.detach().numpy()}; a factor's "
+                "Jacobian or a goal's gradient is singular at these beliefs"
+            )
         gradients.append(torch.zeros(s.actions[p.action].dim, dtype=torch.float64) if gr is None else gr.detach())
-    flags = tuple(avail[p.goal] for p in graph.paths)
-    return _Result(costs, avail, PathGradients(graph.paths, tuple(gradients), flags))
+    flags = tuple(available[p.goal] for p in graph.paths)
+    return PathGradients(graph.paths, tuple(gradients), flags)
 
 
 def _vjp(out: Belief, cot: tuple, tensors: list[torch.Tensor]):
