@@ -38,6 +38,14 @@ class Velocity(ProcessModel):
         S = self._S(n, u.shape[1])
         return torch.eye(n, dtype=x.dtype).expand(B, n, n), (self.dt * S).expand(B, *S.shape)
 
+    def gtsam_factor(self, prev_key, key, controls, noise):
+        """Linear motion: ``x_t - x_{t-1} - dt S u`` is GTSAM's ``BetweenFactorVector``."""
+        import gtsam
+
+        (u,) = controls
+        delta = self.dt * (u @ self._S(noise.dim(), u.shape[1]).T)[0]
+        return gtsam.BetweenFactorVector(prev_key, key, delta.numpy(), noise)
+
 
 class Displacement(Velocity):
     """``x_t = x_{t-1} + S u``: the command is a displacement per step (``dt = 1``)."""

@@ -42,3 +42,11 @@ class DirectMeasurement(Interconnection):
             Jx[torch.arange(m), list(self.indices)] = 1.0
         Jz = -torch.eye(m, dtype=x.dtype)
         return Jx.expand(B, m, n), Jz.expand(B, m, m)
+
+    def gtsam_factor(self, key, slot, values, noise):
+        """On the state, ``x - z`` is GTSAM's ``PriorFactorVector`` (full-state measurements only)."""
+        if slot != 0 or self.indices is not None:
+            return None
+        import gtsam
+
+        return gtsam.PriorFactorVector(key, values[1][0].detach().numpy(), noise)

@@ -104,9 +104,17 @@ class RangeBearing2D(Interconnection):
         return torch.stack((z[:, 0] - rho, wrap_angle(z[:, 1] - phi)), dim=1)
 
     def jacobians(self, t, r, z):
+        return self.linearize(t, r, z)[1]
+
+    def linearize(self, t, r, z):
+        """Residual and Jacobians from one evaluation of the geometry."""
         heading, delta, q = self._geometry(t, r, z)
         B, nr = r.shape
         rho = torch.sqrt(q + self.eps**2)
+        phi = torch.atan2(delta[:, 1], delta[:, 0])
+        if heading:
+            phi = phi - r[:, 2]
+        res = torch.stack((z[:, 0] - rho, wrap_angle(z[:, 1] - phi)), dim=1)
         qb = q.clamp_min(self.eps**2)
         dx, dy = delta[:, 0], delta[:, 1]
         J_t = torch.stack((
@@ -120,4 +128,4 @@ class RangeBearing2D(Interconnection):
         if nr > used:
             cols.append(torch.zeros(B, 2, nr - used, dtype=t.dtype))
         J_r = torch.cat(cols, dim=2) if len(cols) > 1 else cols[0]
-        return J_t, J_r, torch.eye(2, dtype=t.dtype).expand(B, 2, 2)
+        return res, (J_t, J_r, torch.eye(2, dtype=t.dtype).expand(B, 2, 2))

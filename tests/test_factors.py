@@ -22,6 +22,7 @@ from wtfg.factors import (
     Velocity,
 )
 
+from wtfg import RecursiveEstimator, Static
 from wtfg.estimation import _unary_error
 from wtfg.interconnection import Interconnection, autograd_jacobians
 
@@ -420,3 +421,64 @@ def test_likelihood_from_distance_is_monotone_in_the_distance(direction, sign):
 def test_likelihood_from_distance_rejects_unknown_direction():
     with pytest.raises(ValueError, match="direction"):
         LikelihoodFromDistance("lk", "p", "d", scale=0.1, threshold=0.4, direction="near")
+
+
+# ----------------------------------------------------------------------------- native GTSAM factors
+
+def _linearize_at(factor, points: dict[int, np.ndarray]):
+    values = gtsam.Values()
+    for key, x in points.items():
+        values.insert(key, x)
+    return factor.linearize(values).jacobian()
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+@pytest.mark.parametrize("case", IC_CASES, ids=lambda c: c.id)
+def test_native_gtsam_factor_equals_the_custom_factor(case, seed):
+    """Where a factor offers a built-in GTSAM equivalent, it linearises exactly like its residual."""
+    obj = case.make()
+    values = _inputs(case, seed)
+    noise = gtsam.noiseModel.Unit.Create(obj.dim)
+    offered = 0
+    for slot, x in enumerate(values):
+        bound = [v[:1] for v in values]
+        native = obj.gtsam_factor(0, slot, bound, noise)
+        if native is None:
+            continue
+        offered += 1
+        x0 = x[0].numpy().copy() + 0.1  # away from the bound value
+        A, b = _linearize_at(native, {0: x0})
+        A2, b2 = _gtsam_linearization(partial(_unary_error, obj, slot, bound), x0, obj.dim)
+        np.testing.assert_allclose(A, A2, atol=1e-12)
+        np.testing.assert_allclose(b, b2, atol=1e-12)
+    if type(obj).__name__ == "DirectMeasurement" and obj.indices is None:
+        assert offered == 1  # the full-state direct measurement is native on its state
+
+
+@pytest.mark.parametrize("process", [Velocity("u", 0.05), Velocity("u", 0.1, gain=-2.0), Static()],
+                         ids=["velocity", "velocity-gain", "static"])
+def test_native_process_factor_equals_the_custom_process_factor(process):
+    from wtfg.estimation import _process_error
+
+    spec = RecursiveEstimator("x", 2, ([0.0, 0.0], [1.0, 1.0]), process, process_noise=1.0)
+    g = torch.Generator().manual_seed(3)
+    u = [torch.randn(1, 2, generator=g, dtype=torch.float64)] if process.controls else []
+    noise = gtsam.noiseModel.Unit.Create(2)
+    native = process.gtsam_factor(0, 1, u, noise)
+    assert native is not None
+    custom = gtsam.CustomFactor(noise, [0, 1], partial(_process_error, spec, u))
+    points = {0: np.array([0.3, -0.7]), 1: np.array([1.1, 0.4])}
+    A, b = _linearize_at(native, points)
+    A2, b2 = _linearize_at(custom, points)
+    np.testing.assert_allclose(A, A2, atol=1e-12)
+    np.testing.assert_allclose(b, b2, atol=1e-12)
+
+
+@pytest.mark.parametrize("case", IC_CASES, ids=lambda c: c.id)
+def test_linearize_agrees_with_residual_and_jacobians(case):
+    obj = case.make()
+    values = _inputs(case, 0)
+    r, jac = obj.linearize(*values)
+    torch.testing.assert_close(r, obj.residual(*values), atol=0, rtol=0)
+    for J, J2 in zip(jac, obj.jacobians(*values)):
+        torch.testing.assert_close(J, J2, atol=0, rtol=0)

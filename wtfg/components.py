@@ -102,6 +102,13 @@ class ProcessModel(abc.ABC):
         """``(B, n, n)`` w.r.t. ``x`` then ``(B, n, c_k)`` per control (autograd by default)."""
         return autograd_jacobians(self.predict, (x, *controls), x.shape[1])
 
+    def gtsam_factor(self, prev_key: int, key: int, controls: Sequence[torch.Tensor], noise):
+        """A native GTSAM factor for ``x_key - f(x_prev, u)``, or ``None`` (a custom factor is used).
+
+        Optional speed-up for models GTSAM has built in; must equal the custom factor.
+        """
+        return None
+
 
 class Static(ProcessModel):
     """The quantity does not move on its own: ``f(x) = x``."""
@@ -112,6 +119,12 @@ class Static(ProcessModel):
     def jacobians(self, x, *controls):
         B, n = x.shape
         return (torch.eye(n, dtype=x.dtype).expand(B, n, n),)
+
+    def gtsam_factor(self, prev_key, key, controls, noise):
+        import gtsam
+        import numpy as np
+
+        return gtsam.BetweenFactorVector(prev_key, key, np.zeros(noise.dim()), noise)
 
 
 @dataclass(frozen=True)

@@ -47,10 +47,11 @@ def _unary_error(ic: Interconnection, slot: int, values: list, this, v, H):
     args = list(values)
     args[slot] = x
     with torch.no_grad():
-        r = ic.residual(*args)[0]
-        if H is not None:
-            H[0] = ic.jacobians(*args)[slot][0].numpy()
-    return r.numpy()
+        if H is None:
+            return ic.residual(*args)[0].numpy()
+        r, jac = ic.linearize(*args)
+        H[0] = jac[slot][0].numpy()
+    return r[0].numpy()
 
 
 def _process_error(spec: RecursiveEstimator, controls: list, this, v, H):
@@ -95,6 +96,9 @@ class GtsamEstimator:
         self._params = gtsam.ISAM2Params()
         self._params.setRelinearizeThreshold(relinearize_threshold)
         self._params.relinearizeSkip = 1
+        # QR, not Cholesky: a broad prior next to a tiny process noise (a static quantity not yet
+        # measured, prior variance / process noise >= ~1e7) is indefinite for Cholesky.
+        self._params.setFactorization("QR")
         self._q_noise = gtsam.noiseModel.Gaussian.Covariance(spec.Q.numpy())
         self.reset()
 
@@ -132,12 +136,19 @@ class GtsamEstimator:
             u = [c.reshape(1, -1) for c in controls]
             return self.spec.process.predict(self.belief.mean.unsqueeze(0), *u)[0]
 
-    def update(self, controls: Sequence[torch.Tensor], factors: Sequence[BoundFactor]) -> Belief:
+    def update(
+        self, controls: Sequence[torch.Tensor], factors: Sequence[BoundFactor], *, predicted: torch.Tensor | None = None
+    ) -> Belief:
         """Advance one step: process factor with ``controls``, then the bound factors.
+
+        Factors that offer a native GTSAM equivalent (``gtsam_factor``, e.g. linear process
+        models and direct measurements) use it; the others become ``gtsam.CustomFactor``s
+        calling their torch residual.
 
         Args:
             controls: ``(c_k,)`` value of each action driving the process model.
             factors: the interconnections' evidence available this step (may be empty).
+            predicted: ``(n,)`` :meth:`predict_mean` of these controls, if already at hand.
 
         Returns:
             the belief over the new state (mean and marginal covariance).
@@ -148,16 +159,23 @@ class GtsamEstimator:
         prev, key = self._key, self._key + 1
         u = [c.detach().reshape(1, -1) for c in controls]
         graph, values, stamps = gtsam.NonlinearFactorGraph(), gtsam.Values(), gtsam.FixedLagSmootherKeyTimestampMap()
-        graph.add(gtsam.CustomFactor(self._q_noise, [prev, key], partial(_process_error, self.spec, u)))
+        native = self.spec.process.gtsam_factor(prev, key, u, self._q_noise)
+        if native is None:
+            native = gtsam.CustomFactor(self._q_noise, [prev, key], partial(_process_error, self.spec, u))
+        graph.add(native)
         for f in factors:
-            error = partial(_unary_error, f.interconnection, f.slot, list(f.values))
-            graph.add(gtsam.CustomFactor(self._noise_model(f), [key], error))
-        x0 = self.predict_mean(u).numpy()
+            noise = self._noise_model(f)
+            native = f.interconnection.gtsam_factor(key, f.slot, f.values, noise)
+            if native is None:
+                error = partial(_unary_error, f.interconnection, f.slot, list(f.values))
+                native = gtsam.CustomFactor(noise, [key], error)
+            graph.add(native)
+        x0 = (self.predict_mean(u) if predicted is None else predicted).reshape(-1).numpy()
         values.insert(key, x0)
         stamps.insert((key, float(self.step + 1)))
         try:
             self._smoother.update(graph, values, stamps)
-            mean = self._smoother.calculateEstimate().atVector(key)
+            mean = self._smoother.calculateEstimateVector(key)
             cov = self._smoother.marginalCovariance(key)
         except RuntimeError as err:
             self._anchor(self.belief)  # the smoother holds the failed step: restart from the last good belief

@@ -405,7 +405,7 @@ class AiconGraph:
             values[slot] = mean_pred
             bound.append(BoundFactor(ic, slot, tuple(values), folded_noise(ic, slot, values, covs)))
             used.append((ic, slot))
-        belief = est.update(controls, bound)
+        belief = est.update(controls, bound, predicted=mean_pred)
         return _Record(prior, tuple(used), belief.mean)
 
     def _inputs(self, ic: Interconnection, z: dict, u: dict):

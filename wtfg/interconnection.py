@@ -99,9 +99,23 @@ class Interconnection(abc.ABC):
         """
         return autograd_jacobians(self.residual, values, self.dim)
 
+    def linearize(self, *values: torch.Tensor) -> tuple[torch.Tensor, tuple[torch.Tensor, ...]]:
+        """``(residual, jacobians)`` at ``values``; override to share work between the two."""
+        return self.residual(*values), self.jacobians(*values)
+
     def noise_cov(self, *values: torch.Tensor) -> torch.Tensor:
         """``(m, m)`` or ``(B, m, m)`` covariance of the regularity (constant by default)."""
         return self._noise
+
+    def gtsam_factor(self, key: int, slot: int, values: Sequence[torch.Tensor], noise):
+        """A native GTSAM factor equal to this one on the state at ``slot``, or ``None``.
+
+        Optional speed-up for factors GTSAM has built in (no Python callback per
+        linearisation). Must give the same error and Jacobian as :meth:`residual`; the factor
+        tests check it. Args: the state's ``key``, its ``slot``, the ``(1, n_k)`` input values
+        (others bound), the ``gtsam`` noise model.
+        """
+        return None
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}({self.name!r}, inputs={list(self.inputs)})"

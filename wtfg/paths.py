@@ -119,7 +119,7 @@ class PathGradients:
 
 
 def _leaf(t: torch.Tensor) -> torch.Tensor:
-    return t.detach().clone().requires_grad_(True)
+    return t.detach().requires_grad_(True)
 
 
 def compute_paths(
@@ -227,7 +227,7 @@ def compute_paths(
             if isinstance(store[k], Belief):
                 sub = (got[i], got[i + 1])
                 i += 2
-                if sub != (None, None):
+                if sub[0] is not None or sub[1] is not None:
                     descend(k, sub, trace + (k,))
             else:
                 if got[i] is not None:
@@ -242,7 +242,7 @@ def compute_paths(
         got = torch.autograd.grad(cost, tensors, retain_graph=True, allow_unused=True)
         for j, k in enumerate(keys):
             cot = (got[2 * j], got[2 * j + 1])
-            if cot != (None, None):
+            if cot[0] is not None or cot[1] is not None:
                 descend(k, cot, (g, k))
 
     gradients = []

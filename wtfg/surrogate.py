@@ -8,9 +8,11 @@ as the GTSAM factors, linearised at the GTSAM estimate ``x̂``:
     μ^- = f(μ_{t-1}, u), \\quad P^- = F P F^T + Q, \\quad
     r_j = h_j(x̂, v_j) + H_j (μ^- - x̂), \\quad
     K = P^- H^T (H P^- H^T + R)^{-1}, \\quad
-    μ^+ = μ^- - K r, \\quad P^+ = (I - KH) P^- (I - KH)^T + K R K^T,
+    μ^+ = μ^- - K r, \\quad P^+ = P^- - K H P^-,
 
-with ``R`` the folded noise of each factor. On a linear-Gaussian graph this is the Kalman filter
+with ``R`` the folded noise of each factor, all Jacobians taken at ``x̂`` (the GTSAM factor
+folds its noise at ``μ⁻``, the only point known before the update; the two coincide for linear
+factors). On a linear-Gaussian graph this is the Kalman filter
 and agrees with GTSAM to round-off; in general it gives the local sensitivities
 ``∂x_i'/∂x_k`` (through ``v_j`` and ``R``) and ``∂x_i'/∂a`` (through ``f``) that the gradient
 paths chain together.
@@ -77,19 +79,18 @@ def twin_update(
         ic = f.interconnection
         at_hat = list(f.values)
         at_hat[f.slot] = x_hat
-        H = ic.jacobians(*at_hat)[f.slot][0]
-        r = ic.residual(*at_hat)[0] + H @ (mean_pred - x_hat[0])
-        at_pred = list(f.values)
-        at_pred[f.slot] = mean_pred.unsqueeze(0)
+        res, jac = ic.linearize(*at_hat)
+        H = jac[f.slot][0]
         Hs.append(H)
-        rs.append(r)
-        Rs.append(folded_noise(ic, f.slot, at_pred, f.covs))
-    H = torch.cat(Hs, 0)
-    r = torch.cat(rs, 0)
-    R = torch.block_diag(*Rs)
-    S = H @ cov_pred @ H.T + R
-    K = torch.linalg.solve(S, H @ cov_pred).T
+        rs.append(res[0] + H @ (mean_pred - x_hat[0]))
+        Rs.append(folded_noise(ic, f.slot, at_hat, f.covs, jac))
+    if len(factors) == 1:
+        H, r, R = Hs[0], rs[0], Rs[0]
+    else:
+        H, r, R = torch.cat(Hs, 0), torch.cat(rs, 0), torch.block_diag(*Rs)
+    HP = H @ cov_pred
+    S = HP @ H.T + R
+    K = torch.linalg.solve(S, HP).T  # P⁻Hᵀ S⁻¹ (S symmetric)
     mean = mean_pred - K @ r
-    A = torch.eye(spec.dim, dtype=mean.dtype) - K @ H
-    cov = A @ cov_pred @ A.T + K @ R @ K.T
+    cov = cov_pred - K @ HP  # P⁻ - P⁻Hᵀ S⁻¹ H P⁻
     return Belief(mean, 0.5 * (cov + cov.T))
