@@ -24,26 +24,32 @@ class Velocity(ProcessModel):
         self.gain = torch.as_tensor(gain, dtype=torch.float64)
 
     def _S(self, n: int, c: int) -> torch.Tensor:
-        if self.gain.ndim == 0:
-            if n != c:
-                raise ValueError(f"Velocity: state dim {n} != action dim {c}; give gain= as an ({n}, {c}) matrix")
-            return self.gain * torch.eye(n, dtype=torch.float64)
-        return self.gain
+        """``dt · S`` as an ``(n, c)`` matrix (cached per shape)."""
+        cache = self.__dict__.setdefault("_dtS", {})
+        if (n, c) not in cache:
+            if self.gain.ndim == 0:
+                if n != c:
+                    raise ValueError(f"Velocity: state dim {n} != action dim {c}; give gain= as an ({n}, {c}) matrix")
+                S = self.gain * torch.eye(n, dtype=torch.float64)
+            else:
+                S = self.gain
+            cache[(n, c)] = (self.dt * S, torch.eye(n, dtype=torch.float64))
+        return cache[(n, c)][0]
 
     def predict(self, x, u):
-        return x + self.dt * u @ self._S(x.shape[1], u.shape[1]).T
+        return x + u @ self._S(x.shape[1], u.shape[1]).T
 
     def jacobians(self, x, u):
         B, n = x.shape
-        S = self._S(n, u.shape[1])
-        return torch.eye(n, dtype=x.dtype).expand(B, n, n), (self.dt * S).expand(B, *S.shape)
+        dtS = self._S(n, u.shape[1])
+        return self._dtS[(n, u.shape[1])][1].expand(B, n, n), dtS.expand(B, *dtS.shape)
 
     def gtsam_factor(self, prev_key, key, controls, noise):
         """Linear motion: ``x_t - x_{t-1} - dt S u`` is GTSAM's ``BetweenFactorVector``."""
         import gtsam
 
         (u,) = controls
-        delta = self.dt * (u @ self._S(noise.dim(), u.shape[1]).T)[0]
+        delta = (u @ self._S(noise.dim(), u.shape[1]).T)[0]
         return gtsam.BetweenFactorVector(prev_key, key, delta.numpy(), noise)
 
 

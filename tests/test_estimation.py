@@ -442,3 +442,13 @@ def test_same_seed_gives_bit_identical_beliefs_and_gradients():
                 assert torch.equal(ga, gb)
     assert any(r.paths is not None for r in r1)
 
+
+
+@pytest.mark.parametrize("variance, q", [(25.0, 1e-6), (4.0, 1e-8), (1.0, 1e-9)])
+def test_broad_prior_on_a_static_quantity_with_tiny_process_noise_is_well_posed(variance, q):
+    """Unmeasured static quantity: prior variance / process noise up to 1e9 must not be 'indeterminate'."""
+    est = GtsamEstimator(RecursiveEstimator("t", 2, ([1.0, -1.0], [variance, variance]), process_noise=q))
+    for _ in range(12):  # past the lag: marginalisation included
+        b = est.update([], [])
+    assert torch.allclose(b.mean, torch.tensor([1.0, -1.0], dtype=F64))
+    assert torch.allclose(torch.diagonal(b.cov), torch.full((2,), variance + 12 * q, dtype=F64), rtol=1e-9)

@@ -51,13 +51,20 @@ class Action:
     low: object = None
     high: object = None
 
+    def __post_init__(self):
+        for which in ("low", "high"):
+            bound = getattr(self, which)
+            if bound is not None:
+                t = as_tensor(bound, name=f"action '{self.name}' {which}").expand(self.dim).clone()
+                object.__setattr__(self, f"_{which}", t)
+        if self.low is not None and self.high is not None and bool((self._low > self._high).any()):
+            raise ValueError(f"action '{self.name}': low {self.low} exceeds high {self.high}")
+
     def clip(self, value: torch.Tensor) -> torch.Tensor:
         """Clip ``value`` ``(dim,)`` to the bounds."""
-        lo = None if self.low is None else as_tensor(self.low)
-        hi = None if self.high is None else as_tensor(self.high)
-        if lo is None and hi is None:
+        if self.low is None and self.high is None:
             return value
-        return torch.clamp(value, min=lo, max=hi)
+        return torch.clamp(value, min=getattr(self, "_low", None), max=getattr(self, "_high", None))
 
     def zero(self) -> torch.Tensor:
         return torch.zeros(self.dim, dtype=DTYPE)

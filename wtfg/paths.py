@@ -16,7 +16,7 @@ of a goal's path gradients equals its full autograd gradient w.r.t. the action (
 from __future__ import annotations
 
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 
@@ -92,17 +92,21 @@ class PathGradients:
     paths: tuple[GradientPath, ...]
     gradients: tuple[torch.Tensor, ...]
     available: tuple[bool, ...]
+    _stacked: dict = field(default_factory=dict, repr=False, compare=False)
 
     def for_action(self, action: str) -> ActionPaths:
-        idx = [i for i, p in enumerate(self.paths) if p.action == action]
-        if not idx:
-            raise KeyError(f"no gradient path ends in action '{action}'")
-        return ActionPaths(
-            action,
-            tuple(self.paths[i] for i in idx),
-            torch.stack([self.gradients[i] for i in idx]),
-            torch.tensor([self.available[i] for i in idx]),
-        )
+        """The paths ending in ``action``, stacked (computed once per step and action)."""
+        if action not in self._stacked:
+            idx = [i for i, p in enumerate(self.paths) if p.action == action]
+            if not idx:
+                raise KeyError(f"no gradient path ends in action '{action}'")
+            self._stacked[action] = ActionPaths(
+                action,
+                tuple(self.paths[i] for i in idx),
+                torch.stack([self.gradients[i] for i in idx]),
+                torch.tensor([self.available[i] for i in idx]),
+            )
+        return self._stacked[action]
 
     def actions(self) -> tuple[str, ...]:
         return tuple(dict.fromkeys(p.action for p in self.paths))
