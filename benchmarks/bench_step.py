@@ -67,7 +67,6 @@ from __future__ import annotations
 import argparse
 import csv
 import importlib.metadata
-import inspect
 import math
 import os
 import platform
@@ -228,20 +227,10 @@ def steepest_path_actions(sc: Scenario, pg: wtfg.PathGradients) -> dict[str, tor
     return sc.rule(sc.graph, _Paths(pg), {})
 
 
-_TAKES_AVAILABLE = "available" in inspect.signature(compute_paths).parameters
-
-
 def gradient_paths(graph: wtfg.AiconGraph, res: wtfg.StepResult) -> wtfg.PathGradients:
-    """The path computation ``step(gradients=True)`` would have run after this step.
-
-    Works with both forms of :func:`wtfg.paths.compute_paths`: ``(graph, records, u)``
-    returning a result with ``.gradients``, and ``(graph, records, u, available)`` returning
-    the :class:`wtfg.PathGradients` (goal availability then comes from the step's result).
-    """
+    """The path computation ``step(gradients=True)`` would have run after this step."""
     records, _, u = graph._last
-    if _TAKES_AVAILABLE:
-        return compute_paths(graph, records, u, res.goal_available)
-    return compute_paths(graph, records, u).gradients
+    return compute_paths(graph, records, u, res.goal_available)
 
 
 class Loop:
