@@ -40,10 +40,18 @@ class BoundFactor:
     slot: int
     values: tuple[torch.Tensor, ...]
     noise: torch.Tensor
+    linearized: tuple[torch.Tensor, torch.Tensor] | None = None
+    """Optional ``(residual (1, m), Jacobian w.r.t. the state (1, m, n))`` at ``values``: GTSAM's
+    first linearisation, at the predicted state, reuses it instead of calling back into torch."""
 
 
-def _unary_error(ic: Interconnection, slot: int, values: list, this, v, H):
-    x = torch.from_numpy(v.atVector(this.keys()[0])).unsqueeze(0)
+def _unary_error(ic: Interconnection, slot: int, values: list, this, v, H, cached=None):
+    x_np = v.atVector(this.keys()[0])
+    if cached is not None and np.array_equal(x_np, cached[0]):
+        if H is not None:
+            H[0] = cached[2]
+        return cached[1]
+    x = torch.from_numpy(x_np).unsqueeze(0)
     args = list(values)
     args[slot] = x
     with torch.no_grad():
@@ -167,7 +175,11 @@ class GtsamEstimator:
             noise = self._noise_model(f)
             native = f.interconnection.gtsam_factor(key, f.slot, f.values, noise)
             if native is None:
-                error = partial(_unary_error, f.interconnection, f.slot, list(f.values))
+                cached = None
+                if f.linearized is not None:
+                    r, J = f.linearized
+                    cached = (f.values[f.slot][0].numpy(), r[0].numpy(), J[0].numpy())
+                error = partial(_unary_error, f.interconnection, f.slot, list(f.values), cached=cached)
                 native = gtsam.CustomFactor(noise, [key], error)
             graph.add(native)
         x0 = (self.predict_mean(u) if predicted is None else predicted).reshape(-1).numpy()

@@ -214,7 +214,10 @@ class AiconGraph:
                 continue
             values, covs = self._inputs(ic, z, u)
             values[slot] = mean_pred
-            bound.append(BoundFactor(ic, slot, tuple(values), folded_noise(ic, slot, values, covs)))
+            with torch.no_grad():
+                res, jac = ic.linearize(*values)
+            noise = folded_noise(ic, slot, values, covs, jac)
+            bound.append(BoundFactor(ic, slot, tuple(values), noise, (res, jac[slot])))
             used.append((ic, slot))
         belief = est.update(controls, bound, predicted=mean_pred)
         return _Record(prior, tuple(used), belief.mean)

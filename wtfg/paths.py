@@ -188,23 +188,26 @@ def compute_paths(
         twin[n] = twin_update(s.estimators[n], records[n].prior, controls, factors, records[n].linearization)
         leaves[n] = store
 
+    def live(k: str) -> bool:
+        return k in twin and (twin[k].mean.requires_grad or twin[k].cov.requires_grad)
+
     goal_inputs = {}
     for g in s.goals.values():
         if not available[g.name]:
             continue
-        store = {}
+        store: dict[str, Belief] = {}
+        alive = list(dict.fromkeys(k for k in g.inputs if live(k)))
         args = []
         for k in g.inputs:
-            if k in on_path:
-                if connected:
-                    args.append(twin[k])
-                else:
-                    if k not in store:
-                        store[k] = Belief(_leaf(twin[k].mean), _leaf(twin[k].cov))
-                    args.append(store[k])
-            else:
+            if k not in on_path:
                 args.append(posterior[k])
-        goal_inputs[g.name] = (g.cost(*args).reshape(()), store)
+            elif connected or len(alive) == 1 or k not in alive:
+                args.append(twin[k])  # one live input: the goal's backward runs straight into it
+            else:
+                if k not in store:
+                    store[k] = Belief(_leaf(twin[k].mean), _leaf(twin[k].cov))
+                args.append(store[k])
+        goal_inputs[g.name] = (g.cost(*args).reshape(()), store, alive)
 
     if connected:
         totals = {}
@@ -218,56 +221,62 @@ def compute_paths(
 
     grads: dict[tuple[str, ...], torch.Tensor] = {}
 
-    def descend(n: str, cot: tuple, trace: tuple[str, ...]) -> None:
+    def descend(n: str, outs: list, gos: list, trace: tuple[str, ...]) -> None:
+        """Chain the cotangents ``gos`` of ``outs`` (computed from ``n``'s update) into ``n``'s inputs."""
         store = leaves[n]
+        if not store:
+            return
         keys = list(store)
         tensors = []
         for k in keys:
             v = store[k]
             tensors += [v.mean, v.cov] if isinstance(v, Belief) else [v]
-        got = _vjp(twin[n], cot, tensors)
+        got = torch.autograd.grad(outs, tensors, gos, retain_graph=True, allow_unused=True)
         i = 0
         for k in keys:
             if isinstance(store[k], Belief):
-                sub = (got[i], got[i + 1])
+                sub = _outputs(twin[k], got[i], got[i + 1])
                 i += 2
-                if sub[0] is not None or sub[1] is not None:
-                    descend(k, sub, trace + (k,))
+                if sub is not None:
+                    descend(k, *sub, trace + (k,))
             else:
                 if got[i] is not None:
                     grads[trace + (k,)] = got[i]
                 i += 1
 
-    for g, (cost, store) in goal_inputs.items():
+    for g, (cost, store, alive) in goal_inputs.items():
+        if len(alive) == 1 and not store:
+            descend(alive[0], [cost], [None], (g, alive[0]))
+            continue
         if not store:
             continue
         keys = list(store)
         tensors = [t for k in keys for t in (store[k].mean, store[k].cov)]
         got = torch.autograd.grad(cost, tensors, retain_graph=True, allow_unused=True)
         for j, k in enumerate(keys):
-            cot = (got[2 * j], got[2 * j + 1])
-            if cot[0] is not None or cot[1] is not None:
-                descend(k, cot, (g, k))
+            sub = _outputs(twin[k], got[2 * j], got[2 * j + 1])
+            if sub is not None:
+                descend(k, *sub, (g, k))
 
+    if grads and not bool(torch.isfinite(torch.cat(list(grads.values()))).all()):
+        bad = [" → ".join(t) for t, gr in grads.items() if not bool(torch.isfinite(gr).all())]
+        raise FloatingPointError(
+            f"gradient paths {bad} are not finite at step {graph.step_count}; a factor's Jacobian or a goal's "
+            "gradient is singular at these beliefs"
+        )
     gradients = []
     for p in graph.paths:
         gr = grads.get(p.trace)
-        if gr is not None and not bool(torch.isfinite(gr).all()):
-            raise FloatingPointError(
-                f"gradient path {p} is not finite at step {graph.step_count}: {gr.detach().numpy()}; a factor's "
-                "Jacobian or a goal's gradient is singular at these beliefs"
-            )
         gradients.append(torch.zeros(s.actions[p.action].dim, dtype=torch.float64) if gr is None else gr.detach())
     flags = tuple(available[p.goal] for p in graph.paths)
     return PathGradients(graph.paths, tuple(gradients), flags)
 
 
-def _vjp(out: Belief, cot: tuple, tensors: list[torch.Tensor]):
+def _outputs(out: Belief, d_mean, d_cov):
+    """The outputs of ``out`` that carry a cotangent, with it; ``None`` if none does."""
     outs, gos = [], []
-    for o, c in zip((out.mean, out.cov), cot):
+    for o, c in ((out.mean, d_mean), (out.cov, d_cov)):
         if c is not None and o.requires_grad:
             outs.append(o)
             gos.append(c)
-    if not outs or not tensors:
-        return [None] * len(tensors)
-    return torch.autograd.grad(outs, tensors, gos, retain_graph=True, allow_unused=True)
+    return (outs, gos) if outs else None
