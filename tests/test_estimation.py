@@ -164,6 +164,38 @@ def test_standalone_gtsam_estimator_and_twin_equal_kalman_filter():
         assert_belief(tw, kf, what=f"twin at step {k + 1}")
 
 
+class MotionNoiseProcess(LinearProcess):
+    """Process noise that grows with the commanded motion: ``Q(u) = Q0 + diag(|B u|²)``."""
+
+    def noise(self, x, u):
+        return torch.as_tensor(Q4, dtype=F64) * 0.1 + torch.diag(torch.cat([(u @ self.B.T)[0] ** 2]))
+
+
+def test_control_dependent_process_noise_equals_a_kalman_filter_with_that_noise():
+    F, B = cv_model()
+    process = MotionNoiseProcess(F, B, "acc")
+    spec = RecursiveEstimator("x", 4, PRIOR, process, Q4, lag=4, reanchor_every=25)
+    pos = DirectMeasurement("x_pos", "x", "pos", indices=[0, 1])
+    est = GtsamEstimator(spec)
+    kf = KalmanFilter(*PRIOR)
+    for k, (z, u) in enumerate(cv_data(100, seed=4)):
+        acc = torch.tensor(u["acc"], dtype=F64)
+        Q = process.noise(None, acc.unsqueeze(0)).numpy()
+        assert not np.allclose(Q, Q4)  # the test would pass trivially with the constant noise
+        kf.predict(F, B, Q, u["acc"])
+        bound, twin = [], []
+        if z.get("pos") is not None:
+            zt = torch.tensor(z["pos"], dtype=F64).unsqueeze(0)
+            Rt = torch.tensor(POS_R, dtype=F64)
+            bound.append(BoundFactor(pos, 0, (None, zt), Rt))
+            twin.append(TwinFactor(pos, 0, (None, zt), (None, Rt)))
+            kf.update(np.eye(4)[:2], POS_R, z["pos"])
+        prior = est.belief
+        post = est.update([acc], bound)
+        assert_belief(post, kf, what=f"GTSAM at step {k + 1}")
+        assert_belief(twin_update(spec, prior, [acc], twin, post.mean), kf, what=f"twin at step {k + 1}")
+
+
 # ----------------------------------------------------------------------------------------------
 # Two estimators, one-directional interconnection (folded noise J Σ Jᵀ)
 

@@ -109,6 +109,17 @@ class ProcessModel(abc.ABC):
         """``(B, n, n)`` w.r.t. ``x`` then ``(B, n, c_k)`` per control (autograd by default)."""
         return autograd_jacobians(self.predict, (x, *controls), x.shape[1])
 
+    def noise(self, x: torch.Tensor, *controls: torch.Tensor) -> torch.Tensor | None:
+        """``(n, n)`` process noise of this step as a function of the state ``(1, n)`` and controls.
+
+        ``None`` (the default): the estimator's constant ``process_noise``. Override where the
+        noise follows the motion, e.g. odometry whose error grows with the distance driven, so
+        that a step without motion (an asynchronous measurement between odometry readings)
+        adds no spurious uncertainty. Must be positive definite; may be differentiable in the
+        controls (the torch twin uses it).
+        """
+        return None
+
     def gtsam_factor(self, prev_key: int, key: int, controls: Sequence[torch.Tensor], noise):
         """A native GTSAM factor for ``x_key - f(x_prev, u)``, or ``None`` (a custom factor is used).
 

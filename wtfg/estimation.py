@@ -167,9 +167,10 @@ class GtsamEstimator:
         prev, key = self._key, self._key + 1
         u = [c.detach().reshape(1, -1) for c in controls]
         graph, values, stamps = gtsam.NonlinearFactorGraph(), gtsam.Values(), gtsam.FixedLagSmootherKeyTimestampMap()
-        native = self.spec.process.gtsam_factor(prev, key, u, self._q_noise)
+        q_noise = self._process_noise(u)
+        native = self.spec.process.gtsam_factor(prev, key, u, q_noise)
         if native is None:
-            native = gtsam.CustomFactor(self._q_noise, [prev, key], partial(_process_error, self.spec, u))
+            native = gtsam.CustomFactor(q_noise, [prev, key], partial(_process_error, self.spec, u))
         graph.add(native)
         for f in factors:
             noise = self._noise_model(f)
@@ -199,6 +200,22 @@ class GtsamEstimator:
         self._since_anchor += 1
         self.belief = Belief(torch.from_numpy(mean.copy()), torch.from_numpy(0.5 * (cov + cov.T)))
         return self.belief
+
+    def _process_noise(self, u: list[torch.Tensor]):
+        with torch.no_grad():
+            Q = self.spec.process.noise(self.belief.mean.unsqueeze(0), *u)
+        if Q is None:
+            return self._q_noise
+        Q = Q.detach().numpy()
+        try:
+            np.linalg.cholesky(Q)
+        except np.linalg.LinAlgError:
+            raise EstimationError(
+                f"estimator '{self.name}': the process model {type(self.spec.process).__name__} gives a process "
+                f"noise that is not positive definite (eigenvalues {np.linalg.eigvalsh(Q)}) for controls "
+                f"{[c.numpy().tolist() for c in u]}: add a floor to its noise()"
+            ) from None
+        return self._gtsam.noiseModel.Gaussian.Covariance(Q)
 
     def _noise_model(self, f: BoundFactor):
         gtsam = self._gtsam

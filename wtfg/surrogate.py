@@ -70,7 +70,8 @@ def twin_update(
     u = [c.reshape(1, -1) for c in controls]
     mean_pred = spec.process.predict(x_prev, *u)[0]
     F = spec.process.jacobians(x_prev, *u)[0][0]
-    cov_pred = F @ prior.cov @ F.T + spec.Q
+    Q = spec.process.noise(x_prev, *u)
+    cov_pred = F @ prior.cov @ F.T + (spec.Q if Q is None else Q)
     if not factors:
         return Belief(mean_pred, cov_pred)
     x_hat = linearization.detach().unsqueeze(0)
