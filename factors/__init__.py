@@ -5,15 +5,18 @@ from wtfg.factors.direct import DirectMeasurement
 from wtfg.factors.distance import Distance, RangeBearing2D
 from wtfg.factors.frames import Abs2Rel2D, Abs2Rel3D
 from wtfg.factors.likelihood import LikelihoodFromDistance
+from wtfg.factors.planar import BeaconRange, PlanarOdometry
 from wtfg.factors.switching import SwitchedCoupling
 
 __all__ = [
     "Abs2Rel2D",
     "Abs2Rel3D",
+    "BeaconRange",
     "DirectMeasurement",
     "Displacement",
     "Distance",
     "LikelihoodFromDistance",
+    "PlanarOdometry",
     "RangeBearing2D",
     "SwitchedCoupling",
     "Velocity",

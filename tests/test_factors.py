@@ -13,10 +13,12 @@ import torch
 from wtfg.factors import (
     Abs2Rel2D,
     Abs2Rel3D,
+    BeaconRange,
     DirectMeasurement,
     Displacement,
     Distance,
     LikelihoodFromDistance,
+    PlanarOdometry,
     RangeBearing2D,
     SwitchedCoupling,
     Velocity,
@@ -118,6 +120,16 @@ CASES = [
     Case("LikelihoodFromDistance-above",
          lambda: LikelihoodFromDistance("lk", "p", "d", scale=0.3, threshold=1.0, direction="above"),
          lambda g: [_uniform(g, 0, 1, B, 1), _uniform(g, 0.0, 2.0, B, 1)]),
+    Case("PlanarOdometry", lambda: PlanarOdometry("odo"),
+         lambda g: [torch.cat((_normal(g, B, 2), _uniform(g, -3, 3, B, 1)), 1),
+                    torch.cat((_uniform(g, 0, 1, B, 1), _uniform(g, -0.5, 0.5, B, 1)), 1)]),
+    Case("BeaconRange-known", lambda: BeaconRange("br", "pose", "r", position=[1.0, -2.0]),
+         lambda g: [torch.cat((_normal(g, B, 2), _uniform(g, -3, 3, B, 1)), 1), _uniform(g, 1, 4, B, 1)]),
+    Case("BeaconRange-estimated-bias", lambda: BeaconRange("br", "pose", "r", beacon="b", bias="beta"),
+         lambda g: (lambda p: [p, _uniform(g, 1, 4, B, 1), _away(g, p[:, :2]), _normal(g, B, 1)])(
+             torch.cat((_normal(g, B, 2), _uniform(g, -3, 3, B, 1)), 1))),
+    Case("BeaconRange-known-bias", lambda: BeaconRange("br", "pose", "r", position=[0.5, 0.5], bias="beta"),
+         lambda g: [_normal(g, B, 2), _uniform(g, 1, 4, B, 1), _normal(g, B, 1)]),
 ]
 IC_CASES = [c for c in CASES if isinstance(c.make(), Interconnection)]
 

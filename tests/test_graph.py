@@ -146,6 +146,19 @@ def test_action_that_no_goal_reaches():
     assert "action 'v'" not in msg
 
 
+def test_a_graph_without_goals_is_an_estimation_only_graph():
+    world = Graph().add(
+        Action("odometry", 2),
+        Sensor("gps", 2, 0.1),
+        RecursiveEstimator("x", 2, ([0.0, 0.0], [1.0, 1.0]), Velocity("odometry", 1.0), process_noise=1e-3),
+        DirectMeasurement("fix", "x", "gps", 2),
+    ).build()
+    assert world.paths == ()
+    res = world.step({"gps": [0.5, 0.5]}, {"odometry": [0.1, 0.0]})
+    assert res.paths is None and res.goal_costs == {}
+    assert float(res.beliefs["x"].mean[0]) > 0.1  # odometry and the fix both moved it
+
+
 def test_action_reached_only_through_an_interconnection_is_valid():
     ic = FunctionInterconnection("push", ("x", "w"), 2, lambda x, w: x - w, noise=0.5)
     world = build(Action("w", 2), ic)

@@ -55,6 +55,40 @@ def _replay(args) -> int:
     return 0 if ok else 1
 
 
+def _estimate_plaza(args) -> int:
+    from wtfg.tasks.plaza.experiment import RunConfig, run_plaza
+    from wtfg.tasks.plaza.graphs import PlazaConfig
+
+    try:
+        s = run_plaza(args.dataset, args.graph, bias=args.bias, out=Path(args.out),
+                      config=config_from_args(PlazaConfig, args), run=config_from_args(RunConfig, args),
+                      progress=not args.quiet)
+    except (FileNotFoundError, ValueError) as err:
+        print(f"wtfg estimate plaza: {err}", file=sys.stderr)
+        return 2
+    r = s["rmse"]
+    print(f"wtfg estimate plaza: {s['dataset']}, graph {s['graph']}{' + bias estimator' if s['bias'] else ''}, "
+          f"{s['seconds_of_data']:.0f} s of data, {s['odometry']} odometry readings + {s['ranges']} ranges")
+    print("  position RMSE vs ground truth [m]:")
+    print(f"    recursive estimate     {r['recursive']:8.3f}")
+    print(f"    dead reckoning (model) {r['dead_reckoning']:8.3f}    dataset's own DRp {r['dataset_DRp']:8.3f}")
+    if "batch" in r:
+        ratio = s["rmse_ratio_recursive_over_batch"]
+        print(f"    GTSAM batch (bound)    {r['batch']:8.3f}    recursive / batch {ratio:.2f}")
+    n = s["nees"]
+    print(f"  position NEES: mean {n['mean']:.2f} (2 if consistent), {100 * n['fraction_inside_95']:.1f} % inside "
+          f"the 95 % chi-square bounds [{n['bounds_95'][0]:.3f}, {n['bounds_95'][1]:.2f}]")
+    if "bias_estimate" in s:
+        print(f"  range bias estimate: {s['bias_estimate']:.3f} m")
+    if "beacon_error" in s:
+        print("  beacon errors [m]: " + ", ".join(f"{k}: {v:.2f}" for k, v in s["beacon_error"].items()))
+    print(f"  run time {s['run_time_s']:.1f} s; {s['frames_per_s']:.0f} frames/s, "
+          f"{s['measurements_per_s']:.0f} measurements/s ({s['estimators']} estimators)")
+    for k, v in s.get("outputs", {}).items():
+        print(f"  {k}: {v}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from wtfg import __version__
 
@@ -89,6 +123,31 @@ def build_parser() -> argparse.ArgumentParser:
                         help="largest accepted difference (default: %(default)s)")
     replay.add_argument("--quiet", action="store_true", help="no progress bar")
     replay.set_defaults(func=_replay)
+
+    from wtfg.tasks.plaza.experiment import RunConfig
+    from wtfg.tasks.plaza.graphs import GRAPHS, PlazaConfig
+
+    estimate = sub.add_parser(
+        "estimate", help="recursive estimation on recorded data (the Plaza range-only datasets)",
+        description="Runs the recursive estimators of an AICON graph over a recorded dataset and compares "
+        "them with ground truth, dead reckoning and GTSAM batch smoothing of the same factors.",
+    )
+    family = estimate.add_subparsers(dest="family", metavar="DATASET", required=True)
+    plaza = family.add_parser(
+        "plaza", help="the CMU Plaza range-only datasets shipped in the gtsam wheel",
+        description="Odometry and ultra-wideband ranges to four beacons of a real wheeled robot. Writes "
+        "summary.json, beliefs.mcap (Foxglove) and plaza.png to --out.",
+    )
+    plaza.add_argument("--dataset", default="Plaza1",
+                       help="Plaza1, Plaza2 or a path to a Plaza .mat file (default: %(default)s)")
+    plaza.add_argument("--graph", choices=GRAPHS, default="localisation",
+                       help="localisation (known beacons) or slam (beacons estimated) (default: %(default)s)")
+    plaza.add_argument("--bias", action="store_true", help="estimate the range bias with its own estimator")
+    add_config_arguments(plaza, PlazaConfig)
+    add_config_arguments(plaza, RunConfig)
+    plaza.add_argument("--out", default="runs/plaza", help="output folder (default: %(default)s)")
+    plaza.add_argument("--quiet", action="store_true", help="no progress bar")
+    plaza.set_defaults(func=_estimate_plaza)
     return parser
 
 

@@ -179,7 +179,7 @@ class Wiring:
                     f"{list(self.goals[g].inputs)} leads to an estimator driven by an action (through its "
                     "process model or an interconnection that reads the action)"
                 )
-        for a in self.actions:
+        for a in self.actions if self.goals else ():  # no goals at all: an estimation-only graph
             if not any(p.action == a for p in paths):
                 problems.append(
                     f"action '{a}' is reached by no goal: drive an estimator with it (process model "

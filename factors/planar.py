@@ -1,0 +1,141 @@
+"""Planar robots: wheel odometry as a process model, ranges to beacons as an interconnection."""
+
+from __future__ import annotations
+
+import torch
+
+from wtfg.components import ProcessModel
+from wtfg.interconnection import Interconnection
+
+DT = torch.float64
+
+
+class PlanarOdometry(ProcessModel):
+    """Wheel odometry of a planar pose ``(x, y, θ)`` driven by ``u = (d, Δθ)``.
+
+    The midpoint (second-order Runge–Kutta) convention: the robot drives the distance ``d``
+    along the heading halfway through the turn, ``φ = θ + Δθ/2``,
+
+    ``f(x, u) = (x + d cos φ, y + d sin φ, θ + Δθ)``,
+
+    which equals GTSAM's ``Pose2`` composition with the local step ``(d cos(Δθ/2), d sin(Δθ/2), Δθ)``.
+    ``θ`` is not wrapped: the state is a vector and the process residual ``x_t − f(x_{t−1}, u)``
+    stays continuous (any residual comparing headings must wrap its difference).
+
+    Jacobians: ``F = ∂f/∂x = [[1, 0, −d sin φ], [0, 1, d cos φ], [0, 0, 1]]``,
+    ``G = ∂f/∂u = [[cos φ, −½ d sin φ], [sin φ, ½ d cos φ], [0, 1]]``.
+
+    Process noise grows with the motion: ``Q = G Σ_u Gᵀ + σ₀² I`` with
+    ``Σ_u = diag((α_d d)² + σ_d², (α_θ Δθ)² + (β_θ d)² + σ_θ²)``; a step without motion (an
+    asynchronous measurement between odometry readings) adds only the floor ``σ₀² I``.
+
+    Args:
+        action: the odometry action's name, ``(d, Δθ)`` per reading.
+        distance_scale: ``α_d``, relative error of the distance.
+        turn_scale: ``α_θ``, relative error of the heading change.
+        drift: ``β_θ``, heading error per metre driven [rad/m].
+        distance_floor, turn_floor: ``σ_d`` [m], ``σ_θ`` [rad] per reading.
+        floor: ``σ₀``, isotropic floor of every step (keeps ``Q`` positive definite).
+    """
+
+    def __init__(self, action: str = "odometry", *, distance_scale: float = 0.05, turn_scale: float = 0.05,
+                 drift: float = 0.01, distance_floor: float = 1e-3, turn_floor: float = 1e-3,
+                 floor: float = 1e-4):
+        super().__init__((action,))
+        self.distance_scale, self.turn_scale, self.drift = float(distance_scale), float(turn_scale), float(drift)
+        self.distance_floor, self.turn_floor, self.floor = float(distance_floor), float(turn_floor), float(floor)
+
+    @staticmethod
+    def _split(x, u):
+        if x.ndim != 2 or x.shape[1] != 3:
+            raise ValueError(f"PlanarOdometry: the state must be (B, 3) = (x, y, θ), got {tuple(x.shape)}")
+        if u.ndim != 2 or u.shape[1] != 2:
+            raise ValueError(f"PlanarOdometry: the control must be (B, 2) = (d, Δθ), got {tuple(u.shape)}")
+        d, dth = u[:, 0], u[:, 1]
+        phi = x[:, 2] + 0.5 * dth
+        return d, dth, torch.cos(phi), torch.sin(phi)
+
+    def predict(self, x, u):
+        d, dth, c, s = self._split(x, u)
+        return torch.stack((x[:, 0] + d * c, x[:, 1] + d * s, x[:, 2] + dth), dim=1)
+
+    def _G(self, d, c, s):
+        zero, one = torch.zeros_like(d), torch.ones_like(d)
+        return torch.stack((torch.stack((c, -0.5 * d * s), 1), torch.stack((s, 0.5 * d * c), 1),
+                            torch.stack((zero, one), 1)), 1)
+
+    def jacobians(self, x, u):
+        d, dth, c, s = self._split(x, u)
+        zero, one = torch.zeros_like(d), torch.ones_like(d)
+        F = torch.stack((torch.stack((one, zero, -d * s), 1), torch.stack((zero, one, d * c), 1),
+                         torch.stack((zero, zero, one), 1)), 1)
+        return F, self._G(d, c, s)
+
+    def noise(self, x, u):
+        d, dth, c, s = self._split(x, u)
+        var_d = (self.distance_scale * d) ** 2 + self.distance_floor**2
+        var_t = (self.turn_scale * dth) ** 2 + (self.drift * d) ** 2 + self.turn_floor**2
+        G = self._G(d, c, s)[0]
+        Q = G @ torch.diag(torch.stack((var_d[0], var_t[0]))) @ G.T
+        return Q + self.floor**2 * torch.eye(3, dtype=x.dtype)
+
+
+class BeaconRange(Interconnection):
+    """``h = r − (‖b − p‖ + β)``: a (biased) range from a planar pose to a beacon.
+
+    ``p`` is the pose's position (its first two components; a heading is ignored), ``b`` the
+    beacon's position — a known constant or an estimator — and ``β`` the range bias — a known
+    constant (default 0) or an estimator. With ``ρ = sqrt(‖b − p‖² + ε²)`` and ``v = b − p``:
+    ``∂h/∂p = [vᵀ/ρ, 0…]``, ``∂h/∂r = 1``, ``∂h/∂b = −vᵀ/ρ``, ``∂h/∂β = −1``.
+
+    Args:
+        name: interconnection name.
+        pose: estimator of the robot pose ``(x, y[, θ, …])``.
+        measurement: sensor of the range ``(B, 1)``.
+        beacon: estimator of the beacon position ``(B, 2)``; exclusive with ``position``.
+        position: the known beacon position ``(x, y)``; exclusive with ``beacon``.
+        bias: estimator of the range bias ``(B, 1)``, or ``None``.
+        offset: known range bias when ``bias`` is ``None``.
+        eps: the smoothing ``ε`` of the distance.
+        noise, updates, robust: as :class:`wtfg.interconnection.Interconnection` (``robust=``
+            gives a Huber noise model: ranges with outliers).
+
+    Residual dimension 1. Input order: ``(pose, measurement[, beacon][, bias])``.
+    """
+
+    def __init__(self, name: str, pose: str, measurement: str, *, beacon: str | None = None, position=None,
+                 bias: str | None = None, offset: float = 0.0, eps: float = 1e-6, **kw):
+        if (beacon is None) == (position is None):
+            raise ValueError(f"'{name}': give exactly one of beacon= (an estimator) and position= (a constant)")
+        inputs = [pose, measurement] + ([beacon] if beacon is not None else []) + ([bias] if bias is not None else [])
+        super().__init__(name, inputs, 1, **kw)
+        self.has_beacon, self.has_bias = beacon is not None, bias is not None
+        self.position = None if position is None else torch.as_tensor(position, dtype=DT).reshape(1, 2)
+        self.offset, self.eps = float(offset), float(eps)
+
+    def _parts(self, values):
+        p, r = values[0], values[1]
+        if p.ndim != 2 or p.shape[1] < 2:
+            raise ValueError(f"'{self.name}': the pose must be (B, >=2), got {tuple(p.shape)}")
+        k = 2
+        b = values[k] if self.has_beacon else self.position.expand(p.shape[0], 2)
+        k += self.has_beacon
+        beta = values[k] if self.has_bias else None
+        v = b - p[:, :2]
+        rho = torch.sqrt((v * v).sum(dim=1, keepdim=True) + self.eps**2)
+        return p, r, v, rho, beta
+
+    def residual(self, *values):
+        _, r, _, rho, beta = self._parts(values)
+        return r - rho - (beta if beta is not None else self.offset)
+
+    def jacobians(self, *values):
+        p, r, v, rho, beta = self._parts(values)
+        g = (v / rho).unsqueeze(1)  # (B, 1, 2)
+        Jp = torch.cat((g, torch.zeros(p.shape[0], 1, p.shape[1] - 2, dtype=p.dtype)), dim=2)
+        out = [Jp, torch.ones_like(r).unsqueeze(2)]
+        if self.has_beacon:
+            out.append(-g)
+        if self.has_bias:
+            out.append(-torch.ones_like(beta).unsqueeze(2))
+        return tuple(out)

@@ -1,0 +1,162 @@
+"""``wtfg estimate plaza``: recursive estimation over a Plaza dataset, against ground truth,
+dead reckoning and the GTSAM batch bound; writes summary.json, an MCAP log of beliefs and a PNG."""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from wtfg.tasks.plaza.data import PlazaDataset, load_plaza
+from wtfg.tasks.plaza.driver import ACTION, PlazaDriver
+from wtfg.tasks.plaza.graphs import PlazaConfig, build_graph, odometry_model
+
+
+def _opt(default, help: str):
+    return field(default=default, metadata={"help": help})
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """What to run (each one a ``wtfg estimate plaza`` option)."""
+
+    seconds: float = _opt(0.0, "use only the first this many seconds of the dataset (0: all)")
+    batch: bool = _opt(True, "also run GTSAM batch smoothing of the same factors (the offline bound)")
+    log: bool = _opt(True, "write the MCAP log of beliefs")
+
+
+def frame_dead_reckoning(driver: PlazaDriver, model) -> np.ndarray:
+    """``(F, 3)`` the process model integrated over the frames (range frames do not move)."""
+    x = torch.as_tensor(driver.dataset.start_pose, dtype=torch.float64).reshape(1, 3)
+    out = [x[0].clone()]
+    with torch.no_grad():
+        for frame in list(driver.frames())[1:]:
+            if ACTION in frame.actions:
+                x = model.predict(x, torch.as_tensor(frame.actions[ACTION], dtype=torch.float64).reshape(1, 2))
+            out.append(x[0].clone())
+    return torch.stack(out).numpy()
+
+
+def _rmse(est: np.ndarray, truth: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.sum((est - truth) ** 2, axis=1))))
+
+
+def nees_stats(err: np.ndarray, covs: np.ndarray) -> dict:
+    """Position NEES ``eᵀ Σ⁻¹ e`` per frame (2 dof) against the two-sided 95 % chi-square bounds."""
+    from scipy.stats import chi2
+
+    nees = np.einsum("fi,fij,fj->f", err, np.linalg.inv(covs), err)
+    lo, hi = chi2.ppf(0.025, 2), chi2.ppf(0.975, 2)
+    return {"mean": float(nees.mean()), "median": float(np.median(nees)), "expected_mean": 2.0,
+            "bounds_95": [float(lo), float(hi)], "fraction_inside_95": float(np.mean((nees >= lo) & (nees <= hi))),
+            "fraction_above_upper": float(np.mean(nees > hi))}
+
+
+def run_plaza(dataset="Plaza1", graph="localisation", *, bias=False, out=None, config: PlazaConfig | None = None,
+              run: RunConfig | None = None, progress=False) -> dict:
+    """Run one experiment (``dataset``: a name, a path or a :class:`PlazaDataset`).
+
+    Returns the summary (also written to ``out/summary.json`` when ``out``)."""
+    from wtfg.loop import run as run_loop
+
+    config, run = config or PlazaConfig(), run or RunConfig()
+    ds = dataset if isinstance(dataset, PlazaDataset) else load_plaza(dataset)
+    if run.seconds > 0:
+        ds = ds.prefix(run.seconds)
+    driver = PlazaDriver(ds)
+    spec = build_graph(ds, graph, bias=bias, config=config)
+    world = spec.build()
+    out = None if out is None else Path(out)
+    writer = None
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+    if out is not None and run.log:
+        from wtfg.runlog import RunLogWriter
+
+        meta = {"task": "plaza", "dataset": ds.name, "graph": graph, "bias": str(bias),
+                "config": json.dumps(asdict(config))}
+        writer = RunLogWriter(out / "beliefs.mcap", metadata=meta, dt=max(ds.duration / len(driver), 1e-3))
+    t0 = time.perf_counter()
+    try:
+        roll = run_loop(world, driver, None, steps=len(driver), writer=writer, progress=progress)
+    finally:
+        if writer is not None:
+            writer.close()
+    wall = time.perf_counter() - t0
+    truth = np.array([f.ground_truth["robot"] for f in roll.frames])
+    est = np.array([r.beliefs["robot"].mean[:2].numpy() for r in roll.results])
+    covs = np.array([r.beliefs["robot"].cov[:2, :2].numpy() for r in roll.results])
+    model = odometry_model(config)
+    dr = frame_dead_reckoning(driver, model)
+    n_odo, n_rng = len(ds.odometry), len(ds.ranges)
+    est_time = float(np.sum(roll.step_times))
+    final = roll.results[-1].beliefs
+    summary = {
+        "dataset": ds.name, "graph": graph, "bias": bias, "seconds_of_data": ds.duration,
+        "frames": len(roll.frames), "odometry": n_odo, "ranges": n_rng,
+        "estimators": len(world.estimators),
+        "rmse": {"recursive": _rmse(est, truth), "dead_reckoning": _rmse(dr[:, :2], truth)},
+        "final_error": {"recursive": float(np.linalg.norm(est[-1] - truth[-1])),
+                        "dead_reckoning": float(np.linalg.norm(dr[-1, :2] - truth[-1]))},
+        "nees": nees_stats(est - truth, covs),
+        "run_time_s": wall, "estimation_time_s": est_time,
+        "frames_per_s": len(roll.frames) / est_time, "measurements_per_s": (n_odo + n_rng) / est_time,
+        "config": asdict(config),
+    }
+    # the dataset's own dead-reckoned path (DRp), at the odometry frames
+    odo_rows = np.array([i for i, f in enumerate(roll.frames) if ACTION in f.actions or i == 0])
+    summary["rmse"]["dataset_DRp"] = _rmse(ds.dead_reckoning[: len(odo_rows), 1:3], truth[odo_rows])
+    if "bias" in final:
+        summary["bias_estimate"] = float(final["bias"].mean[0])
+    beacon_est = {n[len("beacon_"):]: b.mean.numpy() for n, b in final.items() if n.startswith("beacon_")}
+    if beacon_est:
+        summary["beacon_error"] = {k: float(np.linalg.norm(v - ds.beacons[int(k)])) for k, v in beacon_est.items()}
+    batch = None
+    if run.batch:
+        from wtfg.tasks.plaza.batch import batch_smooth
+
+        batch = batch_smooth(spec, driver, dr)
+        summary["rmse"]["batch"] = _rmse(batch.positions, truth)
+        summary["batch"] = {"iterations": batch.iterations, "error_initial": batch.error_initial,
+                            "error_final": batch.error_final, "time_s": batch.seconds, "bias": batch.bias,
+                            "beacon_error": {n: float(np.linalg.norm(v - ds.beacons[int(n[7:])]))
+                                             for n, v in batch.beacons.items()}}
+        summary["rmse_ratio_recursive_over_batch"] = summary["rmse"]["recursive"] / summary["rmse"]["batch"]
+    if out is not None:
+        summary["outputs"] = {"summary": str(out / "summary.json"), "plot": str(out / "plaza.png")}
+        if run.log:
+            summary["outputs"]["log"] = str(out / "beliefs.mcap")
+        _plot(out / "plaza.png", ds, truth, dr, est, None if batch is None else batch.positions, beacon_est,
+              f"{ds.name} {graph}{' + bias' if bias else ''}: RMSE {summary['rmse']['recursive']:.2f} m")
+        (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
+    return summary
+
+
+def _plot(path, ds, truth, dr, est, batch, beacon_est, title):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 7))
+    ax.plot(truth[:, 0], truth[:, 1], "k-", lw=1.2, label="ground truth")
+    ax.plot(dr[:, 0], dr[:, 1], "-", color="tab:orange", lw=0.8, label="dead reckoning")
+    if batch is not None:
+        ax.plot(batch[:, 0], batch[:, 1], "-", color="tab:green", lw=0.8, label="batch (GTSAM LM)")
+    ax.plot(est[:, 0], est[:, 1], "-", color="tab:blue", lw=0.8, label="recursive estimate")
+    b = np.array(list(ds.beacons.values()))
+    ax.plot(b[:, 0], b[:, 1], "k^", ms=9, label="beacons (surveyed)")
+    if beacon_est:
+        e = np.array(list(beacon_est.values()))
+        ax.plot(e[:, 0], e[:, 1], "bx", ms=9, mew=2, label="beacons (estimated)")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title(title)
+    ax.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

@@ -1,0 +1,147 @@
+"""The Plaza graphs, built from :mod:`wtfg.factors` only.
+
+* ``localisation``: one estimator ``robot`` (planar pose) driven by the ``odometry`` action
+  through :class:`~wtfg.factors.PlanarOdometry`; one :class:`~wtfg.factors.BeaconRange` per
+  beacon with the surveyed position as a constant of the factor (no beacon estimators).
+* ``slam``: a static 2-D estimator ``beacon_<id>`` per beacon, initialised from the first ranges
+  and dead reckoning (:func:`initial_beacons`); each range updates both robot and beacon.
+* ``bias=True``: a static scalar estimator ``bias`` that every range factor reads and updates.
+
+All range factors use a Huber noise model (``robust=``): the ranges have outliers.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from wtfg.factors import BeaconRange, PlanarOdometry
+from wtfg.tasks.plaza.data import PlazaDataset
+from wtfg.tasks.plaza.driver import ACTION, range_sensor
+
+from wtfg.components import Action, RecursiveEstimator, Sensor
+from wtfg.graph import Graph
+
+GRAPHS = ("localisation", "slam")
+
+
+def _opt(default, help: str):
+    return field(default=default, metadata={"help": help})
+
+
+@dataclass(frozen=True)
+class PlazaConfig:
+    """Noise and initialisation of the Plaza graphs (each one a ``wtfg estimate plaza`` option)."""
+
+    range_std: float = _opt(3.0, "range noise [m] (covers the beacon-to-beacon spread of the bias)")
+    huber: float = _opt(2.0, "Huber threshold of the range factors [standard deviations]")
+    distance_scale: float = _opt(0.05, "odometry: relative error of the travelled distance")
+    turn_scale: float = _opt(0.05, "odometry: relative error of the heading change")
+    drift: float = _opt(0.01, "odometry: heading error per metre driven [rad/m]")
+    start_std: float = _opt(0.05, "prior std of the start position [m] (ground truth)")
+    start_heading_std: float = _opt(0.02, "prior std of the start heading [rad]")
+    bias_prior: float = _opt(0.0, "prior mean of the range bias [m]")
+    bias_std: float = _opt(3.0, "prior std of the range bias [m]")
+    beacon_std: float = _opt(5.0, "SLAM: prior std of a beacon initialised from the ranges [m]")
+    init_distance: float = _opt(50.0, "SLAM: metres driven whose ranges and dead reckoning initialise the beacons")
+    lag: int = _opt(5, "fixed-lag smoother lag [steps]")
+
+
+def odometry_model(config: PlazaConfig) -> PlanarOdometry:
+    return PlanarOdometry(ACTION, distance_scale=config.distance_scale, turn_scale=config.turn_scale,
+                          drift=config.drift)
+
+
+def dead_reckoning(dataset: PlazaDataset, model: PlanarOdometry | None = None) -> np.ndarray:
+    """``(N + 1, 3)`` poses integrated from the odometry with the process model, from the start pose."""
+    model = model or PlanarOdometry(ACTION)
+    x = torch.as_tensor(dataset.start_pose, dtype=torch.float64).reshape(1, 3)
+    u = torch.as_tensor(dataset.odometry[:, 1:3], dtype=torch.float64)
+    out = [x[0]]
+    with torch.no_grad():
+        for k in range(len(u)):
+            x = model.predict(x, u[k : k + 1])
+            out.append(x[0])
+    return torch.stack(out).numpy()
+
+
+def _trilaterate(points: np.ndarray, ranges: np.ndarray, guess: np.ndarray) -> tuple[np.ndarray, float]:
+    """Gauss–Newton least squares ``min Σ (r_i − ‖b − p_i‖)²`` over ``b``; returns ``b`` and the rms."""
+    b = np.asarray(guess, dtype=float).copy()
+    for _ in range(100):
+        v = b - points
+        rho = np.maximum(np.linalg.norm(v, axis=1), 1e-6)
+        res = ranges - rho
+        J = v / rho[:, None]  # ∂ρ/∂b
+        step = np.linalg.solve(J.T @ J + 1e-6 * np.eye(2), J.T @ res)
+        b = b + np.clip(step, -10.0, 10.0)
+        if np.linalg.norm(step) < 1e-9:
+            break
+    rho = np.linalg.norm(b - points, axis=1)
+    return b, float(np.sqrt(np.mean((ranges - rho) ** 2)))
+
+
+def initial_beacons(dataset: PlazaDataset, distance: float = 100.0, model: PlanarOdometry | None = None) -> dict:
+    """Beacon id → ``(2,)`` position from the ranges and dead reckoning of the first ``distance`` metres driven.
+
+    Least squares over the ranges to each beacon (bias ignored: it lands in the beacon prior's
+    spread), started from guesses on a circle of the median range around the path; of the
+    solutions (the path's mirror images among them) the one with the smallest residual wins.
+    """
+    path = dead_reckoning(dataset, model)
+    times = np.concatenate(([dataset.start_time], dataset.odometry[:, 0]))
+    travelled = np.concatenate(([0.0], np.cumsum(dataset.odometry[:, 1])))
+    end = times[min(np.searchsorted(travelled, distance), len(times) - 1)]
+    out = {}
+    for b in dataset.beacons:
+        rows = dataset.ranges[dataset.ranges[:, 2] == b]
+        window = rows[rows[:, 0] <= end]
+        if len(window) < 20:
+            window = rows[:20]
+        if len(window) < 3:
+            raise ValueError(f"{dataset.name}: only {len(window)} ranges to beacon {b}: cannot initialise it")
+        pts = np.column_stack((np.interp(window[:, 0], times, path[:, 0]), np.interp(window[:, 0], times, path[:, 1])))
+        centre, r = pts.mean(axis=0), float(np.median(window[:, 3]))
+        best = None
+        for a in np.linspace(0, 2 * np.pi, 12, endpoint=False):
+            pos, rms = _trilaterate(pts, window[:, 3], centre + r * np.array([np.cos(a), np.sin(a)]))
+            if best is None or rms < best[1] - 1e-6:
+                best = (pos, rms)
+        out[b] = best[0]
+    return out
+
+
+def build_graph(dataset: PlazaDataset, kind: str = "localisation", *, bias: bool = False,
+                config: PlazaConfig | None = None, beacons: dict | None = None) -> Graph:
+    """The graph ``kind`` (``"localisation"`` or ``"slam"``), with a bias estimator if ``bias``.
+
+    Args:
+        beacons: SLAM: initial beacon positions (default :func:`initial_beacons`).
+    """
+    config = config or PlazaConfig()
+    if kind not in GRAPHS:
+        raise ValueError(f"unknown graph '{kind}': choose one of {GRAPHS}")
+    model = odometry_model(config)
+    start = dataset.start_pose
+    g = Graph().add(
+        Action(ACTION, 2),
+        RecursiveEstimator("robot", 3, prior=(start, [config.start_std**2] * 2 + [config.start_heading_std**2]),
+                           process=model, process_noise=1e-8, lag=config.lag),
+    )
+    if bias:
+        g.add(RecursiveEstimator("bias", 1, prior=([config.bias_prior], [config.bias_std**2]),
+                                 process_noise=1e-10, lag=config.lag))
+    if kind == "slam":
+        beacons = initial_beacons(dataset, config.init_distance, model) if beacons is None else beacons
+    for b, pos in dataset.beacons.items():
+        sensor = range_sensor(b)
+        g.add(Sensor(sensor, 1, noise=config.range_std**2))
+        where = {"position": pos}
+        if kind == "slam":
+            g.add(RecursiveEstimator(f"beacon_{b}", 2, prior=(beacons[b], [config.beacon_std**2] * 2),
+                                     process_noise=1e-10, lag=config.lag))
+            where = {"beacon": f"beacon_{b}"}
+        g.add(BeaconRange(f"ranging_{b}", "robot", sensor, bias="bias" if bias else None, robust=config.huber,
+                          **where))
+    return g
