@@ -24,7 +24,9 @@ class RunConfig:
     """What to run (each one a ``wtfg estimate plaza`` option)."""
 
     seconds: float = _opt(0.0, "use only the first this many seconds of the dataset (0: all)")
-    batch: bool = _opt(True, "also run GTSAM batch smoothing of the same factors (the offline bound)")
+    batch: bool = _opt(False, "also run GTSAM batch smoothing of the same factors (the offline bound; "
+                              "seconds on a --seconds 200 prefix but grows superlinearly: a full dataset takes "
+                              "many minutes through gtsam.CustomFactor)")
     log: bool = _opt(True, "write the MCAP log of beliefs")
 
 
