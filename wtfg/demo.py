@@ -13,34 +13,31 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from wtfg.components import Action, Goal, RecursiveEstimator, Sensor
+from wtfg.config import option
 from wtfg.drivers import Frame
 from wtfg.graph import Graph
-
-
-def _opt(default, help: str):
-    return field(default=default, metadata={"help": help})
 
 
 @dataclass(frozen=True)
 class DemoConfig:
     """Parameters of the demo world, graph and run (each one a ``wtfg demo`` option)."""
 
-    steps: int = _opt(300, "step budget at 20 Hz")
-    seed: int = _opt(0, "seed of the target placement and the sensor noise")
-    dt: float = _opt(0.05, "control period [s]")
-    position_std: float = _opt(0.05, "position sensor noise [m]")
-    range_std: float = _opt(0.05, "range noise [m]")
-    bearing_std: float = _opt(0.05, "bearing noise [rad]")
-    sighting_every: int = _opt(4, "the range-bearing sensor reports every this many steps")
-    gain: float = _opt(60.0, "gain w of AICON's steepest rule")
-    reach_radius: float = _opt(0.05, "the target counts as reached within this distance [m]")
-    stop_on_reach: bool = _opt(False, "end the run as soon as the target is reached")
+    steps: int = option(300, "step budget at 20 Hz")
+    seed: int = option(0, "seed of the target placement and the sensor noise")
+    dt: float = option(0.05, "control period [s]")
+    position_std: float = option(0.05, "position sensor noise [m]")
+    range_std: float = option(0.05, "range noise [m]")
+    bearing_std: float = option(0.05, "bearing noise [rad]")
+    sighting_every: int = option(4, "the range-bearing sensor reports every this many steps")
+    gain: float = option(60.0, "gain w of AICON's steepest rule")
+    reach_radius: float = option(0.05, "the target counts as reached within this distance [m]")
+    stop_on_reach: bool = option(False, "end the run as soon as the target is reached")
 
 
 class PointRobotWorld:

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -14,20 +14,18 @@ from wtfg.tasks.plaza.data import PlazaDataset, load_plaza
 from wtfg.tasks.plaza.driver import ACTION, PlazaDriver
 from wtfg.tasks.plaza.graphs import PlazaConfig, build_graph, odometry_model
 
-
-def _opt(default, help: str):
-    return field(default=default, metadata={"help": help})
+from wtfg.config import option
 
 
 @dataclass(frozen=True)
 class RunConfig:
     """What to run (each one a ``wtfg estimate plaza`` option)."""
 
-    seconds: float = _opt(0.0, "use only the first this many seconds of the dataset (0: all)")
-    batch: bool = _opt(False, "also run GTSAM batch smoothing of the same factors (the offline bound; "
+    seconds: float = option(0.0, "use only the first this many seconds of the dataset (0: all)")
+    batch: bool = option(False, "also run GTSAM batch smoothing of the same factors (the offline bound; "
                               "seconds on a --seconds 200 prefix but grows superlinearly: a full dataset takes "
                               "many minutes through gtsam.CustomFactor)")
-    log: bool = _opt(True, "write the MCAP log of beliefs")
+    log: bool = option(True, "write the MCAP log of beliefs")
 
 
 def frame_dead_reckoning(driver: PlazaDriver, model) -> np.ndarray:

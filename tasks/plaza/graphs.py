@@ -12,7 +12,7 @@ All range factors use a Huber noise model (``robust=``): the ranges have outlier
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -21,31 +21,30 @@ from wtfg.tasks.plaza.data import PlazaDataset
 from wtfg.tasks.plaza.driver import ACTION, range_sensor
 
 from wtfg.components import Action, RecursiveEstimator, Sensor
+from wtfg.config import option
 from wtfg.graph import Graph
 
 GRAPHS = ("localisation", "slam")
 
 
-def _opt(default, help: str):
-    return field(default=default, metadata={"help": help})
 
 
 @dataclass(frozen=True)
 class PlazaConfig:
     """Noise and initialisation of the Plaza graphs (each one a ``wtfg estimate plaza`` option)."""
 
-    range_std: float = _opt(3.0, "range noise [m] (covers the beacon-to-beacon spread of the bias)")
-    huber: float = _opt(2.0, "Huber threshold of the range factors [standard deviations]")
-    distance_scale: float = _opt(0.05, "odometry: relative error of the travelled distance")
-    turn_scale: float = _opt(0.05, "odometry: relative error of the heading change")
-    drift: float = _opt(0.01, "odometry: heading error per metre driven [rad/m]")
-    start_std: float = _opt(0.05, "prior std of the start position [m] (ground truth)")
-    start_heading_std: float = _opt(0.02, "prior std of the start heading [rad]")
-    bias_prior: float = _opt(0.0, "prior mean of the range bias [m]")
-    bias_std: float = _opt(3.0, "prior std of the range bias [m]")
-    beacon_std: float = _opt(5.0, "SLAM: prior std of a beacon initialised from the ranges [m]")
-    init_distance: float = _opt(50.0, "SLAM: metres driven whose ranges and dead reckoning initialise the beacons")
-    lag: int = _opt(5, "fixed-lag smoother lag [steps]")
+    range_std: float = option(3.0, "range noise [m] (covers the beacon-to-beacon spread of the bias)")
+    huber: float = option(2.0, "Huber threshold of the range factors [standard deviations]")
+    distance_scale: float = option(0.05, "odometry: relative error of the travelled distance")
+    turn_scale: float = option(0.05, "odometry: relative error of the heading change")
+    drift: float = option(0.01, "odometry: heading error per metre driven [rad/m]")
+    start_std: float = option(0.05, "prior std of the start position [m] (ground truth)")
+    start_heading_std: float = option(0.02, "prior std of the start heading [rad]")
+    bias_prior: float = option(0.0, "prior mean of the range bias [m]")
+    bias_std: float = option(3.0, "prior std of the range bias [m]")
+    beacon_std: float = option(5.0, "SLAM: prior std of a beacon initialised from the ranges [m]")
+    init_distance: float = option(50.0, "SLAM: metres driven whose ranges and dead reckoning initialise the beacons")
+    lag: int = option(5, "fixed-lag smoother lag [steps]")
 
 
 def odometry_model(config: PlazaConfig) -> PlanarOdometry:
