@@ -206,29 +206,28 @@ class GtsamEstimator:
             Q = self.spec.process.noise(self.belief.mean.unsqueeze(0), *u)
         if Q is None:
             return self._q_noise
-        Q = Q.detach().numpy()
-        try:
-            np.linalg.cholesky(Q)
-        except np.linalg.LinAlgError:
-            raise EstimationError(
-                f"estimator '{self.name}': the process model {type(self.spec.process).__name__} gives a process "
-                f"noise that is not positive definite (eigenvalues {np.linalg.eigvalsh(Q)}) for controls "
-                f"{[c.numpy().tolist() for c in u]}: add a floor to its noise()"
-            ) from None
-        return self._gtsam.noiseModel.Gaussian.Covariance(Q)
+        return self._gaussian(
+            Q, f"the process model {type(self.spec.process).__name__} gives a process noise for controls "
+            f"{[c.numpy().tolist() for c in u]} that", "Add a floor to its noise()."
+        )
 
-    def _noise_model(self, f: BoundFactor):
-        gtsam = self._gtsam
-        S = f.noise.detach().numpy()
+    def _gaussian(self, cov: torch.Tensor, what: str, fix: str):
+        """A GTSAM Gaussian noise model, after checking ``cov`` is positive definite (GTSAM does not)."""
+        S = cov.detach().numpy()
         try:
             np.linalg.cholesky(S)
         except np.linalg.LinAlgError:
             raise EstimationError(
-                f"estimator '{self.name}': interconnection '{f.interconnection.name}' has a noise "
-                f"covariance that is not positive definite (eigenvalues {np.linalg.eigvalsh(S)}). "
-                "Give the interconnection a noise, or its sensor a noise."
+                f"estimator '{self.name}': {what} is not positive definite (eigenvalues {np.linalg.eigvalsh(S)}). {fix}"
             ) from None
-        model = gtsam.noiseModel.Gaussian.Covariance(S)
+        return self._gtsam.noiseModel.Gaussian.Covariance(S)
+
+    def _noise_model(self, f: BoundFactor):
+        gtsam = self._gtsam
+        model = self._gaussian(
+            f.noise, f"interconnection '{f.interconnection.name}' has a noise covariance that",
+            "Give the interconnection a noise, or its sensor a noise.",
+        )
         if f.interconnection.robust is not None:
             huber = gtsam.noiseModel.mEstimator.Huber.Create(float(f.interconnection.robust))
             model = gtsam.noiseModel.Robust.Create(huber, model)
