@@ -131,7 +131,6 @@ class AiconGraph:
             e.reset(priors.get(n))
         self.step_count = 0
         self._last = None
-        self._last_z = {}
 
     @property
     def beliefs(self) -> dict[str, Belief]:
@@ -166,7 +165,6 @@ class AiconGraph:
             raise
         self.step_count += 1
         self._last = (records, z, u)
-        self._last_z = z
         beliefs = self.beliefs
         costs, avail = self._goal_values(beliefs)
         paths = None

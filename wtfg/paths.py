@@ -141,6 +141,7 @@ def compute_paths(
             goal w.r.t. each action, ``{(goal, action): (d_a,)}``, the reference the paths sum to.
     """
     s = graph.structure
+    z = graph._last[1]  # the step's accepted measurements
     rank = {n: i for i, n in enumerate(s.order)}
     on_path = graph._on_path
     posterior = {n: e.belief for n, e in graph.estimators.items()}
@@ -171,7 +172,7 @@ def compute_paths(
             values, covs = [], []
             for k in ic.inputs:
                 if k in graph.sensors:
-                    values.append(graph._last_z[k])
+                    values.append(z[k])
                     covs.append(graph.sensors[k].cov)
                 elif k in graph.actions:
                     values.append(act[k].unsqueeze(0) if k in act else u[k].unsqueeze(0))
