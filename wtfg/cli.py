@@ -89,6 +89,11 @@ def _estimate_plaza(args) -> int:
     return 0
 
 
+# Task packages that add `wtfg run TASK` and `wtfg demos TASK`: each module has
+# register(run, demos), where run and demos are argparse sub-parser collections.
+TASK_COMMANDS = ("wtfg.tasks.search.cli", "wtfg.tasks.handover.cli")
+
+
 def build_parser() -> argparse.ArgumentParser:
     from wtfg import __version__
 
@@ -148,6 +153,22 @@ def build_parser() -> argparse.ArgumentParser:
     plaza.add_argument("--out", default="runs/plaza", help="output folder (default: %(default)s)")
     plaza.add_argument("--quiet", action="store_true", help="no progress bar")
     plaza.set_defaults(func=_estimate_plaza)
+
+    run = sub.add_parser(
+        "run", help="run episodes of a task with a policy; writes summary.json, MCAP logs and a PNG",
+        description="Runs seeded episodes of one of the paper's tasks with a policy that needs no learning "
+        "(AICON's steepest path, analytical baselines, experts) and writes the metrics, logs and a figure.",
+    )
+    run_tasks = run.add_subparsers(dest="task", metavar="TASK", required=True)
+    demos = sub.add_parser(
+        "demos", help="record expert demonstrations of a task (for learning from demonstrations)",
+        description="Runs a task's scripted expert and records its demonstrations with their labels.",
+    )
+    demos_tasks = demos.add_subparsers(dest="task", metavar="TASK", required=True)
+    import importlib
+
+    for module in TASK_COMMANDS:
+        importlib.import_module(module).register(run_tasks, demos_tasks)
     return parser
 
 

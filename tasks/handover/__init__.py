@@ -1,0 +1,1 @@
+"""Task 2: bimanual handover over box obstacles (two Franka Pandas, robosuite)."""

@@ -1,0 +1,1 @@
+"""Task 1: heterogeneous multi-robot search (quadrotor + ground robot, pymunk)."""
