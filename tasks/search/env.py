@@ -1,0 +1,305 @@
+"""The search environment (paper appendix D.1): a quadrotor charts, a ground robot collects.
+
+A PettingZoo ``ParallelEnv`` with two agents on pymunk:
+
+* ``quadrotor`` — non-colliding, holonomic, radius 0.05 m; a downward grid sensor
+  (:mod:`wtfg.tasks.search.grid`) sees the cells within ``drone_radius`` and sights the targets
+  in that radius (their offset from the quadrotor, with Gaussian noise ``sensor_noise``);
+  its position sensor has the same noise, which it observes as a scalar.
+* ``ground_robot`` — a colliding disc, radius 0.1 m, with a 12-ray LiDAR of range 0.3 m
+  (:mod:`wtfg.tasks.search.lidar`); the only one that can collect a target, by touching it.
+
+Actions: a velocity ``(2,)`` [m/s] per agent, clipped to its speed. Reward (shared):
+``+10`` per target collected, ``+100`` when all are, ``-0.1`` per step, plus optional potential
+shaping ``c (Φ' - Φ)`` with ``Φ = -`` the length of the shortest path from the ground robot through
+the discovered, uncollected targets (brute-force TSP). The episode terminates when every target
+is collected and is truncated after ``max_steps``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from pettingzoo import ParallelEnv
+
+from wtfg.config import option
+from wtfg.tasks.search.grid import GridSpec, grid_reading, occupancy_of
+from wtfg.tasks.search.layout import place_points
+from wtfg.tasks.search.lidar import Lidar
+from wtfg.tasks.search.world import Arena, PlanarWorld
+
+QUADROTOR, GROUND = "quadrotor", "ground_robot"
+
+
+@dataclass(frozen=True)
+class SearchConfig:
+    """The search world (each one a ``wtfg run search`` option)."""
+
+    targets: int = option(5, "number of targets M (>= 1)")
+    obstacles: int = option(0, "number of static obstacles (out-of-distribution sweeps)")
+    max_steps: int = option(400, "episode length limit [steps]")
+    dt: float = option(0.1, "control period [s]")
+    separation: float = option(0.2, "minimum separation between entities [m]")
+    target_radius: float = option(0.05, "target radius [m]")
+    ground_radius: float = option(0.1, "ground robot radius [m]")
+    ground_speed: float = option(0.3, "ground robot speed limit [m/s]")
+    drone_speed: float = option(0.6, "quadrotor speed limit [m/s]")
+    drone_radius: float = option(0.5, "quadrotor sensing radius [m]")
+    grid: int = option(10, "grid cells per side G")
+    lidar_rays: int = option(12, "LiDAR rays")
+    lidar_range: float = option(0.3, "LiDAR range [m]")
+    obstacle_radius: float = option(0.1, "obstacle radius [m]")
+    sensor_noise: float = option(0.01, "std of the quadrotor's position and target sightings [m]")
+    ground_noise: float = option(0.01, "std of the ground robot's position sensor [m]")
+    grid_flip: float = option(0.0, "probability that the grid sensor misreads a seen cell")
+    shaping: float = option(0.0, "weight of the TSP potential shaping (0: off)")
+
+    def check(self) -> None:
+        """Raise ``ValueError`` naming any impossible option."""
+        problems = []
+        if self.targets < 1:
+            problems.append(f"--targets must be >= 1, got {self.targets}")
+        for name in ("obstacles", "shaping", "sensor_noise", "ground_noise", "grid_flip"):
+            if getattr(self, name) < 0:
+                problems.append(f"--{name.replace('_', '-')} must be >= 0, got {getattr(self, name)}")
+        for name in ("max_steps", "dt", "target_radius", "ground_radius", "ground_speed", "drone_speed",
+                     "drone_radius", "grid", "lidar_rays", "lidar_range", "obstacle_radius"):
+            if getattr(self, name) <= 0:
+                problems.append(f"--{name.replace('_', '-')} must be > 0, got {getattr(self, name)}")
+        if self.grid_flip > 0.5:
+            problems.append(f"--grid-flip must be <= 0.5, got {self.grid_flip}")
+        if problems:
+            raise ValueError("invalid search options: " + "; ".join(problems))
+
+    @property
+    def collect_distance(self) -> float:
+        """A target is collected when the ground robot's centre comes this close (they touch)."""
+        return self.ground_radius + self.target_radius
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Where everything starts: ``targets`` ``(M, 2)``, ``obstacles`` ``(K, 2)``, robot starts ``(2,)``."""
+
+    targets: np.ndarray
+    obstacles: np.ndarray
+    ground: np.ndarray
+    quadrotor: np.ndarray
+
+
+def sample_layout(config: SearchConfig, rng: np.random.Generator) -> Layout:
+    """Targets and the ground robot ``separation`` apart; obstacles with room for the robot around them.
+
+    Obstacles keep ``2·r_robot`` of free space from the walls, from each other, from the targets
+    and from the robot's start, so the free space stays connected and every target reachable.
+    """
+    c = config
+    arena = Arena()
+    edge = max(c.target_radius, c.ground_radius) + 0.02
+    pts = place_points(rng, c.targets + 1, arena.low + edge, arena.high - edge, max(c.separation, c.collect_distance
+                       + 0.03), what="targets (and the ground robot)")
+    ground, targets = pts[0], pts[1:]
+    gap = 2 * c.ground_radius + 0.02
+    clear = [(t, c.obstacle_radius + gap + c.target_radius) for t in targets]
+    clear.append((ground, c.obstacle_radius + c.ground_radius + 0.05))
+    wall = c.obstacle_radius + gap
+    obstacles = place_points(rng, c.obstacles, arena.low + wall, arena.high - wall, 2 * c.obstacle_radius + gap,
+                             clear, what="obstacles")
+    quad = rng.uniform(arena.low + 0.1, arena.high - 0.1, size=2)
+    return Layout(targets, obstacles, ground, quad)
+
+
+class SearchEnv(ParallelEnv):
+    """The search task as a PettingZoo ``ParallelEnv`` (agents ``quadrotor`` and ``ground_robot``).
+
+    Observations (flat ``float32`` boxes, appendix D.1): the quadrotor sees its position and
+    velocity, the ground robot's position, the occupancy grid it has charted (0.5 unexplored,
+    0 free, 1 occupied), the grid of discovered, uncollected targets, and the sensor noise;
+    the ground robot sees its position and velocity, the LiDAR distances and the hit target IDs
+    (index + 1, 0 for none). ``infos[agent]["measurements"]`` carries the raw sensor readings
+    the AICON graph's sensors take (see :class:`wtfg.tasks.search.driver.SearchDriver`).
+    """
+
+    metadata = {"name": "wtfg_search_v0", "render_modes": []}
+
+    def __init__(self, config: SearchConfig = SearchConfig()):
+        from gymnasium import spaces
+
+        config.check()
+        self.config = config
+        self.arena = Arena()
+        self.spec = GridSpec(self.arena.low, self.arena.high, config.grid)
+        self.lidar = Lidar(config.lidar_rays, config.lidar_range)
+        self.possible_agents = [QUADROTOR, GROUND]
+        self.agents: list[str] = []
+        G2, n = self.spec.cells, config.lidar_rays
+        self._obs_spaces = {
+            QUADROTOR: spaces.Box(-np.inf, np.inf, (6 + 2 * G2 + 1,), np.float32),
+            GROUND: spaces.Box(-np.inf, np.inf, (4 + 2 * n,), np.float32),
+        }
+        self._act_spaces = {
+            QUADROTOR: spaces.Box(-config.drone_speed, config.drone_speed, (2,), np.float64),
+            GROUND: spaces.Box(-config.ground_speed, config.ground_speed, (2,), np.float64),
+        }
+        self._rng = np.random.default_rng(0)
+
+    def observation_space(self, agent: str):
+        return self._obs_spaces[agent]
+
+    def action_space(self, agent: str):
+        return self._act_spaces[agent]
+
+    # -- episode ---------------------------------------------------------------------------
+
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        """Start an episode (same seed, same layout, same noise). Returns ``(observations, infos)``."""
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+        c = self.config
+        self.layout = layout = sample_layout(c, self._rng)
+        self.world = PlanarWorld(self.arena, c.dt)
+        for o in layout.obstacles:
+            self.world.add_obstacle(o, c.obstacle_radius)
+        self._target_shapes = [self.world.add_marker(f"target_{i}", t, c.target_radius)
+                               for i, t in enumerate(layout.targets)]
+        self._marker_ids = {f"target_{i}": i for i in range(c.targets)}
+        self.world.add_robot(GROUND, layout.ground, c.ground_radius)
+        self.world.add_flyer(QUADROTOR, layout.quadrotor)
+        self.collected = np.zeros(c.targets, dtype=bool)
+        self.discovered = np.zeros(c.targets, dtype=bool)
+        self.charted = np.full(self.spec.cells, 0.5)
+        self.steps = 0
+        self.agents = list(self.possible_agents)
+        self._static_occupancy = occupancy_of(self.spec, [(o, c.obstacle_radius) for o in layout.obstacles])
+        self._sense()
+        self._potential = self._tsp_potential()
+        return self._observations(), self._infos()
+
+    def step(self, actions: dict):
+        """Apply both velocities; returns ``(observations, rewards, terminations, truncations, infos)``."""
+        if not self.agents:
+            raise RuntimeError("the episode is over: call reset() before step()")
+        c = self.config
+        v = {}
+        for agent in self.possible_agents:
+            a = np.asarray(actions.get(agent, np.zeros(2)), dtype=float).reshape(-1)
+            if a.shape != (2,) or not np.isfinite(a).all():
+                raise ValueError(f"action of '{agent}' must be a finite (2,) velocity, got {a}")
+            space = self._act_spaces[agent]
+            v[agent] = np.clip(a, space.low, space.high)
+        self.world.step(v)
+        self.steps += 1
+        new = self._collect()
+        self._sense()
+        reward = 10.0 * len(new) - 0.1
+        done = bool(self.collected.all())
+        if done:
+            reward += 100.0
+        if c.shaping > 0:
+            phi = self._tsp_potential()
+            reward += c.shaping * (phi - self._potential)
+            self._potential = phi
+        truncated = not done and self.steps >= c.max_steps
+        obs, infos = self._observations(), self._infos()
+        for i in new:
+            infos[GROUND]["collected_now"] = infos[GROUND].get("collected_now", []) + [int(i)]
+        rewards = {a: reward for a in self.agents}
+        terms = {a: done for a in self.agents}
+        truncs = {a: truncated for a in self.agents}
+        if done or truncated:
+            self.agents = []
+        return obs, rewards, terms, truncs, infos
+
+    @property
+    def finished(self) -> bool:
+        """Whether the episode has ended (all collected or truncated)."""
+        return not self.agents
+
+    # -- internals --------------------------------------------------------------------------
+
+    def _collect(self) -> list[int]:
+        p = self.world.position(GROUND)
+        d = np.linalg.norm(self.layout.targets - p, axis=1)
+        new = [i for i in np.flatnonzero((d <= self.config.collect_distance + 1e-9) & ~self.collected)]
+        for i in new:
+            self.collected[i] = True
+            self.world.remove_marker(self._target_shapes[i])
+        return new
+
+    def occupancy(self) -> np.ndarray:
+        """``(G²,)`` true occupancy: obstacles and uncollected targets."""
+        c = self.config
+        live = [(t, c.target_radius) for t, k in zip(self.layout.targets, self.collected) if not k]
+        return np.maximum(self._static_occupancy, occupancy_of(self.spec, live))
+
+    def _sense(self) -> None:
+        c, rng = self.config, self._rng
+        quad, ground = self.world.position(QUADROTOR), self.world.position(GROUND)
+        seen, values = grid_reading(self.spec, quad, c.drone_radius, self.occupancy(), rng, c.grid_flip)
+        self.charted = np.where(seen > 0, values, self.charted)
+        rel = self.layout.targets - quad
+        in_view = ((rel**2).sum(1) <= c.drone_radius**2) & ~self.collected
+        self.discovered |= in_view
+        sightings = {i: rel[i] + rng.normal(0.0, c.sensor_noise, 2) for i in np.flatnonzero(in_view)}
+        orel = self.layout.obstacles - quad
+        obstacle_sightings = {k: orel[k] + rng.normal(0.0, c.sensor_noise, 2)
+                              for k in np.flatnonzero((orel**2).sum(1) <= c.drone_radius**2)}
+        scan = self.lidar.scan(self.world, ground, self._marker_ids)
+        lidar_targets = {}
+        for i in np.unique(scan.hits[scan.hits >= 0]):
+            k = np.flatnonzero(scan.hits == i)
+            j = k[np.argmin(scan.distances[k])]
+            d = scan.distances[j] + c.target_radius  # the ray meets the rim; the centre lies one radius on
+            lidar_targets[int(i)] = d * np.array([np.cos(scan.angles[j]), np.sin(scan.angles[j])])
+        self.scan = scan
+        self._readings = {
+            "drone_position": quad + rng.normal(0.0, c.sensor_noise, 2),
+            "grid_seen": seen,
+            "grid_values": values,
+            "sightings": sightings,
+            "obstacle_sightings": obstacle_sightings,
+            "ground_position": ground + rng.normal(0.0, c.ground_noise, 2),
+            "lidar_targets": lidar_targets,
+            "collected": self.collected.astype(float),
+        }
+
+    def _tsp_potential(self) -> float:
+        from wtfg.tasks.search.tsp import shortest_open_path
+
+        todo = self.layout.targets[self.discovered & ~self.collected]
+        if len(todo) == 0:
+            return 0.0
+        return -shortest_open_path(self.world.position(GROUND), todo)[1]
+
+    def _observations(self) -> dict[str, np.ndarray]:
+        c = self.config
+        quad, ground = self.world.position(QUADROTOR), self.world.position(GROUND)
+        target_grid = np.zeros(self.spec.cells)
+        live = self.discovered & ~self.collected
+        target_grid[self.spec.index_of(self.layout.targets[live])] = 1.0
+        q = np.concatenate([quad, self.world.velocity(QUADROTOR), ground, self.charted, target_grid, [c.sensor_noise]])
+        g = np.concatenate([ground, self.world.velocity(GROUND), self.scan.distances, self.scan.hits + 1.0])
+        obs = {QUADROTOR: q.astype(np.float32), GROUND: g.astype(np.float32)}
+        return {a: obs[a] for a in self.agents}
+
+    def _infos(self) -> dict[str, dict]:
+        r = self._readings
+        quad = {"measurements": {k: r[k] for k in ("drone_position", "grid_seen", "grid_values", "sightings",
+                                                   "obstacle_sightings")}}
+        ground = {"measurements": {k: r[k] for k in ("ground_position", "lidar_targets", "collected")}}
+        infos = {QUADROTOR: quad, GROUND: ground}
+        return {a: infos[a] for a in self.agents}
+
+    def ground_truth(self) -> dict[str, np.ndarray]:
+        """True positions (robots, targets, obstacles) and the collected/discovered flags."""
+        return {
+            "quadrotor": self.world.position(QUADROTOR), "ground_robot": self.world.position(GROUND),
+            "targets": self.layout.targets.copy(), "obstacles": self.layout.obstacles.copy(),
+            "collected": self.collected.astype(float), "discovered": self.discovered.astype(float),
+        }
+
+    @property
+    def readings(self) -> dict:
+        """The latest raw sensor readings (both robots)."""
+        return self._readings

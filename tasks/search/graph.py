@@ -1,0 +1,111 @@
+"""The search task's AICON graph (appendix F, fig. ``aicon_graph_cs``), from the shared sub-builders.
+
+* quadrotor: self-localisation (:func:`add_localisation`), occupancy mapping with the
+  "minimise map uncertainty" goal (:func:`add_occupancy_mapping`), a drone-side world
+  estimate of each target from its sightings (:func:`add_cross_robot_targets`);
+* ground robot: self-localisation, a robot-frame estimate of each target tied to the drone's
+  (:func:`add_abs2rel_framing`), LiDAR fixes of targets it sees (:func:`add_lidar_fixes`), one
+  "fixed distance to target" goal per target (:func:`add_fixed_distance_goals`), gated by the
+  collection record ``collected`` (``M`` flags the ground robot's gripper reports).
+* obstacles (optional, Q4): each enters as drone-side and relative estimators built by the same
+  sub-builders plus a "keep clear" goal; nothing else changes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from wtfg.components import Goal, RecursiveEstimator, Sensor
+from wtfg.config import option
+from wtfg.factors import DirectMeasurement
+from wtfg.graph import Graph
+from wtfg.tasks.search import builders
+from wtfg.tasks.search.env import SearchConfig
+
+DRONE_ACTION, GROUND_ACTION = "drone_velocity", "ground_velocity"
+MAP_GOAL = "minimise_map_uncertainty"
+
+
+@dataclass(frozen=True)
+class GraphConfig:
+    """Parameters of the search graph (each one a ``wtfg run search`` option)."""
+
+    approach_distance: float = option(0.0, "d*, the fixed distance to a target the goals ask for [m]")
+    goal_eps: float = option(0.05, "smoothing of the fixed-distance cost [m]")
+    seen_std: float = option(0.1, "a target's goal turns available once its drone-side std is below this [m]")
+    lidar_std: float = option(0.05, "std of a LiDAR fix of a target (12 rays: 30 degree bins) [m]")
+    clearance: float = option(0.25, "keep-clear distance from an obstacle's centre [m]")
+
+
+@dataclass(frozen=True)
+class SearchNames:
+    """The names the policies and the driver need."""
+
+    targets: tuple[str, ...]
+    relatives: tuple[str, ...]
+    goals: tuple[str, ...]
+    obstacles: tuple[str, ...] = ()
+    obstacle_relatives: tuple[str, ...] = ()
+    clearance_goals: tuple[str, ...] = ()
+    drone: str = "drone"
+    ground: str = "ground"
+    map_goal: str = MAP_GOAL
+    drone_action: str = DRONE_ACTION
+    ground_action: str = GROUND_ACTION
+
+
+def _not_collected(belief, k: int) -> bool:
+    return float(belief.mean[k]) < 0.5
+
+
+def clearance_cost(clearance: float):
+    """``g(x_rel) = ½ max(0, d_c - ‖x_rel‖)²``: zero beyond the clearance ``d_c``."""
+
+    def cost(rel, *_):
+        r = torch.sqrt((rel.mean * rel.mean).sum() + 1e-12)
+        return 0.5 * torch.clamp(clearance - r, min=0.0) ** 2
+
+    return cost
+
+
+def build_search_graph(env: SearchConfig = SearchConfig(), config: GraphConfig = GraphConfig()
+                       ) -> tuple[Graph, SearchNames]:
+    """The search graph for ``env.targets`` targets and ``env.obstacles`` obstacles (a builder)."""
+    env.check()
+    g = Graph()
+    targets = [f"target_{i}" for i in range(env.targets)]
+    builders.add_localisation(g, "drone", action=DRONE_ACTION, sensor="drone_position", dt=env.dt,
+                              speed=env.drone_speed, sensor_std=env.sensor_noise, start_std=1.0)
+    builders.add_occupancy_mapping(g, position="drone", action=DRONE_ACTION, dt=env.dt, low=-1.0, high=1.0,
+                                   size=env.grid, reach=env.drone_radius, goal=MAP_GOAL)
+    builders.add_cross_robot_targets(g, targets, observer="drone", sighting_std=env.sensor_noise)
+    builders.add_localisation(g, "ground", action=GROUND_ACTION, sensor="ground_position", dt=env.dt,
+                              speed=env.ground_speed, sensor_std=env.ground_noise, start_std=1.0)
+    rel = builders.add_abs2rel_framing(g, targets, robot="ground", action=GROUND_ACTION, dt=env.dt, prefix="rel")
+    builders.add_lidar_fixes(g, rel, std=config.lidar_std, prefix="lidar")
+    M = env.targets
+    g.add(
+        Sensor("collected", M, 1e-4),
+        RecursiveEstimator("collected_record", M, ([0.0] * M, [0.01] * M), process_noise=1e-8),
+        DirectMeasurement("collected_fix", "collected_record", "collected", M),
+    )
+    goals = builders.add_fixed_distance_goals(g, rel, distance=config.approach_distance, eps=config.goal_eps,
+                                              seen_std=config.seen_std, gate=("collected_record", _not_collected))
+    obstacles = [f"obstacle_{k}" for k in range(env.obstacles)]
+    orel, clear = {}, {}
+    if obstacles:
+        builders.add_cross_robot_targets(g, obstacles, observer="drone", sighting_std=env.sensor_noise)
+        orel = builders.add_abs2rel_framing(g, obstacles, robot="ground", action=GROUND_ACTION, dt=env.dt,
+                                            prefix="rel")
+        cost = clearance_cost(config.clearance)
+        for o, r in orel.items():
+            clear[o] = f"keep_clear_{o}"
+            g.add(Goal(clear[o], (r, o), cost,
+                       lambda rel_, world, s=config.seen_std: float(torch.diagonal(world.cov).max()) ** 0.5 < s))
+    names = SearchNames(
+        tuple(targets), tuple(rel[t] for t in targets), tuple(goals[t] for t in targets),
+        tuple(obstacles), tuple(orel[o] for o in obstacles), tuple(clear[o] for o in obstacles),
+    )
+    return g, names
