@@ -76,7 +76,7 @@ def test_range_outliers_do_not_break_the_estimate_with_the_huber_model(plaza1):
     bad = rng.random(len(ranges)) < 0.1
     ranges[bad, 3] += rng.uniform(20.0, 40.0, bad.sum())  # 10 % gross outliers
     dirty = dataclasses.replace(ds, ranges=ranges)
-    run = RunConfig(batch=False)
+    run = RunConfig(batch=False, log=False)
     clean = run_plaza(ds, "localisation", bias=True, run=run)["rmse"]["recursive"]
     robust = run_plaza(dirty, "localisation", bias=True, run=run)["rmse"]["recursive"]
     plain = run_plaza(dirty, "localisation", bias=True, run=run,
@@ -118,10 +118,70 @@ def test_truncated_and_corrupt_files_give_a_clear_error(plaza1, tmp_path, capsys
         load_plaza(tmp_path / "missing.mat")
 
 
+def _joint_bias_reference(graph, driver, initial):
+    """An independent joint batch: poses and the bias in one LM, the biased range as a numpy CustomFactor.
+
+    (Quadratic in the run length through the Python wrapper, so only for short prefixes.)
+    """
+    import gtsam
+    from wtfg.tasks.plaza.batch import _Problem
+
+    from wtfg.components import RecursiveEstimator, Sensor
+    from wtfg.interconnection import Interconnection
+
+    problem = _Problem(graph, driver, initial, 50)
+    fg = gtsam.NonlinearFactorGraph(problem.fixed)
+    B = gtsam.symbol("z", 0)
+    mean, cov = graph.of_kind(RecursiveEstimator)["bias"].prior.numpy()
+    fg.add(gtsam.PriorFactorVector(B, mean, gtsam.noiseModel.Gaussian.Covariance(cov)))
+    values = gtsam.Values(problem.initial_values)
+    values.insert(B, mean)
+
+    def error(r, this, v, H):  # e = ‖b − p‖ + β − r on (Pose2, Point2, bias)
+        pose, b, beta = v.atPose2(this.keys()[0]), v.atPoint2(this.keys()[1]), v.atVector(this.keys()[2])[0]
+        d = np.asarray(b) - np.array([pose.x(), pose.y()])
+        rho = np.linalg.norm(d)
+        if H is not None:
+            c, s = np.cos(pose.theta()), np.sin(pose.theta())
+            g = -d / rho
+            H[0] = np.array([[g @ [c, s], g @ [-s, c], 0.0]])
+            H[1] = (d / rho).reshape(1, 2)
+            H[2] = np.ones((1, 1))
+        return np.array([rho + beta - r])
+
+    for pose, beacon, r, _, noise in problem.ranges:
+        fg.add(gtsam.CustomFactor(noise, [pose, beacon, B], lambda this, v, H, r=r: error(r, this, v, H)))
+    assert len(graph.of_kind(Interconnection)) == len(graph.of_kind(Sensor))
+    result = gtsam.LevenbergMarquardtOptimizer(fg, values).optimize()
+    positions = np.array([[result.atPose2(problem.X(k)).x(), result.atPose2(problem.X(k)).y()]
+                          for k in range(problem.frames)])
+    return positions, result.atVector(B)[0]
+
+
+def test_profiled_bias_batch_equals_the_joint_solution(plaza1):
+    """The native batch profiles the bias out; a joint LM over poses and bias must land on the same optimum."""
+    from wtfg.tasks.plaza.batch import batch_smooth
+    from wtfg.tasks.plaza.driver import PlazaDriver
+    from wtfg.tasks.plaza.experiment import frame_dead_reckoning
+    from wtfg.tasks.plaza.graphs import build_graph
+
+    from wtfg.components import RecursiveEstimator
+
+    ds = plaza1.prefix(80)
+    graph = build_graph(ds, "localisation", bias=True)
+    driver = PlazaDriver(ds)
+    initial = frame_dead_reckoning(driver, graph.of_kind(RecursiveEstimator)["robot"].process)
+    native = batch_smooth(graph, driver, initial, bias_tolerance=1e-5)
+    positions, bias = _joint_bias_reference(graph, driver, initial)
+    assert abs(native.bias - bias) < 1e-3, (native.bias, bias)
+    assert np.abs(native.positions - positions).max() < 1e-3
+
+
 @pytest.mark.slow
-def test_full_plaza1_localisation_beats_dead_reckoning(tmp_path):
-    """The whole of Plaza1 (no batch bound: it takes many minutes on the full run; the prefix test compares to it)."""
-    s = run_plaza("Plaza1", "localisation", bias=True, out=tmp_path, run=RunConfig(batch=False))
+def test_full_plaza1_localisation_beats_dead_reckoning_and_is_near_batch(tmp_path):
+    """The whole of Plaza1 (measured: recursive 1.13 m, batch 1.01 m, dead reckoning 1.96 m, DRp 20.3 m)."""
+    s = run_plaza("Plaza1", "localisation", bias=True, out=tmp_path, run=RunConfig(batch=True))
     r = s["rmse"]
     assert r["recursive"] < 0.1 * r["dataset_DRp"], r
     assert r["recursive"] < 0.75 * r["dead_reckoning"], r
+    assert r["recursive"] < 1.5 * r["batch"], r

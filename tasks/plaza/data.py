@@ -82,6 +82,14 @@ class PlazaDataset:
                        dead_reckoning=self.dead_reckoning[: len(odo) + 1])
 
 
+    def drop_ranges(self, fraction: float, seed: int = 0) -> PlazaDataset:
+        """The dataset with a random ``fraction`` of its ranges removed (sensor dropout), seeded."""
+        if not 0.0 <= fraction < 1.0:
+            raise ValueError(f"drop_ranges: fraction must lie in [0, 1), got {fraction}")
+        keep = np.random.default_rng(seed).random(len(self.ranges)) >= fraction
+        return replace(self, ranges=self.ranges[keep])
+
+
 def resolve(name_or_path: str | os.PathLike) -> Path:
     """``"Plaza1"``/``"Plaza2"`` → the file in the gtsam wheel; anything else is a path."""
     s = os.fspath(name_or_path)

@@ -22,9 +22,8 @@ class RunConfig:
     """What to run (each one a ``wtfg estimate plaza`` option)."""
 
     seconds: float = option(0.0, "use only the first this many seconds of the dataset (0: all)")
-    batch: bool = option(False, "also run GTSAM batch smoothing of the same factors (the offline bound; "
-                              "seconds on a --seconds 200 prefix but grows superlinearly: a full dataset takes "
-                              "many minutes through gtsam.CustomFactor)")
+    batch: bool = option(True, "also run GTSAM batch smoothing of the same models, the offline bound "
+                             "(native GTSAM factors; about 12 s on the whole of Plaza1 with the bias)")
     log: bool = option(True, "write the MCAP log of beliefs")
 
 
@@ -133,6 +132,31 @@ def run_plaza(dataset="Plaza1", graph="localisation", *, bias=False, out=None, c
               f"{ds.name} {graph}{' + bias' if bias else ''}: RMSE {summary['rmse']['recursive']:.2f} m")
         (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
     return summary
+
+
+def sweep_plaza(dataset="Plaza1", *, dropouts=(0.0, 0.5, 0.8, 0.95), range_stds=(None,), seconds: float = 0.0,
+                bias: bool = True, seed: int = 0, progress: bool = False) -> list[dict]:
+    """Localisation under range dropout and assumed range noise: one row per setting.
+
+    Each row holds the dropout fraction, the range std the graph assumes (``None``: the default),
+    the ranges kept, the recursive / dead-reckoning / batch RMSE and the NEES statistics.
+    """
+    from tqdm import tqdm
+
+    ds = dataset if isinstance(dataset, PlazaDataset) else load_plaza(dataset)
+    if seconds > 0:
+        ds = ds.prefix(seconds)
+    rows = []
+    settings = [(d, s) for d in dropouts for s in range_stds]
+    for drop, std in tqdm(settings, desc="plaza sweep", disable=not progress):
+        config = PlazaConfig() if std is None else PlazaConfig(range_std=std)
+        s = run_plaza(ds.drop_ranges(drop, seed), "localisation", bias=bias, config=config,
+                      run=RunConfig(log=False))
+        rows.append({"dropout": drop, "range_std": config.range_std, "ranges": s["ranges"],
+                     "rmse_recursive": s["rmse"]["recursive"], "rmse_dead_reckoning": s["rmse"]["dead_reckoning"],
+                     "rmse_batch": s["rmse"]["batch"], "nees_mean": s["nees"]["mean"],
+                     "nees_inside_95": s["nees"]["fraction_inside_95"]})
+    return rows
 
 
 def _plot(path, ds, truth, dr, est, batch, beacon_est, title):
