@@ -100,7 +100,7 @@ def add_occupancy_mapping(graph: Graph, *, position: str, action: str, dt: float
     for b, (name, start) in enumerate(zip(blocks, starts)):
         k = min(block_cells, n - start)
         graph.add(
-            RecursiveEstimator(name, k, ([0.5] * k, [0.25] * k), process_noise=1e-8, lag=1),
+            RecursiveEstimator(name, k, ([0.5] * k, [0.25] * k), process_noise=1e-4, lag=1),
             MaskedGridObservation(f"{prefix}_grid_{b}", name, seen, values, k, start=start),
         )
     graph.add(Goal(goal, (cell, *blocks), cost))

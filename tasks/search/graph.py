@@ -88,7 +88,7 @@ def build_search_graph(env: SearchConfig = SearchConfig(), config: GraphConfig =
     M = env.targets
     g.add(
         Sensor("collected", M, 1e-4),
-        RecursiveEstimator("collected_record", M, ([0.0] * M, [0.01] * M), process_noise=1e-8),
+        RecursiveEstimator("collected_record", M, ([0.0] * M, [0.01] * M), process_noise=0.25),
         DirectMeasurement("collected_fix", "collected_record", "collected", M),
     )
     goals = builders.add_fixed_distance_goals(g, rel, distance=config.approach_distance, eps=config.goal_eps,

@@ -1,0 +1,223 @@
+"""The search policies that need no learning, and the TSP expert that labels gradient paths.
+
+Every policy maps a step of the AICON graph (and the frame it ran on) to one velocity per robot.
+A robot *follows a goal* by descending that goal's gradient into its action (the sum of the
+goal's paths, ``PathGradients.goal_total``), ``v = clip(-w ∇_a g)``, clipped in norm to its speed:
+
+* :class:`Aicon` — AICON's base rule (eq. ``aicon_og``): each action follows its steepest path.
+* :class:`MaxGrad` — the quadrotor follows the map goal; the ground robot follows the available
+  target goal whose gradient is the largest.
+* :class:`TspPlanner` — the ground robot follows the first target of the shortest path through
+  the targets discovered so far (replanned when that set changes).
+* :class:`TspOptimum` — the shortest path through all targets, known from the start (privileged:
+  it drives on the true positions, the upper bound of the comparison).
+* :class:`TspExpert` — the oracle for learning from demonstrations: per robot and step, the goal
+  (and the path) the TSP planner would follow.
+
+Obstacles' "keep clear" goals are added to the ground robot's command by every policy but
+:class:`TspOptimum` (pymunk's contacts also keep the robots out of obstacles).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from wtfg.config import option
+from wtfg.drivers import Frame
+from wtfg.graph import StepResult
+from wtfg.rules import steepest
+from wtfg.tasks.search.env import SearchConfig
+from wtfg.tasks.search.graph import SearchNames
+from wtfg.tasks.search.tsp import shortest_open_path
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    """Gains of the analytical policies (each one a ``wtfg run search`` option)."""
+
+    drone_gain: float = option(2000.0, "gain w on the quadrotor's gradient [m/s per unit gradient]")
+    ground_gain: float = option(50.0, "gain w on the ground robot's gradient")
+    clearance_gain: float = option(50.0, "gain on the obstacles' keep-clear gradients")
+
+
+def clip_norm(v: torch.Tensor, limit: float) -> torch.Tensor:
+    """``v`` scaled down to norm ``limit`` if longer."""
+    n = float(v.norm())
+    return v * (limit / n) if n > limit else v
+
+
+class SearchPolicy:
+    """Base of the search policies: the graph's names, the speeds and gains, one command helper.
+
+    Subclasses implement :meth:`choose` (the goal the ground robot follows, or ``None``) and may
+    override :meth:`__call__`.
+    """
+
+    name = "base"
+
+    def __init__(self, names: SearchNames, env: SearchConfig, config: PolicyConfig = PolicyConfig()):
+        self.names, self.env, self.config = names, env, config
+        self.choice: str | None = None
+
+    def reset(self, frame: Frame) -> None:
+        """Start an episode."""
+        self.choice = None
+
+    def follow(self, result: StepResult, goal: str, action: str, gain: float) -> torch.Tensor:
+        """``-w ∇_a g`` for ``goal`` (zero where it is unavailable)."""
+        if not result.goal_available[goal]:
+            return torch.zeros(2, dtype=torch.float64)
+        return -gain * result.paths.goal_total(goal, action)
+
+    def clearance(self, result: StepResult) -> torch.Tensor:
+        v = torch.zeros(2, dtype=torch.float64)
+        for g in self.names.clearance_goals:
+            v = v + self.follow(result, g, self.names.ground_action, self.config.clearance_gain)
+        return v
+
+    def choose(self, frame: Frame, result: StepResult) -> str | None:
+        raise NotImplementedError
+
+    def __call__(self, frame: Frame, result: StepResult) -> dict[str, torch.Tensor]:
+        n, c = self.names, self.config
+        drone = self.follow(result, n.map_goal, n.drone_action, c.drone_gain)
+        self.choice = self.choose(frame, result)
+        ground = torch.zeros(2, dtype=torch.float64)
+        if self.choice is not None:
+            ground = self.follow(result, self.choice, n.ground_action, c.ground_gain)
+        ground = ground + self.clearance(result)
+        return {n.drone_action: clip_norm(drone, self.env.drone_speed),
+                n.ground_action: clip_norm(ground, self.env.ground_speed)}
+
+
+class Aicon(SearchPolicy):
+    """AICON's steepest path per action (``a = -w ∇^{p*}``, ``p* = argmax ‖∇^p‖`` over available paths)."""
+
+    name = "aicon"
+
+    def __call__(self, frame, result):
+        n, c = self.names, self.config
+        out = {}
+        for action, gain, speed in ((n.drone_action, c.drone_gain, self.env.drone_speed),
+                                    (n.ground_action, c.ground_gain, self.env.ground_speed)):
+            paths = result.paths.for_action(action)
+            i = steepest(paths)
+            step = torch.zeros(2, dtype=torch.float64) if i is None else paths.gradients[i]
+            if action == n.ground_action:
+                self.choice = None if i is None else paths.paths[i].goal
+            out[action] = clip_norm(-gain * step, speed)
+        return out
+
+
+class MaxGrad(SearchPolicy):
+    """The ground robot follows the available target goal with the largest gradient magnitude."""
+
+    name = "max-grad"
+
+    def choose(self, frame, result):
+        best, norm = None, 0.0
+        for g in self.names.goals:
+            if result.goal_available[g]:
+                m = float(result.paths.goal_total(g, self.names.ground_action).norm())
+                if m > norm:
+                    best, norm = g, m
+        return best
+
+
+class TspExpert:
+    """The brute-force TSP oracle over the discovered targets: which goal each robot should follow.
+
+    The ground robot's label is the first target of the shortest open path from it through the
+    targets whose goals are available (seen by the drone, not collected), on the graph's own
+    robot-frame estimates; the plan is recomputed when that set changes. The quadrotor's label
+    is the map goal.
+    """
+
+    def __init__(self, names: SearchNames):
+        self.names = names
+        self.reset()
+
+    def reset(self) -> None:
+        self._set: tuple[str, ...] | None = None
+        self._plan: list[str] = []
+
+    def plan(self, result: StepResult) -> list[str]:
+        """The goals of the available targets in the planned visiting order."""
+        n = self.names
+        live = tuple(g for g in n.goals if result.goal_available[g])
+        if live != self._set:
+            rel = np.array([result.beliefs[n.relatives[n.goals.index(g)]].mean.numpy() for g in live]).reshape(-1, 2)
+            order, _ = shortest_open_path(np.zeros(2), rel)
+            self._set, self._plan = live, [live[i] for i in order]
+        return [g for g in self._plan if result.goal_available[g]]
+
+    def label(self, result: StepResult) -> dict[str, str | None]:
+        """``{action: goal}`` per robot action (``None``: nothing to follow)."""
+        plan = self.plan(result)
+        return {self.names.drone_action: self.names.map_goal, self.names.ground_action: plan[0] if plan else None}
+
+    def path_labels(self, result: StepResult) -> dict[str, int | None]:
+        """``{action: index}`` into ``result.paths.for_action(action)``: the steepest path of the labelled goal."""
+        out = {}
+        for action, goal in self.label(result).items():
+            ap = result.paths.for_action(action)
+            idx = [k for k, p in enumerate(ap.paths) if p.goal == goal]
+            out[action] = None if not idx else max(idx, key=lambda k: float(ap.gradients[k].norm()))
+        return out
+
+
+class TspPlanner(SearchPolicy):
+    """The ground robot follows the TSP expert's label (shortest path through the discovered targets)."""
+
+    name = "tsp-planner"
+
+    def __init__(self, names, env, config=PolicyConfig()):
+        super().__init__(names, env, config)
+        self.expert = TspExpert(names)
+
+    def reset(self, frame):
+        super().reset(frame)
+        self.expert.reset()
+
+    def choose(self, frame, result):
+        return self.expert.label(result)[self.names.ground_action]
+
+
+class TspOptimum(SearchPolicy):
+    """The shortest path through all targets from the start, on their true positions (privileged)."""
+
+    name = "tsp-optimum"
+
+    def reset(self, frame):
+        super().reset(frame)
+        t = frame.ground_truth
+        self.order, _ = shortest_open_path(t["ground_robot"], t["targets"])
+
+    def __call__(self, frame, result):
+        out = super().__call__(frame, result)  # the quadrotor charts the map as in the others
+        t = frame.ground_truth
+        todo = [i for i in self.order if t["collected"][i] < 0.5]
+        v = torch.zeros(2, dtype=torch.float64)
+        if todo:
+            self.choice = self.names.goals[todo[0]]
+            d = torch.as_tensor(t["targets"][todo[0]] - t["ground_robot"], dtype=torch.float64)
+            v = d / max(float(d.norm()), 1e-9) * self.env.ground_speed
+        out[self.names.ground_action] = v
+        return out
+
+    def choose(self, frame, result):
+        return None
+
+
+POLICIES = {p.name: p for p in (Aicon, MaxGrad, TspPlanner, TspOptimum)}
+"""The policies by their command-line name."""
+
+
+def make_policy(name: str, names: SearchNames, env: SearchConfig, config: PolicyConfig = PolicyConfig()):
+    """The policy called ``name`` (one of :data:`POLICIES`)."""
+    if name not in POLICIES:
+        raise ValueError(f"unknown search policy '{name}': choose one of {sorted(POLICIES)}")
+    return POLICIES[name](names, env, config)
