@@ -67,6 +67,13 @@ class SearchConfig:
                      "drone_radius", "grid", "lidar_rays", "lidar_range", "obstacle_radius"):
             if getattr(self, name) <= 0:
                 problems.append(f"--{name.replace('_', '-')} must be > 0, got {getattr(self, name)}")
+        if self.targets >= 1 and self.separation > 0:
+            from wtfg.tasks.search.layout import max_separated
+
+            bound = max_separated(2.0, self.separation) - 1  # the ground robot keeps the separation too
+            if self.targets > bound:
+                problems.append(f"--targets {self.targets} do not fit: at most {bound} targets (and the ground "
+                                f"robot) keep --separation {self.separation} m apart in the 2 m arena")
         if self.grid_flip > 0.5:
             problems.append(f"--grid-flip must be <= 0.5, got {self.grid_flip}")
         if problems:
