@@ -2,9 +2,10 @@
 
 The giver approaches the object from above, closes, lifts, carries it sideways to a sampled handover
 point beside the reference wall and then towards the receiver; the receiver waits beside the wall
-on its side, then, once the object is at the handover point, both reduce the distance between the
-object's receiver grasp point and the receiver's end-effector; the receiver closes, the giver opens
-and retreats. Commands are world-frame Cartesian displacements (see :mod:`.controller`).
+on its side, then, once the object is at the handover point, the receiver moves above its grasp
+point and both reduce the distance between that grasp point and the receiver's end-effector (the
+receiver descends onto it, the giver nudges the object towards it); the receiver closes, the giver
+opens and retreats. Commands are world-frame Cartesian displacements (see :mod:`.controller`).
 """
 
 from __future__ import annotations
@@ -101,7 +102,7 @@ class ScriptedExpert:
         elif st.giver == "transfer":
             grip_g = 1.0
             # Both reduce the distance between the object's receiver grasp point and the receiver.
-            tgt_g = ee_g + 0.3 * (ee_r - gp_r)
+            tgt_g = ee_g + 0.3 * (ee_r - gp_r) if st.receiver in ("descend", "close") else ee_g
             if st.receiver == "hold":
                 st.giver, st.timer = "release", 0
         elif st.giver == "release":
@@ -115,9 +116,13 @@ class ScriptedExpert:
             tgt_r = wait_r
             if st.giver in ("transfer", "release", "retreat"):
                 st.receiver = "approach"
-        elif st.receiver == "approach":
+        elif st.receiver == "approach":  # above the grasp point first: the fingers straddle it from above
+            tgt_r = gp_r + [0, 0, 0.08]
+            if np.linalg.norm(tgt_r - ee_r) < 0.015:
+                st.receiver = "descend"
+        elif st.receiver == "descend":
             tgt_r = gp_r + [0, 0, -0.003]
-            if np.linalg.norm(tgt_r - ee_r) < 0.012:
+            if np.linalg.norm(tgt_r - ee_r) < 0.01:
                 st.receiver, st.timer = "close", 0
         elif st.receiver == "close":
             tgt_r, grip_r = gp_r + [0, 0, -0.003], 1.0
