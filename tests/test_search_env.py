@@ -6,6 +6,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+import torch
 from wtfg.tasks.search.env import GROUND, QUADROTOR, SearchConfig, SearchEnv, sample_layout
 from wtfg.tasks.search.grid import GridSpec, seen_cells
 from wtfg.tasks.search.layout import max_separated, place_points
@@ -13,8 +14,17 @@ from wtfg.tasks.search.lidar import Lidar
 from wtfg.tasks.search.world import Arena, PlanarWorld
 
 
-def _rollout(seed, steps=25, config=SearchConfig()):
-    env = SearchEnv(config)
+@pytest.fixture(autouse=True)
+def _one_torch_thread():
+    """Small per-step tensors: a second thread only contends on the shared 2-core machine (DESIGN.md)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _rollout(seed, steps=25):
+    env = SearchEnv(SearchConfig())
     obs, _ = env.reset(seed=seed)
     rng = np.random.default_rng(123)
     out = [np.concatenate([obs[QUADROTOR], obs[GROUND]])]
@@ -176,7 +186,7 @@ def test_rewards_collection_termination_and_truncation():
         env.step({})
     short = SearchEnv(dataclasses.replace(c, max_steps=3))
     short.reset(seed=5)
-    for k in range(3):
+    for _ in range(3):
         _, _, term, trunc, _ = short.step({})
     assert trunc[GROUND] and not term[GROUND] and short.finished
 
