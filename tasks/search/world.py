@@ -57,19 +57,20 @@ class PlanarWorld:
         self.arena, self.dt, self.substeps = arena, float(dt), int(substeps)
         self.space = pymunk.Space()
         self.space.gravity = (0.0, 0.0)
+        self.space.collision_slop = 1e-4  # pymunk's default (0.1) is meant for pixels; here units are metres
         self.robots: dict[str, object] = {}
         self.flyers: dict[str, object] = {}
         self.markers: dict[object, str] = {}
-        lo, hi = arena.low, arena.high
-        corners = [(lo, lo), (hi, lo), (hi, hi), (lo, hi)]
-        for a, b in zip(corners, corners[1:] + corners[:1]):
-            self.add_segment(a, b)
+        lo, hi, t = arena.low, arena.high, 0.25  # thick walls just outside the arena: nothing tunnels through
+        for a, b in (((lo - t, lo - t), (hi + t, lo - t)), ((hi + t, lo - t), (hi + t, hi + t)),
+                     ((hi + t, hi + t), (lo - t, hi + t)), ((lo - t, hi + t), (lo - t, lo - t))):
+            self.add_segment(a, b, radius=t)
 
     def _filter(self, category: int):
         return self._pm.ShapeFilter(categories=category)
 
     def add_segment(self, a, b, radius: float = 0.0):
-        """A static wall segment from ``a`` to ``b`` (solid: robots collide, LiDAR sees it)."""
+        """A static wall segment from ``a`` to ``b``, ``radius`` thick (solid: robots collide, LiDAR sees it)."""
         seg = self._pm.Segment(self.space.static_body, tuple(map(float, a)), tuple(map(float, b)), radius)
         seg.filter = self._filter(SOLID)
         seg.friction = 0.0
@@ -133,10 +134,7 @@ class PlanarWorld:
             body.velocity = (float(v[0]), float(v[1]))
             body.angular_velocity = 0.0
         h = self.dt / self.substeps
-        for _ in range(self.substeps):
-            for name, body in self.robots.items():  # velocity control: contacts do not leave momentum
-                v = np.asarray(velocities.get(name, np.zeros(2)), dtype=float)
-                body.velocity = (float(v[0]), float(v[1]))
+        for _ in range(self.substeps):  # the contacts take velocity away within the control period
             self.space.step(h)
         self._flyer_v = {}
         for name, p in self.flyers.items():
@@ -144,7 +142,7 @@ class PlanarWorld:
             new = self.arena.clamp(p + self.dt * v)
             self._flyer_v[name] = (new - p) / self.dt
             self.flyers[name] = new
-        for name, body in self.robots.items():  # a contact that tunnelled past a wall is put back
+        for body in self.robots.values():  # a contact that tunnelled past a wall is put back
             p = np.array([body.position.x, body.position.y])
             q = self.arena.clamp(p)
             if not np.array_equal(p, q):

@@ -1,0 +1,158 @@
+"""Search policies, the TSP solver and expert, the metric and `wtfg run search` end to end."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from wtfg.tasks.search.env import SearchConfig
+from wtfg.tasks.search.experiment import RunConfig, run_episode, run_search
+from wtfg.tasks.search.metrics import episode_metrics, task_efficiency
+from wtfg.tasks.search.policies import TspExpert
+from wtfg.tasks.search.tsp import enumerate_open_paths, path_length, shortest_open_path
+
+from wtfg.cli import main
+from wtfg.runlog import RunLogReader
+
+
+@pytest.fixture(autouse=True)
+def _one_torch_thread():
+    """Small per-step tensors: a second thread only contends on the shared 2-core machine (DESIGN.md)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.mark.parametrize("k", [1, 2, 3, 4, 5, 6, 7])
+def test_held_karp_is_optimal_against_exhaustive_enumeration(k):
+    rng = np.random.default_rng(k)
+    for _ in range(8):
+        pts, start = rng.uniform(-1, 1, (k, 2)), rng.uniform(-1, 1, 2)
+        order, length = shortest_open_path(start, pts)
+        best_order, best = enumerate_open_paths(start, pts)
+        assert sorted(order) == list(range(k))
+        assert length == pytest.approx(best, abs=1e-12)
+        assert path_length(start, pts, order) == pytest.approx(length, abs=1e-12)
+        assert path_length(start, pts, best_order) == pytest.approx(best, abs=1e-12)
+
+
+def test_tsp_on_a_line_and_degenerate_inputs():
+    order, length = shortest_open_path([0, 0], [[3, 0], [1, 0], [2, 0]])
+    assert order == (1, 2, 0) and length == pytest.approx(3.0)
+    assert shortest_open_path([0, 0], np.zeros((0, 2))) == ((), 0.0)
+    with pytest.raises(ValueError, match="too many"):
+        shortest_open_path([0, 0], np.zeros((17, 2)))
+
+
+def test_tsp_optimum_follows_the_optimal_tour_and_collects_in_its_order():
+    env = SearchConfig(targets=4, max_steps=400)
+    tr = run_episode("tsp-optimum", 3, env, keep=True)
+    first = tr.frames[0].ground_truth
+    order, _ = enumerate_open_paths(first["ground_robot"], first["targets"])
+    at = np.array(tr.metrics.collected_at)
+    assert (at >= 0).all()
+    assert tuple(np.argsort(at)) == order
+    # it drives the tour at full speed: the episode lasts the tour length over the speed, give or take contact
+    length = path_length(first["ground_robot"], first["targets"], order) - 4 * env.collect_distance
+    assert tr.metrics.all_found_at == pytest.approx(length / (env.ground_speed * env.dt), rel=0.1)
+
+
+def test_expert_labels_the_first_target_of_the_shortest_path_over_the_discovered_ones():
+    tr = run_episode("tsp-planner", 1, SearchConfig(targets=4, max_steps=120), keep=True)
+    from wtfg.tasks.search.graph import build_search_graph
+
+    names = build_search_graph(SearchConfig(targets=4))[1]
+    expert = TspExpert(names)
+    labelled = 0
+    for result, choice in zip(tr.results, tr.choices):
+        live = [g for g in names.goals if result.goal_available[g]]
+        label = expert.label(result)
+        assert label[names.drone_action] == names.map_goal
+        if not live:
+            assert label[names.ground_action] is None
+            continue
+        assert label[names.ground_action] == choice  # the planner follows the expert
+        idx = expert.path_labels(result)[names.ground_action]
+        assert result.paths.for_action(names.ground_action).paths[idx].goal == choice
+        if set(live) != set(expert._set or ()):
+            continue
+        rel = np.array([result.beliefs[names.relatives[names.goals.index(g)]].mean.numpy() for g in live])
+        if len(live) == len(expert._plan):  # a fresh plan: its first target is the enumerated optimum's
+            order, _ = enumerate_open_paths(np.zeros(2), rel)
+            assert live[order[0]] == expert._plan[0]
+            labelled += 1
+    assert labelled > 0
+
+
+def test_task_efficiency_and_metrics():
+    assert task_efficiency([10, 40, 20], 400) == pytest.approx(0.9)
+    assert task_efficiency([10, -1, 20], 400) == 0.0
+    m = episode_metrics([5, 100], 100, 400, 119.0)
+    assert (m.found, m.all_found_at, m.efficiency) == (2, 100, 0.75)
+    m = episode_metrics([5, -1], 400, 400, -30.0)
+    assert (m.found, m.all_found_at, m.efficiency) == (1, None, 0.0)
+    with pytest.raises(ValueError):
+        task_efficiency([1], 0)
+
+
+def test_wtfg_run_search_writes_summary_logs_and_plot(tmp_path, capsys):
+    out = tmp_path / "run"
+    rc = main(["run", "search", "--policy", "max-grad", "--episodes", "2", "--targets", "2", "--max-steps", "60",
+               "--seed", "4", "--out", str(out), "--quiet"])
+    assert rc == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["policy"] == "max-grad" and s["options"]["env"]["targets"] == 2 and s["options"]["run"]["seed"] == 4
+    assert [e["seed"] for e in s["episodes"]] == [4, 5]
+    effs = [e["efficiency"] for e in s["episodes"]]
+    assert s["aggregate"]["efficiency"]["mean"] == pytest.approx(np.mean(effs))
+    assert s["aggregate"]["efficiency"]["std"] == pytest.approx(np.std(effs))
+    assert (out / "episode.png").stat().st_size > 10_000
+    logs = sorted(out.glob("*.mcap"))
+    assert len(logs) == 2
+    reader = RunLogReader(logs[0])
+    assert reader.metadata["policy"] == "max-grad" and reader.metadata["seed"] == "4"
+    assert "/paths/ground_velocity" in reader.topics() and "/beliefs/rel_target_0" in reader.topics()
+    steps = {r.step for r in reader.records(["/goals/minimise_map_uncertainty"])}
+    assert len(steps) == s["episodes"][0]["steps"] + 1
+    assert "task efficiency" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("argv,what", [
+    (["--targets", "0"], "--targets must be >= 1"), (["--targets", "300"], "do not fit"),
+    (["--obstacles", "-2"], "--obstacles must be >= 0"), (["--episodes", "0"], "--episodes must be >= 1"),
+])
+def test_wtfg_run_search_rejects_impossible_options(tmp_path, capsys, argv, what):
+    assert main(["run", "search", "--out", str(tmp_path), "--quiet", *argv]) == 2
+    assert what in capsys.readouterr().err
+
+
+def test_unknown_policy_is_an_error(tmp_path):
+    with pytest.raises(SystemExit):
+        main(["run", "search", "--policy", "greedy", "--out", str(tmp_path)])
+    with pytest.raises(ValueError, match="unknown search policy"):
+        run_search(RunConfig(policy="greedy", episodes=1))
+
+
+def test_obstacle_episode_runs_and_keeps_the_robot_out_of_obstacles():
+    env = SearchConfig(targets=3, obstacles=3, max_steps=200)
+    tr = run_episode("max-grad", 0, env)
+    d = np.linalg.norm(tr.ground[:, None] - tr.obstacles[None], axis=2)
+    assert d.min() >= env.ground_radius + env.obstacle_radius - 0.02  # pymunk contacts, a little slop
+    assert tr.metrics.found >= 2
+
+
+@pytest.mark.slow
+def test_twenty_episodes_informed_methods_near_the_optimum():
+    """20 seeded episodes with 5 targets (the issue's comparison). Seen on 2026-12-14: see the report."""
+    env = SearchConfig(targets=5)
+    res = {p: run_search(RunConfig(policy=p, episodes=20, seed=100, log=False, plot=False), env)["aggregate"]
+           for p in ("tsp-optimum", "max-grad", "tsp-planner", "aicon")}
+    eff = {p: r["efficiency"]["mean"] for p, r in res.items()}
+    assert res["tsp-optimum"]["all_found_rate"] >= 0.95
+    assert res["max-grad"]["all_found_rate"] >= 0.9
+    assert eff["tsp-optimum"] >= max(eff["max-grad"], eff["tsp-planner"], eff["aicon"])
+    for p in ("max-grad", "tsp-planner"):
+        assert eff[p] >= 0.75 * eff["tsp-optimum"]
