@@ -57,7 +57,8 @@ def arm_candidates(result, arm: str) -> Candidates:
     """The :class:`Candidates` of ``arm`` from a graph step's ``result`` (needs its gradients)."""
     if result.paths is None:
         raise ValueError("candidate directions need the step's gradient paths: step the graph with gradients=True")
-    by_trace = {p.trace: (g, ok) for p, g, ok in zip(result.paths.paths, result.paths.gradients, result.paths.available)}
+    pg = result.paths
+    by_trace = {p.trace: (g, ok) for p, g, ok in zip(pg.paths, pg.gradients, pg.available)}
     gates = path_gates(result.beliefs, arm)
     grads, avail = [], []
     for i, (_, trace) in enumerate(REAL_PATHS[arm]):

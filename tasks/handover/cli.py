@@ -32,7 +32,8 @@ def _print_summary(prog: str, s: dict) -> None:
           "median (GTSAM + gradient paths + policy)")
     if "demos" in s:
         d = s["demos"]
-        print(f"  demos: {d['labelled_rows']} labelled arm-steps, soft-label residual median {d['label_residual_median']:.3f}, "
+        print(f"  demos: {d['labelled_rows']} labelled arm-steps, soft-label residual median "
+              f"{d['label_residual_median']:.3f}, "
               f"90th percentile {d['label_residual_p90']:.3f}; {d['file']}")
     for k, v in s["files"].items():
         if v:

@@ -32,7 +32,8 @@ class ControllerConfig:
 class HandoverController:
     """Stateful per-episode controller of both arms (see the module docstring)."""
 
-    def __init__(self, config: ControllerConfig = ControllerConfig()):
+    def __init__(self, config: ControllerConfig | None = None):
+        config = config or ControllerConfig()
         if not 0 <= config.smoothing < 1:
             raise ValueError(f"smoothing must lie in [0, 1), got {config.smoothing}")
         self.config = config

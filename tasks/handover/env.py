@@ -170,9 +170,10 @@ class HandoverEnv:
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": CONTROL_HZ}
 
-    def __init__(self, config: EnvConfig = EnvConfig()):
+    def __init__(self, config: EnvConfig | None = None):
         import gymnasium as gym
 
+        config = config or EnvConfig()
         if not 1 <= config.obstacles <= MAX_OBSTACLES:
             raise ValueError(f"--obstacles must be 1..{MAX_OBSTACLES}, got {config.obstacles}")
         if config.horizon < 1:

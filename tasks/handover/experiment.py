@@ -146,9 +146,10 @@ def _episodes(policy_kind: str, env_config: EnvConfig, run: RunConfig, out: Path
             if writer is not None:
                 files["logs"].append(str(writer.path))
             if i < run.plots:
-                title = f"{policy_kind}, seed {seed}: {'success' if rec['success'] else 'failure'} after {rec['steps']} steps"
-                files["plots"].append(str(plot_episode(rollout.frames, driver.info["scenario"], out / f"episode_{i:03d}.png",
-                                                       title)))
+                outcome = "success" if rec["success"] else "failure"
+                title = f"{policy_kind}, seed {seed}: {outcome} after {rec['steps']} steps"
+                png = plot_episode(rollout.frames, driver.info["scenario"], out / f"episode_{i:03d}.png", title)
+                files["plots"].append(str(png))
                 if env_config.render_offscreen:
                     files["snapshots"].append(str(save_snapshot(env.render(), out / f"episode_{i:03d}_snapshot.png")))
             if on_episode is not None:

@@ -72,13 +72,13 @@ def avoid_cost(margin: float, softness: float):
     return cost
 
 
-def build_graph(config: GraphConfig = GraphConfig(), object_kind: str = "hammer") -> Graph:
+def build_graph(config: GraphConfig | None = None, object_kind: str = "hammer") -> Graph:
     """The handover graph builder (call ``.build()``); ``object_kind`` sets the grasp offsets."""
     from wtfg.factors import DirectMeasurement, Displacement, LikelihoodFromDistance, SwitchedCoupling
     from wtfg.factors.grasp import GraspLikelihood, GraspPointDistance
     from wtfg.factors.obstacles import SmoothedBoxDistance
 
-    c = config
+    c = config or GraphConfig()
     offsets = object_spec(object_kind).grasp_offsets
     g = Graph()
     g.add(Sensor("object_pos", 3, c.object_sensor_std**2), Sensor("obstacles", 6 * MAX_OBSTACLES, 1e-8))

@@ -37,8 +37,8 @@ class StepRecord:
 class AiconPolicy:
     """AICON's steepest path per arm through the handover controller."""
 
-    def __init__(self, controller: ControllerConfig = ControllerConfig()):
-        self.controller = HandoverController(controller)
+    def __init__(self, controller: ControllerConfig | None = None):
+        self.controller = HandoverController(controller or ControllerConfig())
         self.records: list[StepRecord] = []
 
     def reset(self, scenario=None, seed: int | None = None) -> None:
