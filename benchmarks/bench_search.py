@@ -1,0 +1,147 @@
+"""Speed of the search task: env steps/s per policy, graph step time vs targets, map layouts.
+
+Run ``python benchmarks/bench_search.py`` (a few minutes on a 2-core machine) or see ``--help``.
+Timings are taken with ``torch.set_num_threads(1)`` (small tensors: a second thread only
+contends) and, on the development machine, on 2 cores shared with other work: compare rows of
+one invocation, and rerun before trusting a difference under ~20 %.
+
+Tables:
+
+1. **env steps/s per policy** — whole closed-loop episodes (env + graph + gradient paths +
+   policy), ``--episodes`` seeded episodes with ``--targets`` targets, and the bare environment
+   under random actions (no graph) for reference.
+2. **graph step vs targets** — one recorded Max-Grad episode per target count is replayed into
+   two fresh graphs in lockstep: median ms of ``step(gradients=False)`` (GTSAM estimation) and of
+   ``step(gradients=True)`` (estimation + torch twin + path gradients); the difference is the
+   cost of the paths. The per-target increments show whether the cost grows linearly.
+3. **occupancy map layouts** — the quadrotor's localisation + mapping alone, with the ``G²``
+   cells split into estimators of ``block_cells`` cells (1: one estimator per cell; ``G²``: one
+   estimator for the whole grid): median ms of the estimation per step.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+
+
+def _median_ms(xs) -> float:
+    return 1e3 * float(np.median(xs))
+
+
+def env_rates(targets: int, episodes: int, seed: int) -> list[tuple[str, float, float]]:
+    from wtfg.tasks.search.env import GROUND, QUADROTOR, SearchConfig, SearchEnv
+    from wtfg.tasks.search.experiment import _build, run_episode
+    from wtfg.tasks.search.graph import GraphConfig
+    from wtfg.tasks.search.policies import POLICIES
+
+    env = SearchConfig(targets=targets)
+    rows = []
+    for name in POLICIES:
+        built = _build(env, GraphConfig())
+        steps, t0, eff = 0, time.perf_counter(), []
+        for k in range(episodes):
+            tr = run_episode(name, seed + k, env, built=built)
+            steps += tr.metrics.steps
+            eff.append(tr.metrics.efficiency)
+        rows.append((name, steps / (time.perf_counter() - t0), float(np.mean(eff))))
+    e = SearchEnv(env)
+    rng = np.random.default_rng(seed)
+    e.reset(seed=seed)
+    n, t0 = 0, time.perf_counter()
+    while n < 2000:
+        if e.finished:
+            e.reset()
+        e.step({QUADROTOR: rng.uniform(-0.6, 0.6, 2), GROUND: rng.uniform(-0.3, 0.3, 2)})
+        n += 1
+    rows.append(("env only (random actions)", n / (time.perf_counter() - t0), float("nan")))
+    return rows
+
+
+def graph_costs(target_counts, steps: int, seed: int):
+    from wtfg.tasks.search.env import SearchConfig
+    from wtfg.tasks.search.experiment import run_episode
+    from wtfg.tasks.search.graph import build_search_graph
+
+    rows = []
+    for M in target_counts:
+        env = SearchConfig(targets=M, max_steps=steps)
+        tr = run_episode("max-grad", seed, env, keep=True)
+        a, b = (build_search_graph(env)[0].build() for _ in range(2))
+        est, full = [], []
+        for f in tr.frames:
+            t0 = time.perf_counter()
+            a.step(f.measurements, f.actions, gradients=False)
+            t1 = time.perf_counter()
+            b.step(f.measurements, f.actions, gradients=True)
+            t2 = time.perf_counter()
+            est.append(t1 - t0)
+            full.append(t2 - t1)
+        rows.append((M, len(a.estimators), len(b.paths), len(tr.frames), _median_ms(est), _median_ms(full)))
+    return rows
+
+
+def map_layouts(blocks, steps: int, seed: int):
+    from wtfg.tasks.search import builders
+    from wtfg.tasks.search.env import SearchConfig
+    from wtfg.tasks.search.experiment import run_episode
+
+    from wtfg.graph import Graph
+
+    env = SearchConfig(targets=3, max_steps=steps)
+    frames = run_episode("max-grad", seed, env, keep=True).frames
+    rows = []
+    for bc in blocks:
+        g = Graph()
+        builders.add_localisation(g, "drone", action="drone_velocity", sensor="drone_position", dt=env.dt,
+                                  speed=env.drone_speed, sensor_std=env.sensor_noise)
+        builders.add_occupancy_mapping(g, position="drone", action="drone_velocity", dt=env.dt, low=-1.0, high=1.0,
+                                       size=env.grid, reach=env.drone_radius, block_cells=bc)
+        world = g.build()
+        keep = {"drone_position", "map_seen", "map_values"}
+        times = []
+        for f in frames:
+            z = {k: v for k, v in f.measurements.items() if k in keep}
+            u = {k: v for k, v in f.actions.items() if k == "drone_velocity"}
+            t0 = time.perf_counter()
+            world.step(z, u, gradients=False)
+            times.append(time.perf_counter() - t0)
+        rows.append((bc, len(world.estimators) - 2, _median_ms(times)))
+    return rows
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--targets", type=int, default=5, help="targets for the per-policy table (default: %(default)s)")
+    p.add_argument("--episodes", type=int, default=3, help="episodes per policy (default: %(default)s)")
+    p.add_argument("--sizes", type=int, nargs="+", default=[2, 5, 10], help="target counts (default: 2 5 10)")
+    p.add_argument("--steps", type=int, default=150, help="steps per recorded episode (default: %(default)s)")
+    p.add_argument("--blocks", type=int, nargs="+", default=[1, 10, 25, 50, 100],
+                   help="cells per occupancy estimator (default: 1 10 25 50 100)")
+    p.add_argument("--seed", type=int, default=0)
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+    print("search benchmarks (torch 1 thread; timings on a shared 2-core machine vary by up to ~20 %)\n")
+    print(f"1. closed-loop env steps/s, {args.targets} targets, {args.episodes} episodes per policy")
+    print(f"   {'policy':<28}{'steps/s':>10}{'efficiency':>12}")
+    for name, rate, eff in env_rates(args.targets, args.episodes, args.seed):
+        print(f"   {name:<28}{rate:>10.1f}{eff:>12.3f}")
+    print(f"\n2. graph step vs targets (median over one recorded Max-Grad episode of <= {args.steps} steps)")
+    print(f"   {'targets':>7}{'estimators':>11}{'paths':>7}{'steps':>7}{'estimation ms':>15}{'+paths ms':>11}"
+          f"{'total ms':>10}{'Δ total/target':>16}")
+    prev = None
+    for M, E, P, S, est, full in graph_costs(args.sizes, args.steps, args.seed):
+        slope = "" if prev is None else f"{(full - prev[1]) / (M - prev[0]):.2f}"
+        print(f"   {M:>7}{E:>11}{P:>7}{S:>7}{est:>15.2f}{full - est:>11.2f}{full:>10.2f}{slope:>16}")
+        prev = (M, full)
+    print(f"\n3. occupancy map layouts ({10 * 10} cells): drone localisation + mapping, estimation only")
+    print(f"   {'cells/estimator':>15}{'estimators':>11}{'ms/step':>9}")
+    for bc, n, ms in map_layouts(args.blocks, args.steps, args.seed):
+        print(f"   {bc:>15}{n:>11}{ms:>9.2f}")
+
+
+if __name__ == "__main__":
+    main()
