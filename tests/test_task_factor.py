@@ -1,0 +1,246 @@
+"""The task factor: modulator invariances, per-robot GAE and PPO loss on known numbers, training, checkpoints."""
+
+from __future__ import annotations
+
+import csv
+
+import pytest
+import torch
+
+from wtfg.checkpoint import load_checkpoint, save_checkpoint
+from wtfg.modulator import (
+    ArmSelector,
+    JointSelector,
+    ModulatorInput,
+    PathModulator,
+    robot_ids,
+    soft_label_cross_entropy,
+)
+from wtfg.ppo import PPO, CentralCritic, PPOConfig, clipped_surrogate, normalize_advantages, pad_inputs, per_robot_gae
+from wtfg.training import train
+
+
+def _input(B=2, N=3, P=4, Fr=5, C=6, Fp=2, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return ModulatorInput(torch.randn(B, N, Fr, generator=g), torch.randn(B, C, generator=g),
+                          torch.randn(B, N, P, Fp, generator=g), torch.ones(B, N, dtype=torch.bool),
+                          torch.ones(B, N, P, dtype=torch.bool))
+
+
+def _model(head="selector", seed=0):
+    torch.manual_seed(seed)
+    return PathModulator(5, 6, 2, head=head).eval()
+
+
+def _scores(model, inp):
+    h, e = model.embed(inp)
+    select, gain = model.head.distributions(h, e, inp.path_mask)
+    return select.logits, gain.mean
+
+
+def test_permuting_robots_permutes_the_outputs():
+    model, inp = _model(), _input()
+    perm = torch.tensor([2, 0, 1])
+    permuted = ModulatorInput(inp.robots[:, perm], inp.context, inp.paths[:, perm], inp.robot_mask[:, perm],
+                              inp.path_mask[:, perm])
+    logits, gain = _scores(model, inp)
+    logits_p, gain_p = _scores(model, permuted)
+    assert torch.allclose(logits[:, perm], logits_p, atol=1e-5)
+    assert torch.allclose(gain[:, perm], gain_p, atol=1e-5)
+    assert not torch.allclose(logits[:, 0], logits[:, 1], atol=1e-3)  # robots are told apart
+
+
+def test_permuting_paths_permutes_the_path_scores():
+    model, inp = _model(), _input()
+    perm = torch.tensor([3, 1, 0, 2])
+    permuted = ModulatorInput(inp.robots, inp.context, inp.paths[:, :, perm], inp.robot_mask, inp.path_mask[:, :, perm])
+    logits, gain = _scores(model, inp)
+    logits_p, gain_p = _scores(model, permuted)
+    assert torch.allclose(logits[:, :, perm], logits_p, atol=1e-5)
+    assert torch.allclose(gain, gain_p, atol=1e-5)
+
+
+def test_inactive_robot_slots_and_unavailable_paths_change_nothing():
+    model, inp = _model(), _input()
+    logits, gain = _scores(model, inp)
+    padded = pad_inputs([inp.index(slice(0, 1)), _input(B=1, N=4, P=5, seed=9)])
+    # row 0 of `padded` is inp's first row with a 4th (inactive) robot and a 5th (unavailable) path
+    assert padded.robots.shape[1] == 4 and not padded.robot_mask[0, 3] and not padded.path_mask[0, 0, 4]
+    padded.robots[0, 3] = 123.0  # whatever an inactive slot holds is ignored
+    padded.paths[0, :, 4] = -50.0
+    logits_p, gain_p = _scores(model, padded)
+    assert torch.allclose(logits_p[0, :3, :4], logits[0], atol=1e-5)
+    assert torch.allclose(gain_p[0, :3], gain[0], atol=1e-5)
+    d = model(padded, greedy=True)
+    assert d.selection[0, 3] == -1 and d.log_prob[0, 3] == 0  # an inactive robot does not act
+    assert (d.selection[0, :3] < 4).all()  # the unavailable path is never chosen
+
+
+def test_masked_paths_are_never_sampled():
+    model, inp = _model(), _input(B=64, N=2, P=4)
+    inp.path_mask[:, :, 1:3] = False
+    d = model(inp, generator=torch.Generator().manual_seed(1))
+    assert set(d.selection.unique().tolist()) <= {0, 3}
+    re = model(inp, action=d.action)  # evaluating the taken action reproduces its log-probability
+    assert torch.allclose(re.log_prob, d.log_prob, atol=1e-5)
+
+
+def test_admissible_head_gives_simplex_weights_and_spd_preconditioners():
+    model, inp = _model("admissible"), _input()
+    inp.path_mask[0, 0, 2] = False
+    d = model(inp, greedy=True)
+    assert torch.allclose(d.kappa.sum(-1), torch.ones(2, 3), atol=1e-6) and (d.kappa >= 0).all()
+    assert d.kappa[0, 0, 2] == 0
+    assert torch.allclose(d.xi, d.xi.transpose(-1, -2), atol=1e-6)
+    assert (torch.linalg.eigvalsh(d.xi) > 0).all()
+    assert torch.allclose(model(inp, greedy=True).action, d.action)  # greedy is deterministic
+    assert torch.allclose(model(inp, action=d.action).log_prob, d.log_prob, atol=1e-5)
+
+
+def test_robot_ids_are_a_permutation_of_the_normalised_indices():
+    ids = robot_ids(4, torch.Generator().manual_seed(0))
+    assert sorted(ids.tolist()) == pytest.approx([1 / 8, 3 / 8, 5 / 8, 7 / 8])
+
+
+def test_per_robot_gae_equals_a_hand_computation():
+    gamma, lam = 0.9, 0.8
+    R = torch.tensor([[1.0, 0.0], [0.0, 2.0], [3.0, 1.0]])
+    V = torch.tensor([0.5, 1.0, 1.5, 9.0])  # V(s^3) is never used: the episode ends at t = 2
+    done = torch.tensor([0.0, 0.0, 1.0])
+    mask = torch.tensor([[True, True], [True, True], [True, False]])
+    adv, targets = per_robot_gae(R, V, done, mask, gamma, lam)
+    # robot 0: δ = 1 + .9·1 − .5 = 1.4; 0 + .9·1.5 − 1 = .35; 3 − 1.5 = 1.5
+    a0_2 = 1.5
+    a0_1 = 0.35 + gamma * lam * a0_2
+    a0_0 = 1.4 + gamma * lam * a0_1
+    # robot 1: δ = 0 + .9 − .5 = .4; 2 + 1.35 − 1 = 2.35; 1 − 1.5 = −.5 (masked at t = 2 but it still flows back)
+    a1_2 = -0.5
+    a1_1 = 2.35 + gamma * lam * a1_2
+    a1_0 = 0.4 + gamma * lam * a1_1
+    expected = torch.tensor([[a0_0, a1_0], [a0_1, a1_1], [a0_2, 0.0]])
+    assert torch.allclose(adv, expected, atol=1e-6)
+    expected_targets = torch.tensor([(a0_0 + a1_0) / 2 + 0.5, (a0_1 + a1_1) / 2 + 1.0, a0_2 + 1.5])
+    assert torch.allclose(targets, expected_targets, atol=1e-6)
+
+
+def test_clipped_surrogate_on_known_numbers():
+    import math
+
+    old = torch.zeros(2, 2)
+    new = torch.log(torch.tensor([[1.5, 0.5], [1.1, 2.0]]))
+    adv = torch.tensor([[1.0, -1.0], [2.0, 3.0]])
+    mask = torch.tensor([[True, True], [True, False]])
+    # row 0: min(1.5, 1.2)·1 = 1.2; min(−.5, −.8) = −.8 → 0.4. row 1: min(2.2, 2.2) = 2.2, robot 1 masked
+    expected = -(0.4 + 2.2) / 2
+    assert math.isclose(float(clipped_surrogate(new, old, adv, mask, 0.2)), expected, rel_tol=1e-6)
+
+
+def test_advantage_normalisation_ignores_inactive_slots():
+    adv = torch.tensor([[1.0, 100.0], [3.0, -7.0]])
+    mask = torch.tensor([[True, False], [True, True]])
+    out = normalize_advantages(adv, mask)
+    assert out[0, 1] == 0
+    vals = out[mask]
+    assert abs(float(vals.mean())) < 1e-6 and abs(float(vals.var(unbiased=False)) - 1) < 1e-4
+
+
+class ToyPaths:
+    """Teams of 1–3 robots, 2–4 paths each; a robot earns 1 for picking the path with the largest first feature."""
+
+    steps = 4
+
+    def reset(self, seed):
+        self.g = torch.Generator().manual_seed(seed)
+        self.N = int(torch.randint(1, 4, (1,), generator=self.g))
+        self.P = int(torch.randint(2, 5, (1,), generator=self.g))
+        self.t = 0
+        return self._obs()
+
+    def _obs(self):
+        self.paths = torch.randn(1, self.N, self.P, 2, generator=self.g)
+        return ModulatorInput(torch.randn(1, self.N, 3, generator=self.g), torch.zeros(1, 2), self.paths,
+                              torch.ones(1, self.N, dtype=torch.bool), torch.ones(1, self.N, self.P, dtype=torch.bool))
+
+    def step(self, decision):
+        best = self.paths[0, :, :, 0].argmax(-1)
+        reward = (decision.selection[0] == best).float()
+        self.t += 1
+        return self._obs(), reward, self.t >= self.steps, {}
+
+
+def _ppo(seed=0, frames=200):
+    torch.manual_seed(seed)
+    policy = PathModulator(3, 2, 2, gain=False)
+    critic = CentralCritic(3, 2, 2)
+    cfg = PPOConfig(lr_policy=3e-3, lr_critic=3e-3, frames_per_batch=frames, minibatch=100, epochs=4)
+    return PPO(policy, critic, cfg)
+
+
+def _greedy_success(policy, episodes=40):
+    env, hits, total = ToyPaths(), 0.0, 0
+    with torch.no_grad():
+        for s in range(10_000, 10_000 + episodes):
+            inp, done = env.reset(s), False
+            while not done:
+                d = policy(inp, greedy=True)
+                inp, r, done, _ = env.step(d)
+                hits, total = hits + float(r.sum()), total + r.numel()
+    return hits / total
+
+
+def test_ppo_learns_the_toy_selection_task(tmp_path):
+    ppo = _ppo()
+    before = _greedy_success(ppo.policy)
+    curve = train(ppo, ToyPaths(), 6, tmp_path, seed=0)
+    after = _greedy_success(ppo.policy)
+    assert before < 0.5 and after > 0.8, (before, after)
+    assert float(curve[-1]["mean_return"]) > float(curve[0]["mean_return"])
+    assert (tmp_path / "curve.csv").is_file() and (tmp_path / "curve.png").is_file()
+
+
+def test_interrupted_training_resumes_to_the_same_result(tmp_path):
+    straight = train(_ppo(frames=24), ToyPaths(), 4, tmp_path / "a", seed=3)
+    train(_ppo(frames=24), ToyPaths(), 4, tmp_path / "b", seed=3, stop=lambda it: it == 2)  # interrupted after 2
+    with open(tmp_path / "b" / "curve.csv") as f:
+        assert len(list(csv.DictReader(f))) == 2
+    resumed_ppo = _ppo(seed=99, frames=24)  # fresh weights: everything must come from the checkpoint
+    resumed = train(resumed_ppo, ToyPaths(), 4, tmp_path / "b", seed=3)
+    assert len(resumed) == 4
+    for a, b in zip(straight, resumed):
+        assert float(a["mean_return"]) == pytest.approx(float(b["mean_return"]), abs=1e-9)
+        assert float(a["policy_loss"]) == pytest.approx(float(b["policy_loss"]), rel=1e-5, abs=1e-7)
+
+
+def test_checkpoints_round_trip_and_reject_a_damaged_file(tmp_path):
+    ppo = _ppo()
+    path = save_checkpoint(tmp_path / "c.pt", {"ppo": ppo.state_dict(), "iteration": 7})
+    other = _ppo(seed=5)
+    other.load_state_dict(load_checkpoint(path)["ppo"])
+    for p, q in zip(ppo.policy.parameters(), other.policy.parameters()):
+        assert torch.equal(p, q)
+    path.write_bytes(path.read_bytes()[:100])
+    with pytest.raises(ValueError, match="not a readable wtfg checkpoint"):
+        load_checkpoint(path)
+    assert not (tmp_path / "c.pt.tmp").exists()
+
+
+def test_handover_selectors_respect_the_validity_mask_and_fit_soft_labels():
+    torch.manual_seed(0)
+    feats = torch.randn(32, 2, 10)
+    mask = torch.ones(32, 2, 7, dtype=torch.bool)
+    mask[:, :, 4:] = False
+    joint = JointSelector(10)
+    choice = joint(feats, mask).sample()
+    assert choice.shape == (32, 2) and (choice < 4).all()
+    arm = ArmSelector(10)
+    labels = torch.zeros(32, 2, 7)
+    labels[..., 0], labels[..., 2] = 0.7, 0.3
+    opt = torch.optim.Adam(arm.parameters(), lr=1e-2)
+    for _ in range(200):
+        loss = soft_label_cross_entropy(arm(feats, mask), labels)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    probs = arm(feats, mask).exp()
+    assert torch.allclose(probs[..., 0], torch.full((32, 2), 0.7), atol=0.05)
+    assert (probs[..., 4:] < 1e-6).all()

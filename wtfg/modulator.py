@@ -1,0 +1,284 @@
+"""The task factor: small policies that choose and scale the gradient paths of an AICON graph.
+
+* :class:`PathModulator` — the 2-D tasks' modulator (paper appendix B.1): per-robot features,
+  a robot branch, a context branch, fusion, one self-attention layer over the robots with a
+  key-padding mask for inactive slots, and a head. Every path is scored by the same network from
+  the robot's embedding and that path's features, so the model is permutation-invariant over
+  robots *and* paths and one model serves any team size and number of targets. (The paper's
+  selector is an MLP with one output per target; scoring each path with shared weights is the
+  count-invariant form of it.)
+* Heads: :class:`SelectorGainHead` — a categorical choice of one path (sampled when training,
+  greedy when evaluating; the paper's ``OneHotCategorical``, here with indices) and a gain
+  ``κ_r = κ_base + Δκ_r`` with ``Δκ_r ~ N(loc, softplus(raw)²)``; :class:`AdmissibleHead` — the
+  general law of eq. ``policy``: ``κ = softmax(z_κ)`` over the paths and ``Ξ = Exp(sym z_Ξ)``,
+  with Gaussian exploration on ``(z_κ, z_Ξ)`` when it is trained by reinforcement.
+* The handover selectors of appendix B.2: :class:`JointSelector` (RL: both arms' features
+  flattened, MLP of width 64, one categorical per arm over the candidates) and
+  :class:`ArmSelector` (LD: per-arm MLP of width 32, masked softmax, shared by both arms).
+
+Batched inputs are :class:`ModulatorInput`; every mask is ``True`` where a slot is real/valid.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+from torch.distributions import Categorical, Normal
+
+from wtfg.rules import simplex, spd
+
+NEG = -1e9  # logit of an invalid choice: finite, so rows with nothing valid stay NaN-free
+
+
+def mlp(sizes: list[int], activation=nn.ReLU) -> nn.Sequential:
+    """Linear layers of ``sizes`` with ``activation`` between them (none after the last)."""
+    layers: list[nn.Module] = []
+    for i in range(len(sizes) - 1):
+        layers.append(nn.Linear(sizes[i], sizes[i + 1]))
+        if i < len(sizes) - 2:
+            layers.append(activation())
+    return nn.Sequential(*layers)
+
+
+def robot_ids(n: int, generator: torch.Generator | None = None) -> torch.Tensor:
+    """The normalised identifiers ``(2r + 1) / 2n`` of ``n`` robots, randomly permuted (one episode's)."""
+    ids = (2 * torch.arange(n, dtype=torch.float32) + 1) / (2 * n)
+    return ids[torch.randperm(n, generator=generator)]
+
+
+@dataclass
+class ModulatorInput:
+    """One batch of per-robot observations.
+
+    Attributes:
+        robots: ``(B, N, F_r)`` per-robot features (identifier, proprioception, teammates).
+        context: ``(B, C)`` shared task context.
+        paths: ``(B, N, P, F_p)`` per-robot features of each gradient path (e.g. the first two
+            components of ``∇^p_a g``).
+        robot_mask: ``(B, N)`` active robot slots.
+        path_mask: ``(B, N, P)`` available paths.
+    """
+
+    robots: torch.Tensor
+    context: torch.Tensor
+    paths: torch.Tensor
+    robot_mask: torch.Tensor
+    path_mask: torch.Tensor
+
+    def __post_init__(self):
+        B, N = self.robots.shape[:2]
+        P = self.paths.shape[2]
+        shapes = {"context": (self.context.shape[0],), "paths": self.paths.shape[:2],
+                  "robot_mask": self.robot_mask.shape, "path_mask": self.path_mask.shape}
+        want = {"context": (B,), "paths": (B, N), "robot_mask": (B, N), "path_mask": (B, N, P)}
+        for k, v in shapes.items():
+            if tuple(v) != want[k]:
+                raise ValueError(f"ModulatorInput: {k} has shape {tuple(v)}, expected {want[k]} "
+                                 f"(robots is {tuple(self.robots.shape)}, paths {tuple(self.paths.shape)})")
+        if self.robot_mask.dtype != torch.bool or self.path_mask.dtype != torch.bool:
+            raise ValueError("ModulatorInput: robot_mask and path_mask must be bool tensors")
+        if not bool(self.robot_mask.any(dim=1).all()):
+            raise ValueError("ModulatorInput: every batch row needs at least one active robot")
+        for k in ("robots", "context", "paths"):
+            if not bool(torch.isfinite(getattr(self, k)).all()):
+                raise ValueError(f"ModulatorInput: {k} contains NaN or inf")
+
+    @property
+    def acting(self) -> torch.Tensor:
+        """``(B, N)`` robots that are active and have at least one available path."""
+        return self.robot_mask & self.path_mask.any(dim=2)
+
+    def index(self, i) -> ModulatorInput:
+        """The rows ``i`` of the batch."""
+        return ModulatorInput(self.robots[i], self.context[i], self.paths[i], self.robot_mask[i], self.path_mask[i])
+
+
+@dataclass
+class Decision:
+    """What a modulator head decided, per robot.
+
+    Attributes:
+        action: ``(B, N, A)`` the sampled raw action (selector: index and ``Δκ``; admissible: ``z``).
+        log_prob: ``(B, N)`` its log-probability (0 where the robot does not act).
+        entropy: ``(B, N)``.
+        selection: ``(B, N)`` chosen path (selector head; ``-1`` where the robot does not act).
+        gain: ``(B, N)`` ``κ_r`` (selector head).
+        kappa: ``(B, N, P)`` path weights (admissible head).
+        xi: ``(B, N, d, d)`` preconditioner (admissible head).
+    """
+
+    action: torch.Tensor
+    log_prob: torch.Tensor
+    entropy: torch.Tensor
+    selection: torch.Tensor | None = None
+    gain: torch.Tensor | None = None
+    kappa: torch.Tensor | None = None
+    xi: torch.Tensor | None = None
+
+
+class SelectorGainHead(nn.Module):
+    """Path selector (categorical over the available paths) and gain ``κ_base + Δκ``.
+
+    ``action[..., 0]`` is the path index (as a float), ``action[..., 1]`` the gain offset ``Δκ``.
+    """
+
+    def __init__(self, hidden: int, path_embedding: int, *, kappa_base: float = 100.0, gain: bool = True):
+        super().__init__()
+        self.kappa_base, self.has_gain = float(kappa_base), gain
+        self.score = mlp([hidden + path_embedding, 64, 1], nn.Tanh)
+        self.gain = mlp([hidden, 64, 2], nn.Tanh)
+
+    def distributions(self, h, e, path_mask):
+        """``Categorical`` over paths and ``Normal`` over ``Δκ`` per robot."""
+        P = e.shape[2]
+        joint = torch.cat((h.unsqueeze(2).expand(-1, -1, P, -1), e), dim=-1)
+        logits = self.score(joint).squeeze(-1).masked_fill(~path_mask, NEG)
+        loc, raw = self.gain(h).unbind(-1)
+        return Categorical(logits=logits), Normal(loc, nn.functional.softplus(raw) + 1e-4)
+
+    def decide(self, h, e, inp: ModulatorInput, *, greedy: bool, generator=None, action=None) -> Decision:
+        select, gain = self.distributions(h, e, inp.path_mask)
+        if action is None:
+            if greedy:
+                index, delta = select.probs.argmax(-1), gain.mean
+            else:
+                probs = select.probs
+                index = torch.multinomial(probs.flatten(0, 1), 1, generator=generator).view(probs.shape[:2])
+                delta = gain.mean + gain.stddev * torch.randn(gain.mean.shape, generator=generator)
+            action = torch.stack((index.to(delta.dtype), delta), dim=-1)
+        index, delta = action[..., 0].long(), action[..., 1]
+        acting = inp.acting
+        log_prob = select.log_prob(index.clamp(min=0))
+        entropy = select.entropy()
+        if self.has_gain:
+            log_prob, entropy = log_prob + gain.log_prob(delta), entropy + gain.entropy()
+        zero = torch.zeros_like(log_prob)
+        return Decision(action=action, log_prob=torch.where(acting, log_prob, zero),
+                        entropy=torch.where(acting, entropy, zero), selection=torch.where(acting, index, -1),
+                        gain=self.kappa_base + (delta if self.has_gain else torch.zeros_like(delta)))
+
+
+class AdmissibleHead(nn.Module):
+    """The general task-factor law: ``κ = softmax(z_κ)`` over the available paths, ``Ξ = Exp(sym z_Ξ)``.
+
+    For reinforcement learning the raw outputs ``z = (z_κ, vec z_Ξ)`` are the action, explored
+    with a learned state-independent Gaussian; ``greedy`` returns the mean. The action is padded
+    to ``P_max + d²`` per robot: path scores first, then the ``d × d`` matrix.
+    """
+
+    def __init__(self, hidden: int, path_embedding: int, action_dim: int, *, init_std: float = 0.3):
+        super().__init__()
+        self.d = int(action_dim)
+        self.score = mlp([hidden + path_embedding, 64, 1], nn.Tanh)
+        self.matrix = mlp([hidden, 64, self.d * self.d], nn.Tanh)
+        self.log_std = nn.Parameter(torch.full((2,), math.log(init_std)))  # (paths, matrix)
+
+    def decide(self, h, e, inp: ModulatorInput, *, greedy: bool, generator=None, action=None) -> Decision:
+        P = e.shape[2]
+        joint = torch.cat((h.unsqueeze(2).expand(-1, -1, P, -1), e), dim=-1)
+        mean = torch.cat((self.score(joint).squeeze(-1), self.matrix(h)), dim=-1)
+        std = torch.cat((self.log_std[0].exp().expand(P), self.log_std[1].exp().expand(self.d * self.d)))
+        dist = Normal(mean, std)
+        if action is None:
+            action = mean if greedy else mean + std * torch.randn(mean.shape, generator=generator)
+        valid = torch.cat((inp.path_mask, torch.ones(*inp.path_mask.shape[:2], self.d * self.d, dtype=torch.bool)), -1)
+        log_prob = (dist.log_prob(action) * valid).sum(-1)
+        entropy = (dist.entropy() * valid).sum(-1)
+        acting = inp.acting
+        zero = torch.zeros_like(log_prob)
+        kappa = simplex(action[..., :P], inp.path_mask)
+        xi = spd(action[..., P:].reshape(*action.shape[:2], self.d, self.d))
+        return Decision(action=action, log_prob=torch.where(acting, log_prob, zero),
+                        entropy=torch.where(acting, entropy, zero), kappa=kappa, xi=xi)
+
+
+class PathModulator(nn.Module):
+    """The 2-D tasks' modulator (appendix B.1), permutation-invariant over robots and paths.
+
+    Args:
+        robot_features: ``F_r``; context_features: ``C``; path_features: ``F_p``.
+        head: ``"selector"`` (path choice + gain, the paper's) or ``"admissible"`` (κ, Ξ).
+        action_dim: the action's dimension (admissible head only).
+        kappa_base: the task's base gain (selector head).
+        gain: learn the gain offset (``False``: the gain is ``kappa_base``).
+    """
+
+    def __init__(self, robot_features: int, context_features: int, path_features: int, *,
+                 head: str = "selector", action_dim: int = 2, kappa_base: float = 100.0, gain: bool = True,
+                 hidden: int = 128, path_embedding: int = 32):
+        super().__init__()
+        self.path_encoder = mlp([path_features, path_embedding, path_embedding])
+        self.robot_branch = mlp([robot_features + path_embedding, 64, 64])
+        self.context_branch = mlp([context_features, 128, 64])
+        self.fusion = nn.Linear(128, hidden)
+        self.attention = nn.TransformerEncoderLayer(hidden, nhead=4, dim_feedforward=256, dropout=0.0,
+                                                    batch_first=True)
+        if head == "selector":
+            self.head = SelectorGainHead(hidden, path_embedding, kappa_base=kappa_base, gain=gain)
+        elif head == "admissible":
+            self.head = AdmissibleHead(hidden, path_embedding, action_dim)
+        else:
+            raise ValueError(f"PathModulator: head must be 'selector' or 'admissible', got {head!r}")
+
+    def embed(self, inp: ModulatorInput) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-robot embeddings ``(B, N, H)`` after attention, and path embeddings ``(B, N, P, E)``."""
+        e = self.path_encoder(inp.paths)
+        m = inp.path_mask.unsqueeze(-1).to(e.dtype)
+        pooled = (e * m).sum(2) / m.sum(2).clamp(min=1.0)
+        r = self.robot_branch(torch.cat((inp.robots, pooled), dim=-1))
+        c = self.context_branch(inp.context).unsqueeze(1).expand(-1, r.shape[1], -1)
+        h = self.fusion(torch.cat((r, c), dim=-1))
+        h = self.attention(h, src_key_padding_mask=~inp.robot_mask)
+        return h, e
+
+    def forward(self, inp: ModulatorInput, *, greedy: bool = False, generator: torch.Generator | None = None,
+                action: torch.Tensor | None = None) -> Decision:
+        """Decide per robot; with ``action`` given, evaluate its log-probability instead (PPO)."""
+        h, e = self.embed(inp)
+        return self.head.decide(h, e, inp, greedy=greedy, generator=generator, action=action)
+
+
+def masked_logits(logits: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """``logits`` with invalid candidates set to a large negative number."""
+    if mask.shape != logits.shape:
+        raise ValueError(f"mask shape {tuple(mask.shape)} does not match logits {tuple(logits.shape)}")
+    return logits.masked_fill(~mask, NEG)
+
+
+class JointSelector(nn.Module):
+    """Handover RL selector: both arms' features flattened, one categorical per arm (appendix B.2)."""
+
+    def __init__(self, arm_features: int, *, arms: int = 2, candidates: int = 7, width: int = 64):
+        super().__init__()
+        self.arms, self.candidates = arms, candidates
+        self.net = mlp([arms * arm_features, width, width, arms * candidates], nn.Tanh)
+
+    def forward(self, features: torch.Tensor, mask: torch.Tensor) -> Categorical:
+        """``features (B, arms, F)``, ``mask (B, arms, K)`` → a categorical per arm ``(B, arms)``."""
+        logits = self.net(features.flatten(1)).view(-1, self.arms, self.candidates)
+        return Categorical(logits=masked_logits(logits, mask))
+
+
+class ArmSelector(nn.Module):
+    """Handover LD selector: scores one arm's candidates, masked softmax; shared by both arms."""
+
+    def __init__(self, arm_features: int, *, candidates: int = 7, width: int = 32):
+        super().__init__()
+        self.net = mlp([arm_features, width, width, candidates], nn.ReLU)
+
+    def forward(self, features: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """``features (..., F)``, ``mask (..., K)`` → log-probabilities ``(..., K)`` (invalid ≈ -inf)."""
+        return torch.log_softmax(masked_logits(self.net(features), mask), dim=-1)
+
+
+def soft_label_cross_entropy(log_probs: torch.Tensor, labels: torch.Tensor, weights: torch.Tensor | None = None):
+    """``−Σ_k y_k log p_k`` averaged over samples (optionally weighted), for soft labels ``y`` on the simplex."""
+    if labels.shape != log_probs.shape:
+        raise ValueError(f"labels {tuple(labels.shape)} and log_probs {tuple(log_probs.shape)} differ")
+    loss = -(labels * log_probs.clamp(min=NEG)).sum(-1)
+    if weights is None:
+        return loss.mean()
+    return (weights * loss).sum() / weights.sum()

@@ -1,0 +1,246 @@
+"""PPO for the task factor, with per-robot credit assignment (paper appendix E.1).
+
+The critic is centralised — one value ``V(s)`` per team state — but every robot gets its own
+advantage and its own importance ratio:
+
+``δ_r^t = R_r^t + γ V(s^{t+1}) (1 − d^t) − V(s^t)``,  ``A_r^t = Σ_ℓ (γλ)^ℓ δ_r^{t+ℓ}``,
+value target ``V̂^t = (1/N) Σ_r (A_r^t + V(s^t))`` over the active robots,
+
+``L = −(1/B) Σ_b Σ_r min(ρ_r A_r, clip(ρ_r, 1 − ε, 1 + ε) A_r)``,  ``ρ_r = π(a_r | s) / π_old(a_r | s)``,
+
+with advantages normalised over the batch's active slots. The plumbing is plain torch in one
+file (CleanRL's habit): the per-robot terms are what matters and they are a few lines each.
+Environments follow :class:`ModulatorEnv`; teams of different sizes are padded and masked.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import torch
+from torch import nn
+
+from wtfg.config import option
+from wtfg.modulator import Decision, ModulatorInput, mlp
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    """PPO hyperparameters (defaults: the paper's table ``tab:hyperparams``)."""
+
+    lr_policy: float = option(3e-4, "policy learning rate")
+    lr_critic: float = option(9e-4, "critic learning rate")
+    gamma: float = option(0.99, "discount factor")
+    lam: float = option(0.95, "GAE parameter lambda")
+    clip: float = option(0.2, "PPO clip ratio epsilon")
+    entropy_coef: float = option(1e-3, "entropy coefficient")
+    critic_coef: float = option(0.5, "critic loss coefficient")
+    epochs: int = option(5, "epochs per batch")
+    minibatch: int = option(400, "minibatch size (team steps)")
+    frames_per_batch: int = option(6400, "environment steps collected per PPO iteration")
+    max_grad_norm: float = option(1.0, "gradient norm clip")
+
+
+def per_robot_gae(rewards, values, dones, robot_mask, gamma: float, lam: float):
+    """Per-robot GAE against a shared value baseline.
+
+    Args:
+        rewards: ``(T, N)`` per-robot rewards.
+        values: ``(T + 1,)`` centralised values ``V(s^0..s^T)`` (the last one bootstraps).
+        dones: ``(T,)`` shared done flags (1 where the episode ended at step ``t``).
+        robot_mask: ``(T, N)`` active robot slots.
+
+    Returns:
+        ``(advantages (T, N), value_targets (T,))``; inactive slots get advantage 0.
+    """
+    T, N = rewards.shape
+    if values.shape != (T + 1,) or dones.shape != (T,) or robot_mask.shape != (T, N):
+        raise ValueError(f"per_robot_gae: shapes rewards {tuple(rewards.shape)}, values {tuple(values.shape)}, "
+                         f"dones {tuple(dones.shape)}, mask {tuple(robot_mask.shape)} do not agree")
+    mask = robot_mask.to(rewards.dtype)
+    adv = torch.zeros_like(rewards)
+    running = torch.zeros(N, dtype=rewards.dtype)
+    for t in reversed(range(T)):
+        live = 1.0 - dones[t].to(rewards.dtype)
+        delta = rewards[t] + gamma * values[t + 1] * live - values[t]
+        running = delta + gamma * lam * live * running
+        adv[t] = running * mask[t]
+    targets = (adv * mask).sum(1) / mask.sum(1).clamp(min=1.0) + values[:-1]
+    return adv, targets
+
+
+def normalize_advantages(adv: torch.Tensor, mask: torch.Tensor, eps: float = 1e-8) -> torch.Tensor:
+    """Zero mean, unit variance over the active slots; inactive slots stay 0."""
+    m = mask.to(adv.dtype)
+    n = m.sum().clamp(min=1.0)
+    mean = (adv * m).sum() / n
+    var = (((adv - mean) * m) ** 2).sum() / n
+    return (adv - mean) / torch.sqrt(var + eps) * m
+
+
+def clipped_surrogate(log_prob, old_log_prob, adv, mask, clip: float) -> torch.Tensor:
+    """``−(1/B) Σ_b Σ_r min(ρ A, clip(ρ, 1 − ε, 1 + ε) A)`` over the active robots (``(B, N)`` inputs)."""
+    ratio = torch.exp(log_prob - old_log_prob)
+    surrogate = torch.minimum(ratio * adv, ratio.clamp(1.0 - clip, 1.0 + clip) * adv)
+    return -(surrogate * mask.to(adv.dtype)).sum(1).mean()
+
+
+class ModulatorEnv(Protocol):
+    """A task seen by the task factor: per-robot observations in, per-robot decisions out."""
+
+    def reset(self, seed: int) -> ModulatorInput:
+        """Start an episode; returns a batch of one team."""
+
+    def step(self, decision: Decision) -> tuple[ModulatorInput, torch.Tensor, bool, dict]:
+        """Apply the decision; returns the next observation, rewards ``(N,)``, done, info."""
+
+
+def pad_inputs(inputs: list[ModulatorInput]) -> ModulatorInput:
+    """Stack single-team inputs of different team sizes / path counts into one padded, masked batch."""
+    N = max(i.robots.shape[1] for i in inputs)
+    P = max(i.paths.shape[2] for i in inputs)
+
+    def pad(x, dims):
+        shape = list(x.shape)
+        for d, size in dims.items():
+            shape[d] = size
+        out = x.new_zeros(shape)
+        out[tuple(slice(0, s) for s in x.shape)] = x
+        return out
+
+    return ModulatorInput(
+        robots=torch.cat([pad(i.robots, {1: N}) for i in inputs]),
+        context=torch.cat([i.context for i in inputs]),
+        paths=torch.cat([pad(i.paths, {1: N, 2: P}) for i in inputs]),
+        robot_mask=torch.cat([pad(i.robot_mask, {1: N}) for i in inputs]),
+        path_mask=torch.cat([pad(i.path_mask, {1: N, 2: P}) for i in inputs]),
+    )
+
+
+class CentralCritic(nn.Module):
+    """``V(s)``: robot and context encoders, masked mean over robots, an MLP to one value."""
+
+    def __init__(self, robot_features: int, context_features: int, path_features: int, hidden: int = 64):
+        super().__init__()
+        self.path_encoder = mlp([path_features, 32, 32])
+        self.robot = mlp([robot_features + 32, hidden, hidden])
+        self.context = mlp([context_features, hidden, hidden])
+        self.value = mlp([2 * hidden, hidden, 1], nn.Tanh)
+
+    def forward(self, inp: ModulatorInput) -> torch.Tensor:
+        e = self.path_encoder(inp.paths)
+        pm = inp.path_mask.unsqueeze(-1).to(e.dtype)
+        r = self.robot(torch.cat((inp.robots, (e * pm).sum(2) / pm.sum(2).clamp(min=1.0)), -1))
+        rm = inp.robot_mask.unsqueeze(-1).to(r.dtype)
+        pooled = (r * rm).sum(1) / rm.sum(1).clamp(min=1.0)
+        return self.value(torch.cat((pooled, self.context(inp.context)), -1)).squeeze(-1)
+
+
+@dataclass
+class Rollout:
+    """Team steps collected with the current policy, padded to a common team size."""
+
+    inputs: list[ModulatorInput] = field(default_factory=list)
+    actions: list[torch.Tensor] = field(default_factory=list)
+    log_probs: list[torch.Tensor] = field(default_factory=list)
+    advantages: list[torch.Tensor] = field(default_factory=list)
+    targets: list[torch.Tensor] = field(default_factory=list)
+    episode_returns: list[float] = field(default_factory=list)
+    episode_infos: list[dict] = field(default_factory=list)
+
+
+class PPO:
+    """Collects team steps from a :class:`ModulatorEnv` and updates a policy and a central critic."""
+
+    def __init__(self, policy: nn.Module, critic: nn.Module, config: PPOConfig | None = None):
+        self.policy, self.critic, self.config = policy, critic, config or PPOConfig()
+        self.policy_opt = torch.optim.Adam(policy.parameters(), lr=self.config.lr_policy)
+        self.critic_opt = torch.optim.Adam(critic.parameters(), lr=self.config.lr_critic)
+
+    def state_dict(self) -> dict:
+        return {"policy": self.policy.state_dict(), "critic": self.critic.state_dict(),
+                "policy_opt": self.policy_opt.state_dict(), "critic_opt": self.critic_opt.state_dict()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.policy.load_state_dict(state["policy"])
+        self.critic.load_state_dict(state["critic"])
+        self.policy_opt.load_state_dict(state["policy_opt"])
+        self.critic_opt.load_state_dict(state["critic_opt"])
+
+    @torch.no_grad()
+    def collect(self, env: ModulatorEnv, frames: int, seeds, generator: torch.Generator) -> Rollout:
+        """Run whole episodes (seeds drawn from the iterator ``seeds``) until ``frames`` team steps."""
+        out, cfg = Rollout(), self.config
+        while sum(len(a) for a in out.actions) < frames:
+            inp = env.reset(next(seeds))
+            steps, rewards, dones, values, ret = [], [], [], [], 0.0
+            done = False
+            while not done:
+                decision = self.policy(inp, generator=generator)
+                values.append(self.critic(inp)[0])
+                steps.append((inp, decision.action[0], decision.log_prob[0]))
+                inp, reward, done, info = env.step(decision)
+                rewards.append(torch.as_tensor(reward, dtype=torch.float32))
+                dones.append(float(done))
+                ret += float(torch.as_tensor(reward).sum())
+            values.append(torch.zeros(()))  # terminal state: no bootstrap
+            N = steps[0][0].robots.shape[1]
+            R = torch.stack(rewards).view(-1, N)
+            mask = torch.stack([s[0].robot_mask[0] for s in steps])
+            adv, targets = per_robot_gae(R, torch.stack(values), torch.tensor(dones), mask, cfg.gamma, cfg.lam)
+            for t, (i, a, lp) in enumerate(steps):
+                out.inputs.append(i)
+                out.actions.append(a)
+                out.log_probs.append(lp)
+                out.advantages.append(adv[t])
+                out.targets.append(targets[t])
+            out.episode_returns.append(ret)
+            out.episode_infos.append(info)
+        return out
+
+    def update(self, rollout: Rollout, generator: torch.Generator) -> dict:
+        """``epochs`` passes of minibatch PPO over the rollout; returns mean losses."""
+        cfg = self.config
+        batch = pad_inputs(rollout.inputs)
+        B, N = batch.robot_mask.shape
+
+        def pad_rows(rows):  # (N_k,) per team step → (B, N)
+            out = torch.zeros(len(rows), N)
+            for k, r in enumerate(rows):
+                out[k, : r.shape[0]] = r
+            return out
+
+        A = max(a.shape[-1] for a in rollout.actions)
+        actions = torch.zeros(B, N, A)
+        for k, a in enumerate(rollout.actions):
+            actions[k, : a.shape[0], : a.shape[1]] = a
+        old_lp = pad_rows(rollout.log_probs)
+        adv_raw = pad_rows(rollout.advantages)
+        targets = torch.stack(rollout.targets)
+        stats = {"policy_loss": 0.0, "critic_loss": 0.0, "entropy": 0.0}
+        n = 0
+        for _ in range(cfg.epochs):
+            order = torch.randperm(B, generator=generator)
+            for start in range(0, B, cfg.minibatch):
+                idx = order[start:start + cfg.minibatch]
+                mb = batch.index(idx)
+                acting = mb.acting
+                adv = normalize_advantages(adv_raw[idx], acting)
+                d = self.policy(mb, action=actions[idx])
+                policy_loss = clipped_surrogate(d.log_prob, old_lp[idx], adv, acting, cfg.clip)
+                entropy = (d.entropy * acting).sum(1).mean()
+                critic_loss = ((self.critic(mb) - targets[idx]) ** 2).mean()
+                loss = policy_loss - cfg.entropy_coef * entropy + cfg.critic_coef * critic_loss
+                self.policy_opt.zero_grad()
+                self.critic_opt.zero_grad()
+                loss.backward()
+                nn.utils.clip_grad_norm_(self.policy.parameters(), cfg.max_grad_norm)
+                nn.utils.clip_grad_norm_(self.critic.parameters(), cfg.max_grad_norm)
+                self.policy_opt.step()
+                self.critic_opt.step()
+                stats["policy_loss"] += policy_loss.item()
+                stats["critic_loss"] += critic_loss.item()
+                stats["entropy"] += entropy.item()
+                n += 1
+        return {k: v / max(n, 1) for k, v in stats.items()}
