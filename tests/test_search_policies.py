@@ -156,3 +156,23 @@ def test_twenty_episodes_informed_methods_near_the_optimum():
     assert eff["tsp-optimum"] >= max(eff["max-grad"], eff["tsp-planner"], eff["aicon"])
     for p in ("max-grad", "tsp-planner"):
         assert eff[p] >= 0.75 * eff["tsp-optimum"]
+
+
+def test_wtfg_demos_search_records_the_experts_labels(tmp_path):
+    out = tmp_path / "demos"
+    assert main(["demos", "search", "--episodes", "1", "--targets", "3", "--max-steps", "50", "--seed", "2",
+                 "--out", str(out), "--quiet"]) == 0
+    a = np.load(out / "demos.npz")
+    meta = json.loads((out / "demos.json").read_text())
+    n = meta["rows"]
+    assert set(meta["fields"]) == set(a.files)
+    assert a["gradients"].shape == (n, 3, 2) and a["occupancy"].shape == (n, 100)
+    lab, avail = a["ground_label"], a["available"]
+    has = lab >= 0
+    assert has.any()
+    assert np.all(avail[has, lab[has]])  # the expert only assigns available goals
+    assert np.all(~avail[~has].any(axis=1))  # and assigns one whenever some goal is available
+    assert np.all(a["gradients"][~avail] == 0)
+    tr = run_episode("tsp-planner", 2, SearchConfig(targets=3, max_steps=50))
+    goals = [f"reach_target_{i}" for i in range(3)]
+    assert [goals[i] if i >= 0 else None for i in lab] == tr.choices

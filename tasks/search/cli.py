@@ -8,12 +8,12 @@ from pathlib import Path
 
 def _run(args) -> int:
     import torch
-
-    from wtfg.cli import config_from_args
     from wtfg.tasks.search.env import SearchConfig
     from wtfg.tasks.search.experiment import RunConfig, run_search
     from wtfg.tasks.search.graph import GraphConfig
     from wtfg.tasks.search.policies import PolicyConfig
+
+    from wtfg.cli import config_from_args
 
     torch.set_num_threads(1)  # small per-step tensors: extra threads only contend (DESIGN.md)
     try:
@@ -37,13 +37,40 @@ def _run(args) -> int:
     return 0
 
 
+def _demos(args) -> int:
+    import numpy as np
+    import torch
+    from wtfg.tasks.search.demos import record_demos
+    from wtfg.tasks.search.env import SearchConfig
+    from wtfg.tasks.search.graph import GraphConfig
+    from wtfg.tasks.search.policies import PolicyConfig
+
+    from wtfg.cli import config_from_args
+
+    torch.set_num_threads(1)
+    try:
+        a = record_demos(args.episodes, args.seed, config_from_args(SearchConfig, args),
+                         config_from_args(GraphConfig, args), config_from_args(PolicyConfig, args), Path(args.out),
+                         progress=not args.quiet)
+    except ValueError as err:
+        print(f"wtfg demos search: {err}", file=sys.stderr)
+        return 2
+    labelled = int((a["ground_label"] >= 0).sum())
+    print(f"wtfg demos search: {args.episodes} TSP-expert episodes, {len(a['step'])} steps, "
+          f"{labelled} with a ground-robot label ({len(np.unique(a['ground_label'][a['ground_label'] >= 0]))} "
+          "distinct targets)")
+    print(f"  demos: {Path(args.out) / 'demos.npz'}  (fields in demos.json)")
+    return 0
+
+
 def register(run, demos) -> None:
     """Add this task's sub-commands to `wtfg run` and `wtfg demos`."""
-    from wtfg.cli import add_config_arguments
     from wtfg.tasks.search.env import SearchConfig
     from wtfg.tasks.search.experiment import RunConfig
     from wtfg.tasks.search.graph import GraphConfig
     from wtfg.tasks.search.policies import POLICIES, PolicyConfig
+
+    from wtfg.cli import add_config_arguments
 
     p = run.add_parser(
         "search", help="multi-robot search: a quadrotor charts, a ground robot collects (paper task 1)",
@@ -60,3 +87,17 @@ def register(run, demos) -> None:
     p.add_argument("--out", default="runs/search", help="output folder (default: %(default)s)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_run)
+
+    d = demos.add_parser(
+        "search", help="the TSP expert's labelled demonstrations of the search task",
+        description="Runs the TSP planner (brute-force TSP over the discovered targets) and records, per step "
+        "and robot, the goal and gradient path it follows with the selector's features: demos.npz, demos.json.",
+    )
+    d.add_argument("--episodes", type=int, default=10, help="episodes (default: %(default)s)")
+    d.add_argument("--seed", type=int, default=0, help="seed of the first episode (default: %(default)s)")
+    add_config_arguments(d, SearchConfig)
+    add_config_arguments(d, GraphConfig)
+    add_config_arguments(d, PolicyConfig)
+    d.add_argument("--out", default="runs/search_demos", help="output folder (default: %(default)s)")
+    d.add_argument("--quiet", action="store_true", help="no progress bar")
+    d.set_defaults(func=_demos)

@@ -9,13 +9,13 @@ from pathlib import Path
 
 import numpy as np
 import torch
-
-from wtfg.config import option
 from wtfg.tasks.search.driver import SearchDriver
 from wtfg.tasks.search.env import SearchConfig, SearchEnv
 from wtfg.tasks.search.graph import GraphConfig, build_search_graph
 from wtfg.tasks.search.metrics import EpisodeMetrics, aggregate, episode_metrics
 from wtfg.tasks.search.policies import PolicyConfig, make_policy
+
+from wtfg.config import option
 
 
 @dataclass(frozen=True)
@@ -46,8 +46,8 @@ class EpisodeTrace:
     frames: list = field(default_factory=list)
 
 
-def run_episode(policy_name: str, seed: int, env: SearchConfig = SearchConfig(), graph: GraphConfig = GraphConfig(),
-                policy: PolicyConfig = PolicyConfig(), *, writer=None, keep: bool = False,
+def run_episode(policy_name: str, seed: int, env: SearchConfig | None = None, graph: GraphConfig | None = None,
+                policy: PolicyConfig | None = None, *, writer=None, keep: bool = False,
                 built=None) -> EpisodeTrace:
     """One episode: the graph steps on each frame, the policy picks the velocities, the env moves.
 
@@ -57,6 +57,7 @@ def run_episode(policy_name: str, seed: int, env: SearchConfig = SearchConfig(),
     """
     from wtfg.loop import log_step
 
+    env, graph, policy = env or SearchConfig(), graph or GraphConfig(), policy or PolicyConfig()
     world, names = built if built is not None else _build(env, graph)
     driver = SearchDriver(SearchEnv(env), names)
     agent = make_policy(policy_name, names, env, policy)
@@ -83,8 +84,7 @@ def run_episode(policy_name: str, seed: int, env: SearchConfig = SearchConfig(),
             break
         frame = driver.step({k: v.detach().numpy() for k, v in actions.items()})
     m = episode_metrics(driver.collected_at, driver.env.steps, env.max_steps, driver.episode_return)
-    occ = torch.cat([result.beliefs[b].mean for b in sorted(
-        (b for b in result.beliefs if b.startswith("map_occupancy_")), key=lambda s: int(s.rsplit("_", 1)[1]))])
+    occ = torch.cat([result.beliefs[b].mean for b in names.occupancy])
     t = frame.ground_truth
     return EpisodeTrace(m, np.array(quad), np.array(ground), np.asarray(t["targets"]), np.asarray(t["obstacles"]),
                         occ.numpy().reshape(env.grid, env.grid), entropy, choices, secs, results, frames)
@@ -95,12 +95,13 @@ def _build(env: SearchConfig, graph: GraphConfig):
     return g.build(), names
 
 
-def run_search(run: RunConfig, env: SearchConfig = SearchConfig(), graph: GraphConfig = GraphConfig(),
-               policy: PolicyConfig = PolicyConfig(), out: Path | None = None, *, progress: bool = False) -> dict:
+def run_search(run: RunConfig, env: SearchConfig | None = None, graph: GraphConfig | None = None,
+               policy: PolicyConfig | None = None, out: Path | None = None, *, progress: bool = False) -> dict:
     """Run ``run.episodes`` seeded episodes; write ``summary.json``, MCAP logs and the PNG into ``out``."""
     from wtfg import __version__
     from wtfg.runlog import RunLogWriter
 
+    env, graph, policy = env or SearchConfig(), graph or GraphConfig(), policy or PolicyConfig()
     if run.episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {run.episodes}")
     env.check()

@@ -16,13 +16,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
+from wtfg.factors import DirectMeasurement
+from wtfg.tasks.search import builders
+from wtfg.tasks.search.env import SearchConfig
 
 from wtfg.components import Goal, RecursiveEstimator, Sensor
 from wtfg.config import option
-from wtfg.factors import DirectMeasurement
 from wtfg.graph import Graph
-from wtfg.tasks.search import builders
-from wtfg.tasks.search.env import SearchConfig
 
 DRONE_ACTION, GROUND_ACTION = "drone_velocity", "ground_velocity"
 MAP_GOAL = "minimise_map_uncertainty"
@@ -49,6 +49,7 @@ class SearchNames:
     obstacles: tuple[str, ...] = ()
     obstacle_relatives: tuple[str, ...] = ()
     clearance_goals: tuple[str, ...] = ()
+    occupancy: tuple[str, ...] = ()
     drone: str = "drone"
     ground: str = "ground"
     map_goal: str = MAP_GOAL
@@ -70,15 +71,16 @@ def clearance_cost(clearance: float):
     return cost
 
 
-def build_search_graph(env: SearchConfig = SearchConfig(), config: GraphConfig = GraphConfig()
+def build_search_graph(env: SearchConfig | None = None, config: GraphConfig | None = None
                        ) -> tuple[Graph, SearchNames]:
     """The search graph for ``env.targets`` targets and ``env.obstacles`` obstacles (a builder)."""
+    env, config = env or SearchConfig(), config or GraphConfig()
     env.check()
     g = Graph()
     targets = [f"target_{i}" for i in range(env.targets)]
     builders.add_localisation(g, "drone", action=DRONE_ACTION, sensor="drone_position", dt=env.dt,
                               speed=env.drone_speed, sensor_std=env.sensor_noise, start_std=1.0)
-    builders.add_occupancy_mapping(g, position="drone", action=DRONE_ACTION, dt=env.dt, low=-1.0, high=1.0,
+    mapping = builders.add_occupancy_mapping(g, position="drone", action=DRONE_ACTION, dt=env.dt, low=-1.0, high=1.0,
                                    size=env.grid, reach=env.drone_radius, goal=MAP_GOAL)
     builders.add_cross_robot_targets(g, targets, observer="drone", sighting_std=env.sensor_noise)
     builders.add_localisation(g, "ground", action=GROUND_ACTION, sensor="ground_position", dt=env.dt,
@@ -107,5 +109,6 @@ def build_search_graph(env: SearchConfig = SearchConfig(), config: GraphConfig =
     names = SearchNames(
         tuple(targets), tuple(rel[t] for t in targets), tuple(goals[t] for t in targets),
         tuple(obstacles), tuple(orel[o] for o in obstacles), tuple(clear[o] for o in obstacles),
+        occupancy=mapping["occupancy"],
     )
     return g, names
