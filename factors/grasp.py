@@ -65,7 +65,7 @@ class GraspLikelihood(Interconnection):
     """
 
     def __init__(self, name: str, likelihood: str, distance: str, grip: str, force: str, *, d0: float = 0.05,
-                 scale: float = 0.05, grip_gain: float = 3.0, f0: float = 5.0, force_scale: float = 1.5,
+                 scale: float = 0.05, grip_gain: float = 3.0, f0: float = 8.0, force_scale: float = 1.5,
                  updates=None, **kw):
         for what, v in (("scale", scale), ("force_scale", force_scale)):
             if not v > 0:

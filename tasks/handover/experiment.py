@@ -105,7 +105,8 @@ def run_episode(graph, driver, policy, seed: int, *, writer=None):
     return rollout, rec
 
 
-def _episodes(policy_kind: str, env_config: EnvConfig, run: RunConfig, out: Path, *, progress: bool, on_episode=None):
+def _episodes(policy_kind: str, env_config: EnvConfig, run: RunConfig, out: Path, *, progress: bool, on_episode=None,
+              env: HandoverEnv | None = None):
     from wtfg.tasks.handover.driver import HandoverDriver
     from wtfg.tasks.handover.graph import build_graph
     from wtfg.tasks.handover.plots import plot_episode, save_snapshot
@@ -116,7 +117,11 @@ def _episodes(policy_kind: str, env_config: EnvConfig, run: RunConfig, out: Path
     if run.episodes < 1:
         raise ValueError(f"--episodes must be at least 1, got {run.episodes}")
     out.mkdir(parents=True, exist_ok=True)
-    env = HandoverEnv(env_config)
+    own_env = env is None
+    if env is None:
+        env = HandoverEnv(env_config)
+    elif env.config != env_config:
+        raise ValueError(f"the environment given was built for {env.config}, not {env_config}")
     driver = HandoverDriver(env)
     policy = _make_policy(policy_kind, driver)
     driver.on_reset = policy.reset
@@ -161,7 +166,8 @@ def _episodes(policy_kind: str, env_config: EnvConfig, run: RunConfig, out: Path
     finally:
         if bar is not None:
             bar.close()
-        env.close()
+        if own_env:
+            env.close()
     return records, files
 
 
@@ -182,15 +188,20 @@ def _summary(policy_kind, env_config, run, records, files) -> dict:
     }
 
 
-def run_handover(policy: str, env_config: EnvConfig, run: RunConfig, out: Path, *, progress: bool = False) -> dict:
-    """Run ``run.episodes`` episodes of ``policy`` and write ``summary.json`` (returned) into ``out``."""
-    records, files = _episodes(policy, env_config, run, out, progress=progress)
+def run_handover(policy: str, env_config: EnvConfig, run: RunConfig, out: Path, *, progress: bool = False,
+                 env: HandoverEnv | None = None) -> dict:
+    """Run ``run.episodes`` episodes of ``policy`` and write ``summary.json`` (returned) into ``out``.
+
+    ``env``: reuse this environment (built with ``env_config``) instead of creating one.
+    """
+    records, files = _episodes(policy, env_config, run, out, progress=progress, env=env)
     summary = _summary(policy, env_config, run, records, files)
     _write_json(out / "summary.json", summary)
     return summary
 
 
-def record_demos(env_config: EnvConfig, run: RunConfig, out: Path, *, progress: bool = False) -> dict:
+def record_demos(env_config: EnvConfig, run: RunConfig, out: Path, *, progress: bool = False,
+                 env: HandoverEnv | None = None) -> dict:
     """Record expert demonstrations with soft labels into ``out/demos.npz``; returns ``summary.json``'s content.
 
     ``demos.npz`` holds one row per (episode, step, arm) where the expert moved the arm:
@@ -220,7 +231,7 @@ def record_demos(env_config: EnvConfig, run: RunConfig, out: Path, *, progress: 
                              ("weights", lab.weights), ("label", lab.label), ("residual", lab.residual)):
                     rows[k].append(v)
 
-    records, files = _episodes("expert", env_config, run, out, progress=progress, on_episode=collect)
+    records, files = _episodes("expert", env_config, run, out, progress=progress, on_episode=collect, env=env)
     arrays = {k: np.asarray(v) for k, v in rows.items()}
     tmp = out / "demos.tmp.npz"
     np.savez_compressed(tmp, **arrays)
