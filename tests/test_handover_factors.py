@@ -110,8 +110,8 @@ def test_factor_jacobians_match_finite_differences(seed):
         assert torch.allclose(J, _fd(dist.residual, vals, k), atol=1e-7)
         assert torch.allclose(J, autograd_jacobians(dist.residual, vals, 1)[k], atol=1e-12)
     grasp = GraspLikelihood("p", "p", "d", "u", "f")
-    vals = [torch.rand(3, 1, generator=g, dtype=torch.float64), 0.1 * torch.rand(3, 1, generator=g, dtype=torch.float64),
-            2 * torch.rand(3, 1, generator=g, dtype=torch.float64) - 1, 10 * torch.rand(3, 1, generator=g, dtype=torch.float64)]
+    r = [torch.rand(3, 1, generator=g, dtype=torch.float64) for _ in range(4)]
+    vals = [r[0], 0.1 * r[1], 2 * r[2] - 1, 10 * r[3]]
     for k, J in enumerate(grasp.jacobians(*vals)):
         assert torch.allclose(J, _fd(grasp.residual, vals, k), atol=1e-7)
     boxes = torch.tensor(padded_aabbs(sample_obstacles(np.random.default_rng(seed), 4))[0].reshape(1, -1)).repeat(3, 1)
