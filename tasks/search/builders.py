@@ -25,10 +25,10 @@ import math
 from collections.abc import Callable, Sequence
 
 import torch
-
-from wtfg.components import Action, Goal, RecursiveEstimator, Sensor
 from wtfg.factors import Abs2Rel2D, DirectMeasurement, Velocity
 from wtfg.factors.occupancy import GridCell, MaskedGridObservation, cell_centres, expected_map_entropy
+
+from wtfg.components import Action, Goal, RecursiveEstimator, Sensor
 from wtfg.graph import Graph
 
 

@@ -5,10 +5,10 @@ from __future__ import annotations
 from collections.abc import Mapping
 
 import numpy as np
-
-from wtfg.drivers import Frame
 from wtfg.tasks.search.env import GROUND, QUADROTOR, SearchEnv
 from wtfg.tasks.search.graph import SearchNames
+
+from wtfg.drivers import Frame
 
 
 class SearchDriver:
@@ -28,12 +28,14 @@ class SearchDriver:
         self.episode_return = 0.0
 
     def reset(self, seed: int | None = None) -> Frame:
+        """Reset the environment (seeded) and return the first frame."""
         self.env.reset(seed=seed)
         self.episode_return = 0.0
         self.collected_at = np.full(self.env.config.targets, -1)
         return self._frame({})
 
     def step(self, actions: Mapping[str, np.ndarray]) -> Frame:
+        """Apply the velocities (by action name, clipped to the speeds) and return the next frame."""
         n = self.names
         applied = {QUADROTOR: np.asarray(actions.get(n.drone_action, np.zeros(2)), dtype=float),
                    GROUND: np.asarray(actions.get(n.ground_action, np.zeros(2)), dtype=float)}
@@ -47,6 +49,7 @@ class SearchDriver:
 
     @property
     def done(self) -> bool:
+        """Whether the episode has ended."""
         return self.env.finished
 
     def _frame(self, actions) -> Frame:

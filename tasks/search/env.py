@@ -22,12 +22,12 @@ from dataclasses import dataclass
 
 import numpy as np
 from pettingzoo import ParallelEnv
-
-from wtfg.config import option
 from wtfg.tasks.search.grid import GridSpec, grid_reading, occupancy_of
 from wtfg.tasks.search.layout import place_points
 from wtfg.tasks.search.lidar import Lidar
 from wtfg.tasks.search.world import Arena, PlanarWorld
+
+from wtfg.config import option
 
 QUADROTOR, GROUND = "quadrotor", "ground_robot"
 
@@ -130,9 +130,10 @@ class SearchEnv(ParallelEnv):
 
     metadata = {"name": "wtfg_search_v0", "render_modes": []}
 
-    def __init__(self, config: SearchConfig = SearchConfig()):
+    def __init__(self, config: SearchConfig | None = None):
         from gymnasium import spaces
 
+        config = config or SearchConfig()
         config.check()
         self.config = config
         self.arena = Arena()
@@ -152,9 +153,11 @@ class SearchEnv(ParallelEnv):
         self._rng = np.random.default_rng(0)
 
     def observation_space(self, agent: str):
+        """The agent's flat ``float32`` observation box."""
         return self._obs_spaces[agent]
 
     def action_space(self, agent: str):
+        """The agent's velocity box ``[-speed, speed]²`` [m/s]."""
         return self._act_spaces[agent]
 
     # -- episode ---------------------------------------------------------------------------

@@ -33,6 +33,7 @@ class GridSpec:
 
     @property
     def cells(self) -> int:
+        """``G²``."""
         return self.size * self.size
 
     def centres(self) -> np.ndarray:

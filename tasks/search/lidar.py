@@ -12,7 +12,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-
 from wtfg.tasks.search.world import MARKER, SOLID, PlanarWorld
 
 

@@ -31,6 +31,7 @@ class EpisodeMetrics:
     collected_at: tuple[int, ...]
 
     def as_dict(self) -> dict:
+        """The fields as a JSON-ready dict."""
         return asdict(self)
 
 

@@ -24,14 +24,14 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from wtfg.tasks.search.env import SearchConfig
+from wtfg.tasks.search.graph import SearchNames
+from wtfg.tasks.search.tsp import shortest_open_path
 
 from wtfg.config import option
 from wtfg.drivers import Frame
 from wtfg.graph import StepResult
 from wtfg.rules import steepest
-from wtfg.tasks.search.env import SearchConfig
-from wtfg.tasks.search.graph import SearchNames
-from wtfg.tasks.search.tsp import shortest_open_path
 
 
 @dataclass(frozen=True)
@@ -58,8 +58,8 @@ class SearchPolicy:
 
     name = "base"
 
-    def __init__(self, names: SearchNames, env: SearchConfig, config: PolicyConfig = PolicyConfig()):
-        self.names, self.env, self.config = names, env, config
+    def __init__(self, names: SearchNames, env: SearchConfig, config: PolicyConfig | None = None):
+        self.names, self.env, self.config = names, env, config or PolicyConfig()
         self.choice: str | None = None
 
     def reset(self, frame: Frame) -> None:
@@ -73,12 +73,14 @@ class SearchPolicy:
         return -gain * result.paths.goal_total(goal, action)
 
     def clearance(self, result: StepResult) -> torch.Tensor:
+        """The sum of the obstacles' keep-clear commands for the ground robot."""
         v = torch.zeros(2, dtype=torch.float64)
         for g in self.names.clearance_goals:
             v = v + self.follow(result, g, self.names.ground_action, self.config.clearance_gain)
         return v
 
     def choose(self, frame: Frame, result: StepResult) -> str | None:
+        """The target goal the ground robot follows this step (``None``: stand still)."""
         raise NotImplementedError
 
     def __call__(self, frame: Frame, result: StepResult) -> dict[str, torch.Tensor]:
@@ -174,7 +176,7 @@ class TspPlanner(SearchPolicy):
 
     name = "tsp-planner"
 
-    def __init__(self, names, env, config=PolicyConfig()):
+    def __init__(self, names, env, config=None):
         super().__init__(names, env, config)
         self.expert = TspExpert(names)
 
@@ -216,7 +218,7 @@ POLICIES = {p.name: p for p in (Aicon, MaxGrad, TspPlanner, TspOptimum)}
 """The policies by their command-line name."""
 
 
-def make_policy(name: str, names: SearchNames, env: SearchConfig, config: PolicyConfig = PolicyConfig()):
+def make_policy(name: str, names: SearchNames, env: SearchConfig, config: PolicyConfig | None = None):
     """The policy called ``name`` (one of :data:`POLICIES`)."""
     if name not in POLICIES:
         raise ValueError(f"unknown search policy '{name}': choose one of {sorted(POLICIES)}")

@@ -32,6 +32,7 @@ class Arena:
 
     @property
     def size(self) -> float:
+        """Side length [m]."""
         return self.high - self.low
 
     def clamp(self, p: np.ndarray, margin: float = 0.0) -> np.ndarray:
@@ -116,12 +117,14 @@ class PlanarWorld:
         self.flyers[name] = np.array(position, dtype=float)
 
     def position(self, name: str) -> np.ndarray:
+        """``(2,)`` true position of a robot."""
         if name in self.flyers:
             return self.flyers[name].copy()
         p = self.robots[name].position
         return np.array([p.x, p.y])
 
     def velocity(self, name: str) -> np.ndarray:
+        """``(2,)`` true velocity of a robot (a flyer's over the last step, after clamping)."""
         if name in self.flyers:
             return getattr(self, "_flyer_v", {}).get(name, np.zeros(2)).copy()
         v = self.robots[name].velocity
