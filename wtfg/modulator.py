@@ -274,6 +274,22 @@ class ArmSelector(nn.Module):
         return torch.log_softmax(masked_logits(self.net(features), mask), dim=-1)
 
 
+class CandidateScorer(nn.Module):
+    """A supervised selector over any number of candidates: one shared MLP scores ``[context, candidate]``.
+
+    ``context (B, C)``, ``candidates (B, K, F)``, ``mask (B, K)`` → log-probabilities ``(B, K)``.
+    """
+
+    def __init__(self, context_features: int, candidate_features: int, *, width: int = 64):
+        super().__init__()
+        self.net = mlp([context_features + candidate_features, width, width, 1], nn.ReLU)
+
+    def forward(self, context: torch.Tensor, candidates: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        K = candidates.shape[1]
+        joint = torch.cat((context.unsqueeze(1).expand(-1, K, -1), candidates), dim=-1)
+        return torch.log_softmax(masked_logits(self.net(joint).squeeze(-1), mask), dim=-1)
+
+
 def soft_label_cross_entropy(log_probs: torch.Tensor, labels: torch.Tensor, weights: torch.Tensor | None = None):
     """``−Σ_k y_k log p_k`` averaged over samples (optionally weighted), for soft labels ``y`` on the simplex."""
     if labels.shape != log_probs.shape:
