@@ -118,6 +118,8 @@ def test_wtfg_run_search_writes_summary_logs_and_plot(tmp_path, capsys):
     steps = {r.step for r in reader.records(["/goals/minimise_map_uncertainty"])}
     assert len(steps) == s["episodes"][0]["steps"] + 1
     assert "task efficiency" in capsys.readouterr().out
+    assert main(["replay", str(logs[0]), "--quiet"]) == 0  # the log names its graph: estimation replays exactly
+    assert "identical" in capsys.readouterr().out
 
 
 @pytest.mark.parametrize("argv,what", [

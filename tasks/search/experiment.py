@@ -90,6 +90,12 @@ def run_episode(policy_name: str, seed: int, env: SearchConfig | None = None, gr
                         occ.numpy().reshape(env.grid, env.grid), entropy, choices, secs, results, frames)
 
 
+def graph_from_metadata(metadata) -> object:
+    """Rebuild the search graph from a run log's metadata (used by ``wtfg replay``)."""
+    options = json.loads(metadata["config"])
+    return build_search_graph(SearchConfig(**options["env"]), GraphConfig(**options["graph"]))[0]
+
+
 def _build(env: SearchConfig, graph: GraphConfig):
     g, names = build_search_graph(env, graph)
     return g.build(), names
@@ -118,6 +124,7 @@ def run_search(run: RunConfig, env: SearchConfig | None = None, graph: GraphConf
     traces, logs = [], []
     t0 = time.perf_counter()
     meta = {"task": "search", "wtfg": __version__, "policy": run.policy,
+            "graph": "wtfg.tasks.search.experiment:graph_from_metadata",
             "config": json.dumps({"env": asdict(env), "graph": asdict(graph), "policy": asdict(policy)})}
     try:
         for k in range(run.episodes):
