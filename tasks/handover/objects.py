@@ -5,7 +5,8 @@ world y axis (the line between the arms), so both grippers, which close along th
 hold it side by side: the giver near its giver-side end, the receiver near its receiver-side end.
 
 * ``hammer``: robosuite's :class:`HammerObject` (wooden handle, metal head on the giver's end),
-  handle length fixed to 0.24 m, radius 0.018 m.
+  handle length fixed to 0.24 m, radius 0.018 m, the head's size drawn once from a fixed generator (the
+  same hammer in every episode).
 * ``cylinder``: a solid cylinder, radius 0.02 m, length 0.24 m.
 * ``hollow_cylinder``: robosuite's :class:`HollowCylinderObject` (a tube of 12 box staves), outer
   radius 0.026 m, wall 0.008 m, length 0.24 m.
@@ -66,7 +67,7 @@ def make_object(kind: str, name: str = "handover_object"):
 
         return HammerObject(name=name, handle_length=0.24, handle_radius=0.018, handle_density=150,
                             handle_friction=2.0, head_density_ratio=1.0, use_texture=False,
-                            rgba_handle=(0.65, 0.45, 0.25, 1))
+                            rgba_handle=(0.65, 0.45, 0.25, 1), rng=np.random.default_rng(0))  # fixed head size
     if kind == "cylinder":
         from robosuite.models.objects import CylinderObject
 

@@ -1,0 +1,158 @@
+"""The handover task in robosuite: kinematics, obstacles, the Gymnasium API, short end-to-end runs.
+
+One environment is shared by the module (robosuite builds a model in seconds). Full episodes that
+measure the expert's and steepest AICON's success rates are marked slow.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+
+import numpy as np
+import pytest
+import torch
+
+pytest.importorskip("robosuite")
+logging.getLogger("robosuite").setLevel(logging.ERROR)
+
+from wtfg.factors.kinematics import PandaKinematics  # noqa: E402
+from wtfg.tasks.handover.conditions import CONDITIONS, sample_scenario  # noqa: E402
+from wtfg.tasks.handover.env import EnvConfig, HandoverEnv  # noqa: E402
+from wtfg.tasks.handover.experiment import RunConfig, record_demos, run_handover  # noqa: E402
+from wtfg.tasks.handover.layout import BASE_YAW, base_position  # noqa: E402
+from wtfg.tasks.handover.obstacles import padded_aabbs  # noqa: E402
+
+SHORT = 30
+
+
+@pytest.fixture(scope="module")
+def env():
+    torch.set_num_threads(1)
+    e = HandoverEnv(EnvConfig(horizon=SHORT))
+    yield e
+    e.close()
+
+
+def test_graph_kinematics_match_the_simulator_site_within_1e_6_m(env):
+    sc = sample_scenario(np.random.default_rng(4), "robot_yaw", 1)
+    assert sc.yaw_offsets != (0.0, 0.0)
+    obs, _ = env.reset(options={"scenario": sc})
+    kin = [PandaKinematics(base_position(i), BASE_YAW[i] + sc.yaw_offsets[i]) for i in range(2)]
+    rng = np.random.default_rng(0)
+    worst = 0.0
+    for _ in range(15):
+        obs, *_ = env.step(rng.uniform(-1, 1, 8))
+        for i in range(2):
+            p = kin[i].end_effector(torch.as_tensor(obs["joint_pos"][i])).numpy()
+            worst = max(worst, float(np.abs(p - obs["ee_pos"][i]).max()))
+    assert worst < 1e-6  # measured ≈ 2e-8 m
+    assert float(kin[0].joint_limit_margin(torch.as_tensor(obs["joint_pos"][0]))) > 0
+
+
+def test_obstacles_are_in_the_simulation_where_the_graph_thinks(env):
+    sc = sample_scenario(np.random.default_rng(1), "in_distribution", 4)
+    obs, _ = env.reset(options={"scenario": sc})
+    s = env.suite
+    assert len(s.box_geom_ids) == 4
+    for box, gid in zip(sc.obstacles, s.box_geom_ids):
+        assert np.allclose(s.sim.data.geom_xpos[gid], box.center, atol=1e-9)
+        assert np.allclose(s.sim.model.geom_size[gid], box.half_size, atol=1e-9)
+        assert np.allclose(s.sim.data.geom_xmat[gid].reshape(3, 3), np.eye(3), atol=1e-9)  # axis-aligned
+    boxes, mask = padded_aabbs(list(sc.obstacles))
+    assert np.array_equal(obs["obstacles"], boxes) and obs["obstacle_mask"].tolist() == [1, 1, 1, 1]
+    # MuJoCo's own distance from the wall to a finger pad agrees with the analytic box distance of its nearest point.
+    import mujoco
+
+    wall, m, d = sc.obstacles[0], s.sim.model._model, s.sim.data._data
+    pad = s.sim.model.geom_name2id(s.robots[0].gripper["right"].important_geoms["left_fingerpad"][0])
+    fromto = np.zeros(6)
+    dist = mujoco.mj_geomDistance(m, d, s.box_geom_ids[0], pad, 1.0, fromto)
+    assert 0 < dist < 1.0
+    assert dist == pytest.approx(float(wall.distance(fromto[3:][None])[0]), abs=1e-4)
+
+
+def test_env_rejects_bad_input(env):
+    with pytest.raises(ValueError, match="unknown handover condition"):
+        HandoverEnv(EnvConfig(condition="moon"))
+    with pytest.raises(ValueError, match="1..4"):
+        HandoverEnv(EnvConfig(obstacles=5))
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="8 components"):
+        env.step(np.zeros(3))
+    with pytest.raises(ValueError, match="not finite"):
+        env.step(np.full(8, np.nan))
+    assert set(CONDITIONS) >= {"robot_yaw", "wrench", "cylinder", "hollow_cylinder", "object_x", "obstacle_large"}
+
+
+def test_reset_is_seeded_and_the_observation_fits_its_space(env):
+    a, _ = env.reset(seed=7)
+    b, _ = env.reset(seed=7)
+    for k in a:
+        assert np.array_equal(a[k], b[k]), k
+        assert env.observation_space[k].contains(a[k]), k
+    c, _ = env.reset(seed=8)
+    assert not np.array_equal(a["object_pos"], c["object_pos"])
+
+
+def test_short_aicon_run_end_to_end_is_reproducible(env, tmp_path):
+    run = RunConfig(episodes=1, seed=3, plots=1)
+    s1 = run_handover("aicon", env.config, run, tmp_path / "a", env=env)
+    s2 = run_handover("aicon", env.config, RunConfig(episodes=1, seed=3, plots=0, log=False), tmp_path / "b", env=env)
+    saved = json.loads((tmp_path / "a" / "summary.json").read_text())
+    assert saved["episodes"] == 1 and saved["per_episode"][0]["steps"] == SHORT
+    r1, r2 = s1["per_episode"][0], s2["per_episode"][0]
+    for k in ("steps", "success", "final_receiver_grasp_distance", "choices"):
+        assert r1[k] == r2[k], k
+    choices = r1["choices"]
+    for arm in ("giver", "receiver"):
+        assert sum(choices[arm][n] for n in ("null_1+", "null_1-", "null_2+", "null_2-")) == 0  # steepest real only
+        assert sum(choices[arm].values()) == SHORT
+    assert (tmp_path / "a" / "episode_000.png").stat().st_size > 10_000
+    from wtfg.runlog import RunLogReader
+
+    topics = set(RunLogReader(tmp_path / "a" / "episode_000.mcap").topics())
+    assert {"/policy/giver", "/policy/receiver", "/beliefs/object", "/paths/disp_g", "/sensors/ee_pos_g"} <= topics
+    recs = [r for r in RunLogReader(tmp_path / "a" / "episode_000.mcap").records(topics=["/policy/giver"])]
+    for r in recs:  # the chosen candidate is always valid
+        assert r.message["choice"] == -1 or r.message["valid"][r.message["choice"]]
+
+
+def test_short_expert_demos_carry_soft_labels(env, tmp_path):
+    s = record_demos(env.config, RunConfig(episodes=1, seed=0, plots=0, log=False), tmp_path)
+    demos = np.load(tmp_path / "demos.npz")
+    n = len(demos["residual"])
+    assert n >= SHORT  # both arms move in most steps
+    assert demos["directions"].shape == (n, 7, 3) and demos["label"].shape == (n, 7)
+    assert np.all(demos["weights"][~demos["valid"]] == 0)  # masked candidates get no weight
+    assert np.allclose(demos["label"].sum(1)[demos["weights"].sum(1) > 0], 1.0)
+    recon = np.einsum("nk,nkd->nd", demos["weights"], demos["directions"])
+    unit = demos["command"] / np.linalg.norm(demos["command"], axis=1, keepdims=True)
+    assert np.allclose(np.linalg.norm(recon - unit, axis=1), demos["residual"], atol=1e-9)
+    assert np.median(demos["residual"]) < 0.05
+    assert s["demos"]["labelled_rows"] == n
+
+
+@pytest.mark.slow
+def test_expert_succeeds_and_steepest_aicon_mostly_fails_in_distribution(tmp_path):
+    # Measured: expert 10/10, steepest AICON 0/10 over seeds 0-9 (see the benchmark note in the README section).
+    cfg = EnvConfig()
+    expert = run_handover("expert", cfg, RunConfig(episodes=10, seed=0, plots=0, log=False), tmp_path / "e")
+    assert expert["success_rate"] >= 0.8
+    aicon = run_handover("aicon", cfg, RunConfig(episodes=6, seed=0, plots=0, log=False), tmp_path / "a")
+    assert aicon["success_rate"] <= 0.34
+    assert aicon["giver_grasp_rate"] >= 0.5  # it does pick the object up, then stalls at the wall
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("condition", CONDITIONS)
+def test_expert_handles_every_condition(condition, tmp_path):
+    run = RunConfig(episodes=2, seed=0, plots=0, log=False)
+    s = run_handover("expert", EnvConfig(condition=condition), run, tmp_path)
+    assert s["success_rate"] >= 0.5
+
+
+@pytest.mark.slow
+def test_expert_with_four_obstacles(tmp_path):
+    s = run_handover("expert", EnvConfig(obstacles=4), RunConfig(episodes=2, seed=0, plots=0, log=False), tmp_path)
+    assert s["success_rate"] >= 0.5
