@@ -181,3 +181,17 @@ def test_soft_labels_reconstruct_directions_in_the_candidates_cone():
     assert np.allclose(lab.weights @ (d * valid.unsqueeze(1)).numpy(), v / np.linalg.norm(v), atol=1e-9)
     assert soft_label(c, np.zeros(3)) is None
     assert len(CANDIDATE_NAMES) == 7
+
+
+def test_vanished_gradients_give_no_steepest_and_a_zero_command():
+    from wtfg.graph import StepResult
+    from wtfg.paths import PathGradients
+
+    graph, result = _graph_step()
+    zero = tuple(torch.zeros_like(g) for g in result.paths.gradients)
+    zeros = PathGradients(graph.paths, zero, result.paths.available)
+    flat = StepResult(result.step, result.beliefs, result.goal_costs, result.goal_available, zeros)
+    for arm in REAL_PATHS:
+        c = arm_candidates(flat, arm)
+        assert c.steepest is None and not bool(c.valid.any())
+        assert torch.equal(HandoverController().displacement(c, c.steepest), torch.zeros(3, dtype=torch.float64))

@@ -76,7 +76,10 @@ def arm_candidates(result, arm: str) -> Candidates:
     directions, valid = candidate_directions(paths, n_real=3)
     valid = valid & torch.tensor([True, True, True] + [bool(G.abs().sum() > 0)] * 4)
     gains = torch.cat([gates, torch.ones(4, dtype=torch.float64)])
-    return Candidates(arm, directions * valid.unsqueeze(1), valid, gains, G, steepest(paths))
+    best = steepest(paths)
+    if best is not None and not bool(valid[best]):  # every available gradient vanished
+        best = None
+    return Candidates(arm, directions * valid.unsqueeze(1), valid, gains, G, best)
 
 
 @dataclass(frozen=True)
