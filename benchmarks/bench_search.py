@@ -13,7 +13,8 @@ Tables:
 2. **graph step vs targets** — one recorded Max-Grad episode per target count is replayed into
    two fresh graphs in lockstep: median ms of ``step(gradients=False)`` (GTSAM estimation) and of
    ``step(gradients=True)`` (estimation + torch twin + path gradients); the difference is the
-   cost of the paths. The per-target increments show whether the cost grows linearly.
+   cost of the paths. Each target adds two estimators and four paths: a flat µs/estimator and
+   steady per-target increments mean linear growth. Best of ``--repeat`` runs, sizes in turn.
 3. **occupancy map layouts** — the quadrotor's localisation + mapping alone, with the ``G²``
    cells split into estimators of ``block_cells`` cells (1: one estimator per cell; ``G²``: one
    estimator for the whole grid): median ms of the estimation per step.
@@ -61,27 +62,32 @@ def env_rates(targets: int, episodes: int, seed: int) -> list[tuple[str, float, 
     return rows
 
 
-def graph_costs(target_counts, steps: int, seed: int):
+def graph_costs(target_counts, steps: int, seed: int, repeat: int):
     from wtfg.tasks.search.env import SearchConfig
     from wtfg.tasks.search.experiment import run_episode
     from wtfg.tasks.search.graph import build_search_graph
 
-    rows = []
+    recorded = {}
     for M in target_counts:
         env = SearchConfig(targets=M, max_steps=steps)
-        tr = run_episode("max-grad", seed, env, keep=True)
-        a, b = (build_search_graph(env)[0].build() for _ in range(2))
-        est, full = [], []
-        for f in tr.frames:
-            t0 = time.perf_counter()
-            a.step(f.measurements, f.actions, gradients=False)
-            t1 = time.perf_counter()
-            b.step(f.measurements, f.actions, gradients=True)
-            t2 = time.perf_counter()
-            est.append(t1 - t0)
-            full.append(t2 - t1)
-        rows.append((M, len(a.estimators), len(b.paths), len(tr.frames), _median_ms(est), _median_ms(full)))
-    return rows
+        recorded[M] = (env, run_episode("max-grad", seed, env, keep=True).frames)
+    best: dict[int, tuple] = {}
+    for _ in range(repeat):  # the sizes take turns, so a burst of load on the shared machine hits them all
+        for M, (env, frames) in recorded.items():
+            a, b = (build_search_graph(env)[0].build() for _ in range(2))
+            est, full = [], []
+            for f in frames:
+                t0 = time.perf_counter()
+                a.step(f.measurements, f.actions, gradients=False)
+                t1 = time.perf_counter()
+                b.step(f.measurements, f.actions, gradients=True)
+                t2 = time.perf_counter()
+                est.append(t1 - t0)
+                full.append(t2 - t1)
+            row = (M, len(a.estimators), len(b.paths), len(frames), _median_ms(est), _median_ms(full))
+            if M not in best or row[5] < best[M][5]:
+                best[M] = row
+    return [best[M] for M in target_counts]
 
 
 def map_layouts(blocks, steps: int, seed: int):
@@ -121,6 +127,7 @@ def main(argv=None) -> None:
     p.add_argument("--steps", type=int, default=150, help="steps per recorded episode (default: %(default)s)")
     p.add_argument("--blocks", type=int, nargs="+", default=[1, 10, 25, 50, 100],
                    help="cells per occupancy estimator (default: 1 10 25 50 100)")
+    p.add_argument("--repeat", type=int, default=3, help="best of this many runs per size (default: %(default)s)")
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
     torch.set_num_threads(1)
@@ -129,13 +136,15 @@ def main(argv=None) -> None:
     print(f"   {'policy':<28}{'steps/s':>10}{'efficiency':>12}")
     for name, rate, eff in env_rates(args.targets, args.episodes, args.seed):
         print(f"   {name:<28}{rate:>10.1f}{eff:>12.3f}")
-    print(f"\n2. graph step vs targets (median over one recorded Max-Grad episode of <= {args.steps} steps)")
+    print(f"\n2. graph step vs targets (median over one recorded Max-Grad episode of <= {args.steps} steps, "
+          f"best of {args.repeat})")
     print(f"   {'targets':>7}{'estimators':>11}{'paths':>7}{'steps':>7}{'estimation ms':>15}{'+paths ms':>11}"
-          f"{'total ms':>10}{'Δ total/target':>16}")
+          f"{'total ms':>10}{'µs/estimator':>14}{'Δ ms/target':>13}")
     prev = None
-    for M, E, P, S, est, full in graph_costs(args.sizes, args.steps, args.seed):
+    for M, E, P, S, est, full in graph_costs(args.sizes, args.steps, args.seed, args.repeat):
         slope = "" if prev is None else f"{(full - prev[1]) / (M - prev[0]):.2f}"
-        print(f"   {M:>7}{E:>11}{P:>7}{S:>7}{est:>15.2f}{full - est:>11.2f}{full:>10.2f}{slope:>16}")
+        print(f"   {M:>7}{E:>11}{P:>7}{S:>7}{est:>15.2f}{full - est:>11.2f}{full:>10.2f}{1e3 * full / E:>14.0f}"
+              f"{slope:>13}")
         prev = (M, full)
     print(f"\n3. occupancy map layouts ({10 * 10} cells): drone localisation + mapping, estimation only")
     print(f"   {'cells/estimator':>15}{'estimators':>11}{'ms/step':>9}")
