@@ -15,8 +15,9 @@ object type: the receiver's fingers touch the object (for the hammer: its handle
 asks), the giver's do not, and the object's lowest point is at least 0.1 m above the table. For the
 hammer it equals robosuite's check up to robosuite's tilt correction of the hammer height.
 
-Rendering is off by default (``render_offscreen=True`` asks robosuite for an off-screen context;
-on a headless machine without EGL/OSMesa that fails at construction, see :func:`offscreen_available`).
+Rendering is off by default. ``render_offscreen=True`` asks robosuite for an off-screen OpenGL
+context (robosuite picks ``MUJOCO_GL=egl`` on Linux; on the headless development machine EGL works
+and OSMesa does not); :func:`offscreen_available` checks without building an environment.
 """
 
 from __future__ import annotations
@@ -79,8 +80,6 @@ def _suite_class():
             arena = TableArena(table_full_size=TABLE_FULL_SIZE, table_friction=(1.0, 0.005, 0.0001),
                                table_offset=(0.0, 0.0, TABLE_TOP_Z))
             arena.set_origin([0, 0, 0])
-            arena.set_camera(camera_name="agentview", pos=[1.35, 0.0, 1.75],
-                             quat=[0.6530981, 0.2710406, 0.2710408, 0.6530980])
             self.handover_object = make_object(sc.object_kind)
             self.boxes = []
             for b in sc.obstacles:
@@ -287,11 +286,14 @@ class HandoverEnv:
                     out[i] += abs(f6[0])
         return out
 
-    def render(self) -> np.ndarray:
-        """An ``(H, W, 3)`` picture from the agent-view camera (needs ``render_offscreen=True``)."""
+    def render(self, camera: str = "frontview", width: int = 640, height: int = 480) -> np.ndarray:
+        """An ``(H, W, 3)`` picture from one of the arena's cameras (needs ``render_offscreen=True``).
+
+        ``camera``: ``frontview`` (both arms across the table), ``birdview`` (top) or ``sideview``.
+        """
         if not self.config.render_offscreen:
             raise RuntimeError("rendering is off: build the env with EnvConfig(render_offscreen=True)")
-        img = self.suite.sim.render(camera_name="agentview", width=640, height=480)
+        img = self.suite.sim.render(camera_name=camera, width=width, height=height)
         return np.asarray(img)[::-1]
 
     def close(self) -> None:
