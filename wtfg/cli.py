@@ -94,6 +94,46 @@ def _estimate_plaza(args) -> int:
 TASK_COMMANDS = ("wtfg.tasks.search.cli", "wtfg.tasks.handover.cli")
 
 
+def _eval(args) -> int:
+    from wtfg.evaluation import evaluate, task_evaluation
+
+    task = task_evaluation(args.task)
+    seeds, episodes, values = args.seeds, args.episodes, None
+    if args.quick:
+        seeds, episodes, values = task.quick["seeds"], task.quick["episodes"], task.quick["values"]
+    methods = args.methods.split(",") if args.methods else None
+    try:
+        rows = evaluate(task, methods, seeds=seeds, episodes=episodes, out=Path(args.out), sweeps=not args.no_sweeps,
+                        values=values, backend=args.backend, workers=args.workers, progress=not args.quiet)
+    except (ValueError, RuntimeError) as err:
+        print(f"wtfg eval: {err}", file=sys.stderr)
+        return 2
+    import json
+
+    summary = json.loads((Path(args.out) / "summary.json").read_text())
+    m = summary["metric"]
+    print(f"wtfg eval {task.name}: {len(rows)} episodes ({seeds} seeds × {episodes} episodes per method and "
+          f"condition) in {args.out}")
+    for r in summary["rows"]:
+        if r["condition"] == "in_distribution":
+            print(f"  {r['method']:<16} {m} {r[m + '_mean']:.3f} ± {r[m + '_ci95']:.3f} (95 % CI over seeds)")
+    print(f"  tables: {args.out}/results.csv (one row per episode), {args.out}/summary.csv; "
+          f"figures: wtfg figures {args.out}")
+    return 0
+
+
+def _figures(args) -> int:
+    from wtfg.figures import draw_figures
+
+    try:
+        made = draw_figures(args.dir, args.out)
+    except (FileNotFoundError, ValueError) as err:
+        print(f"wtfg figures: {err}", file=sys.stderr)
+        return 2
+    print(f"wtfg figures: {len(made['figures'])} files; results page {made['page']}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from wtfg import __version__
 
@@ -165,6 +205,36 @@ def build_parser() -> argparse.ArgumentParser:
         description="Runs a task's scripted expert and records its demonstrations with their labels.",
     )
     demos_tasks = demos.add_subparsers(dest="task", metavar="TASK", required=True)
+    from wtfg.evaluation import TASKS
+
+    ev = sub.add_parser(
+        "eval", help="the evaluation protocol: every method on the same seeded episodes, with sweeps",
+        description="Runs methods × seeds × episodes, in distribution and over the task's generalisation and "
+        "out-of-distribution sweeps, in a process pool (or on Ray). Writes results.csv (one row per episode), "
+        "summary.csv/json (mean and 95 %% CI over seeds); an interrupted run resumes where it stopped.",
+    )
+    ev.add_argument("task", choices=sorted(TASKS), help="the task")
+    ev.add_argument("--methods", default="", help="comma-separated methods (default: all of the task's)")
+    ev.add_argument("--seeds", type=int, default=5, help="seeds (default: %(default)s)")
+    ev.add_argument("--episodes", type=int, default=100, help="episodes per seed (default: %(default)s)")
+    ev.add_argument("--quick", action="store_true", help="a few seeds, episodes and sweep values: minutes")
+    ev.add_argument("--no-sweeps", action="store_true", help="in distribution only")
+    ev.add_argument("--backend", choices=("process", "serial", "ray"), default="process",
+                    help="process pool (default), serial, or a Ray cluster (pip install -e '.[cluster]')")
+    ev.add_argument("--workers", type=int, default=None, help="parallel episodes (default: all cores)")
+    ev.add_argument("--out", default="runs/eval", help="output folder (default: %(default)s)")
+    ev.add_argument("--quiet", action="store_true", help="no progress bar")
+    ev.set_defaults(func=_eval)
+
+    fig = sub.add_parser(
+        "figures", help="draw the result panels (performance, training, generalisation, OOD) and a results page",
+        description="Reads the tables `wtfg eval` wrote (and any training curve.csv) under DIR; writes PNG and PDF "
+        "panels and results.md.",
+    )
+    fig.add_argument("dir", help="a folder written by `wtfg eval` (or a parent of several)")
+    fig.add_argument("--out", default=None, help="where to write (default: DIR/figures)")
+    fig.set_defaults(func=_figures)
+
     import importlib
 
     for module in TASK_COMMANDS:

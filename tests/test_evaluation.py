@@ -1,0 +1,104 @@
+"""The evaluation protocol: shared episodes, resume, identical backends, confidence intervals, figures."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from wtfg.evaluation import EpisodeSpec, Sweep, TaskEvaluation, evaluate, plan, read_rows, summarize, task_evaluation
+
+CALLS: list[EpisodeSpec] = []
+
+
+def _count_episode(spec: EpisodeSpec) -> dict:
+    CALLS.append(spec)
+    score = float(spec.env_seed % 7) + (1.0 if spec.method == "b" else 0.0)
+    return {"score": score, "value_seen": float(spec.value or 0)}
+
+
+COUNTING = TaskEvaluation("counting", ("a", "b"), _count_episode, "score",
+                          sweeps=(Sweep("size", (1, 2, 3), training=(1, 2)),))
+
+
+def test_every_method_and_condition_meets_the_same_episodes():
+    specs = plan(COUNTING, ("a", "b"), seeds=2, episodes=3)
+    assert len(specs) == 2 * 2 * 3 * (1 + 3)
+    seeds_by = {}
+    for s in specs:
+        seeds_by.setdefault((s.method, s.condition, s.value), []).append(s.env_seed)
+    assert len({tuple(v) for v in seeds_by.values()}) == 1
+    assert len(set(next(iter(seeds_by.values())))) == 6  # distinct episodes within a method
+    with pytest.raises(ValueError, match="no method c"):
+        plan(COUNTING, ("a", "c"), 1, 1)
+    with pytest.raises(ValueError, match="no evaluation for task"):
+        task_evaluation("nonsense")
+
+
+def test_an_interrupted_evaluation_resumes_without_redoing_episodes(tmp_path):
+    CALLS.clear()
+    full = evaluate(COUNTING, seeds=2, episodes=2, out=tmp_path / "full", backend="serial")
+    assert len(CALLS) == len(full) == 2 * 2 * 2 * 4
+    # interrupt: keep the first 5 episode rows and half of the 6th (a torn line)
+    log = (tmp_path / "full" / "episodes.csv").read_text().splitlines(keepends=True)
+    part = tmp_path / "part"
+    part.mkdir()
+    (part / "episodes.csv").write_text("".join(log[:6]) + log[6][:10])
+    CALLS.clear()
+    resumed = evaluate(COUNTING, seeds=2, episodes=2, out=part, backend="serial")
+    assert len(CALLS) == len(full) - 5
+    assert resumed == full
+
+
+def test_the_process_pool_and_ray_give_the_same_table(tmp_path):
+    demo = task_evaluation("demo")
+    kw = dict(seeds=2, episodes=1, values=1, workers=2)
+    serial = evaluate(demo, ("aicon",), out=tmp_path / "s", backend="serial", **kw)
+    pool = evaluate(demo, ("aicon",), out=tmp_path / "p", backend="process", **kw)
+    assert serial == pool and len(serial) == 2 * 3
+    pytest.importorskip("ray")
+    ray_rows = evaluate(demo, ("aicon",), out=tmp_path / "r", backend="ray", **kw)
+    assert ray_rows == serial
+
+
+def test_summary_gives_the_t_interval_over_per_seed_means():
+    from scipy import stats
+
+    rows = [{"task": "t", "method": "m", "condition": "in_distribution", "value": "", "seed": str(s),
+             "episode": str(e), "x": str(v)} for s, vals in enumerate([[1, 3], [2, 2], [6, 8]]) for e, v in
+            enumerate(vals)]
+    (row,) = summarize(rows)
+    means = [2.0, 2.0, 7.0]
+    lo, hi = stats.t.interval(0.95, 2, loc=sum(means) / 3, scale=stats.sem(means))
+    assert row["x_mean"] == pytest.approx(11 / 3)
+    assert row["x_ci95"] == pytest.approx((hi - lo) / 2)
+    assert row["seeds"] == 3 and row["episodes"] == 6
+
+
+def test_nan_metrics_are_refused(tmp_path):
+    bad = TaskEvaluation("bad", ("a",), _nan_episode, "score")
+    with pytest.raises(ValueError, match="not finite"):
+        evaluate(bad, seeds=1, episodes=1, out=tmp_path, backend="serial")
+
+
+def _nan_episode(spec):
+    return {"score": float("nan")}
+
+
+def test_cli_eval_and_figures_write_tables_panels_and_a_page(tmp_path):
+    from wtfg.cli import main
+
+    out = tmp_path / "eval"
+    assert main(["eval", "demo", "--quick", "--workers", "1", "--out", str(out), "--quiet"]) == 0
+    rows = read_rows(out / "results.csv")
+    assert {r["method"] for r in rows} == {"aicon", "aicon-slow"}
+    assert {r["condition"] for r in rows} == {"in_distribution", "sighting_every", "range_std"}
+    summary = json.loads((out / "summary.json").read_text())
+    best = {r["method"]: r["efficiency_mean"] for r in summary["rows"] if r["condition"] == "in_distribution"}
+    assert best["aicon"] > best["aicon-slow"]  # the faster gain reaches the target sooner on the same episodes
+    assert main(["figures", str(out)]) == 0
+    figs = out / "figures"
+    for name in ("demo_b_performance", "demo_d_sighting_every", "demo_e_range_std"):
+        assert (figs / f"{name}.png").stat().st_size > 1000 and (figs / f"{name}.pdf").is_file()
+    assert "| aicon |" in (figs / "results.md").read_text()
+    assert main(["figures", str(tmp_path / "missing")]) == 2

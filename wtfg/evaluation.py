@@ -1,0 +1,300 @@
+"""The evaluation protocol: every method on the same seeded episodes, sweeps, a tidy table, resume.
+
+A task offers a :class:`TaskEvaluation`: its methods, a function that runs one episode from an
+:class:`EpisodeSpec` and returns its metrics, its main metric, and its sweeps (the paper's Q3
+generalisation beyond the training range and Q4 out-of-distribution conditions). :func:`evaluate`
+runs the grid methods × seeds × episodes × (in distribution + sweep values):
+
+* the episode's environment seed depends on (seed, episode) only, so every method and every
+  condition meets the same episodes;
+* episodes run in a local process pool (default, all cores), serially, or on a Ray cluster
+  (``backend="ray"``); the table is the same whichever runs it;
+* each finished episode is appended to ``episodes.csv`` at once (flushed), so an interrupted
+  evaluation resumes without redoing finished episodes; a torn last line is dropped;
+* at the end ``results.csv`` holds one row per
+  episode — task, method, seed, episode, condition, value, metrics — sorted, and ``summary.csv`` /
+  ``summary.json`` the mean of every metric with a 95 % confidence interval over seeds
+  (Student t on the per-seed means).
+"""
+
+from __future__ import annotations
+
+import csv
+import importlib
+import json
+import math
+import os
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+IN_DISTRIBUTION = "in_distribution"
+KEY = ("task", "method", "seed", "episode", "condition", "value")
+
+# Tasks with an evaluation: name → "module:attribute" of their TaskEvaluation (imported when used).
+TASKS = {"demo": "wtfg.demo_evaluation:EVALUATION"}
+
+
+@dataclass(frozen=True)
+class EpisodeSpec:
+    """One episode of the protocol. ``value`` is the sweep's value (``None`` in distribution)."""
+
+    task: str
+    method: str
+    seed: int
+    episode: int
+    condition: str = IN_DISTRIBUTION
+    value: float | None = None
+
+    @property
+    def env_seed(self) -> int:
+        """The environment's seed: the same for every method and condition."""
+        return self.seed * 100_003 + self.episode
+
+    def key(self) -> tuple:
+        return (self.task, self.method, self.seed, self.episode, self.condition,
+                "" if self.value is None else _fmt(self.value))
+
+
+@dataclass(frozen=True)
+class Sweep:
+    """A condition varied one value at a time; ``training`` is the range seen in training (shaded in plots)."""
+
+    condition: str
+    values: tuple
+    kind: str = "generalisation"  # or "ood"
+    training: tuple | None = None
+    label: str = ""
+
+
+@dataclass(frozen=True)
+class TaskEvaluation:
+    """What :func:`evaluate` needs from a task. ``run_episode`` must be a module-level function."""
+
+    name: str
+    methods: tuple
+    run_episode: Callable[[EpisodeSpec], dict]
+    metric: str
+    sweeps: tuple = ()
+    quick: dict = field(default_factory=lambda: {"seeds": 2, "episodes": 2, "values": 2})
+
+
+def task_evaluation(name: str) -> TaskEvaluation:
+    """The registered evaluation of task ``name``."""
+    if name not in TASKS:
+        raise ValueError(f"no evaluation for task {name!r}; tasks with one: {', '.join(sorted(TASKS))}")
+    module, attr = TASKS[name].split(":")
+    return getattr(importlib.import_module(module), attr)
+
+
+def plan(task: TaskEvaluation, methods, seeds: int, episodes: int, *, sweeps: bool = True,
+         values: int | None = None) -> list[EpisodeSpec]:
+    """The episodes of the protocol, in a fixed order. ``values`` keeps only that many values per sweep."""
+    unknown = [m for m in methods if m not in task.methods]
+    if unknown:
+        raise ValueError(f"task {task.name!r} has no method {', '.join(unknown)}; it has {', '.join(task.methods)}")
+    if seeds < 1 or episodes < 1:
+        raise ValueError(f"seeds and episodes must be at least 1, got {seeds} and {episodes}")
+    conditions = [(IN_DISTRIBUTION, None)]
+    if sweeps:
+        for s in task.sweeps:
+            vals = s.values if values is None else _spread(s.values, values)
+            conditions += [(s.condition, v) for v in vals]
+    return [EpisodeSpec(task.name, m, s, e, c, v) for c, v in conditions for m in methods
+            for s in range(seeds) for e in range(episodes)]
+
+
+def _spread(values, k):
+    if k >= len(values):
+        return tuple(values)
+    idx = sorted({round(i * (len(values) - 1) / max(k - 1, 1)) for i in range(k)})
+    return tuple(values[i] for i in idx)
+
+
+def _fmt(v) -> str:
+    return v if isinstance(v, str) else f"{float(v):g}"
+
+
+def _run_one(task: TaskEvaluation, spec: EpisodeSpec) -> dict:
+    import torch
+
+    torch.set_num_threads(1)  # one episode per core: intra-op threads would only contend
+    metrics = task.run_episode(spec)
+    bad = [k for k, v in metrics.items() if isinstance(v, float) and not math.isfinite(v)]
+    if bad:
+        raise ValueError(f"{spec}: metric(s) {', '.join(bad)} are not finite")
+    return {**asdict(spec), "value": spec.key()[-1], **metrics}
+
+
+def evaluate(task: TaskEvaluation | str, methods=None, *, seeds: int = 5, episodes: int = 100, out,
+             sweeps: bool = True, values: int | None = None, backend: str = "process", workers: int | None = None,
+             progress: bool = False) -> list[dict]:
+    """Run (or resume) the protocol into ``out``; returns the sorted table rows."""
+    from tqdm import tqdm
+
+    task = task_evaluation(task) if isinstance(task, str) else task
+    methods = tuple(methods or task.methods)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    log = out / "episodes.csv"
+    done = {tuple(r[k] for k in KEY): r for r in read_rows(log)}
+    specs = plan(task, methods, seeds, episodes, sweeps=sweeps, values=values)
+    todo = [s for s in specs if tuple(map(str, s.key())) not in done]
+    workers = workers or os.cpu_count() or 1
+    bar = tqdm(total=len(specs), initial=len(specs) - len(todo), desc=f"eval {task.name}", disable=not progress)
+    with _Appender(log) as append:
+        for row in _execute(task, todo, backend, workers):
+            append(row)
+            bar.update()
+    bar.close()
+    wanted = {tuple(map(str, s.key())) for s in specs}
+    rows = sorted((r for r in read_rows(log) if tuple(r[k] for k in KEY) in wanted), key=_sort_key)
+    write_table(out / "results.csv", rows)
+    summary = summarize(rows)
+    write_table(out / "summary.csv", summary)
+    (out / "summary.json").write_text(json.dumps({"task": task.name, "metric": task.metric, "methods": methods,
+                                                  "seeds": seeds, "episodes": episodes, "rows": summary},
+                                                 indent=2))
+    (out / "evaluation.json").write_text(json.dumps(
+        {"task": task.name, "metric": task.metric,
+         "sweeps": [asdict(s) for s in task.sweeps]}, indent=2, default=list))
+    return rows
+
+
+def _execute(task: TaskEvaluation, todo: list[EpisodeSpec], backend: str, workers: int):
+    if backend == "serial" or (backend == "process" and workers == 1):
+        for s in todo:
+            yield _run_one(task, s)
+    elif backend == "process":
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+            futures = [pool.submit(_run_one, task, s) for s in todo]
+            for f in as_completed(futures):
+                yield f.result()
+    elif backend == "ray":
+        try:
+            import ray
+        except ImportError:
+            raise RuntimeError("backend 'ray' needs Ray: pip install -e '.[cluster]'") from None
+        started = not ray.is_initialized()
+        if started:
+            ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
+        remote = ray.remote(_run_one)
+        pending = [remote.remote(task, s) for s in todo]
+        try:
+            while pending:
+                ready, pending = ray.wait(pending, num_returns=1)
+                yield ray.get(ready[0])
+        finally:
+            if started:
+                ray.shutdown()
+    else:
+        raise ValueError(f"unknown backend {backend!r}; choose serial, process or ray")
+
+
+class _Appender:
+    """Appends rows to a CSV, header first, one flushed line per row."""
+
+    def __init__(self, path: Path):
+        self.path, self.fields = path, None
+
+    def __enter__(self):
+        if self.path.exists():
+            _drop_torn_tail(self.path)
+            with open(self.path, newline="") as f:
+                self.fields = next(csv.reader(f), None)
+        self.file = open(self.path, "a", newline="")
+        return self
+
+    def __call__(self, row: dict):
+        if self.fields is None:
+            self.fields = list(row)
+            csv.writer(self.file).writerow(self.fields)
+        missing = set(row) - set(self.fields)
+        if missing:
+            raise ValueError(f"{self.path}: episode row has fields {sorted(missing)} the table lacks")
+        csv.DictWriter(self.file, self.fields).writerow(row)
+        self.file.flush()
+        os.fsync(self.file.fileno())
+
+    def __exit__(self, *exc):
+        self.file.close()
+
+
+def _drop_torn_tail(path: Path) -> None:
+    data = path.read_bytes()
+    if data and not data.endswith(b"\n"):
+        path.write_bytes(data[: data.rfind(b"\n") + 1])
+
+
+def read_rows(path: Path) -> list[dict]:
+    """Rows of an episode table (strings as written), without a torn last line."""
+    path = Path(path)
+    if not path.exists():
+        return []
+    text = path.read_text()
+    if text and not text.endswith("\n"):
+        text = text[: text.rfind("\n") + 1]
+    return list(csv.DictReader(text.splitlines()))
+
+
+def _sort_key(r: dict):
+    v = r["value"]
+    return (r["task"], r["condition"] != IN_DISTRIBUTION, r["condition"], float(v) if _is_number(v) else 0.0, v,
+            r["method"], int(r["seed"]), int(r["episode"]))
+
+
+def _is_number(s) -> bool:
+    try:
+        float(s)
+        return True
+    except (TypeError, ValueError):
+        return False
+
+
+def metric_names(rows: list[dict]) -> list[str]:
+    """The numeric columns of a table that are metrics (not part of an episode's key)."""
+    if not rows:
+        return []
+    return [k for k in rows[0] if k not in KEY and all(_is_number(r[k]) for r in rows)]
+
+
+def summarize(rows: list[dict]) -> list[dict]:
+    """Mean and 95 % CI over seeds of every metric, per (task, method, condition, value)."""
+    from scipy.stats import t as student
+
+    groups: dict[tuple, dict[str, list[float]]] = {}
+    metrics = metric_names(rows)
+    for r in rows:
+        g = groups.setdefault((r["task"], r["method"], r["condition"], r["value"]), {})
+        g.setdefault(r["seed"], []).append(r)
+    out = []
+    for (task, method, cond, value), by_seed in groups.items():
+        row = {"task": task, "method": method, "condition": cond, "value": value, "seeds": len(by_seed),
+               "episodes": sum(len(v) for v in by_seed.values())}
+        for m in metrics:
+            per_seed = [sum(float(r[m]) for r in rs) / len(rs) for rs in by_seed.values()]
+            n = len(per_seed)
+            mean = sum(per_seed) / n
+            if n > 1:
+                sd = math.sqrt(sum((x - mean) ** 2 for x in per_seed) / (n - 1))
+                half = float(student.ppf(0.975, n - 1)) * sd / math.sqrt(n)
+            else:
+                half = float("nan")
+            row[f"{m}_mean"], row[f"{m}_ci95"] = mean, half
+        out.append(row)
+    return out
+
+
+def write_table(path: Path, rows: list[dict]) -> None:
+    """A CSV table, written atomically. (No Parquet: pyarrow needs numpy 2, robosuite pins numpy < 2.)"""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w", newline="") as f:
+        if rows:
+            w = csv.DictWriter(f, list(rows[0]))
+            w.writeheader()
+            w.writerows(rows)
+    tmp.replace(path)

@@ -1,0 +1,136 @@
+"""``wtfg figures DIR``: the paper's result panels from evaluation tables, as PNG and PDF, and a results page.
+
+``DIR`` holds evaluation outputs (``summary.csv`` + ``evaluation.json`` as :func:`wtfg.evaluation.evaluate`
+writes them, in ``DIR`` itself or in subfolders, one per task) and, anywhere below it, training
+curves (``curve.csv`` from :func:`wtfg.training.train`). Panels (fig. ``main_performance``):
+
+* **b** performance against the baselines: the task's main metric per method, in distribution,
+  with 95 % confidence intervals over seeds;
+* **c** training curves: mean episode return against environment steps;
+* **d** generalisation: the metric against each generalisation sweep's value, the training range
+  shaded;
+* **e** out of distribution: the metric per OOD condition value and method.
+
+``results.md`` gathers the tables and links the figures.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+from matplotlib.figure import Figure
+
+from wtfg.evaluation import IN_DISTRIBUTION
+
+
+def _read(path: Path) -> list[dict]:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def find_evaluations(root: Path) -> list[tuple[dict, list[dict]]]:
+    """``(evaluation.json, summary rows)`` of every evaluation under ``root``."""
+    found = []
+    for meta in sorted(Path(root).rglob("evaluation.json")):
+        summary = meta.with_name("summary.csv")
+        if summary.exists():
+            found.append((json.loads(meta.read_text()), _read(summary)))
+    return found
+
+
+def _save(fig: Figure, out: Path, name: str) -> list[Path]:
+    fig.tight_layout()
+    paths = [out / f"{name}.png", out / f"{name}.pdf"]
+    fig.savefig(paths[0], dpi=150)
+    fig.savefig(paths[1])
+    return paths
+
+
+def _f(x) -> float:
+    try:
+        return float(x)
+    except (TypeError, ValueError):
+        return float("nan")
+
+
+def panel_performance(meta: dict, rows: list[dict], out: Path) -> list[Path]:
+    m = meta["metric"]
+    ind = [r for r in rows if r["condition"] == IN_DISTRIBUTION]
+    fig = Figure(figsize=(1.2 + 0.8 * len(ind), 3.2))
+    ax = fig.add_subplot()
+    x = range(len(ind))
+    ax.bar(x, [_f(r[f"{m}_mean"]) for r in ind], yerr=[_f(r[f"{m}_ci95"]) for r in ind], capsize=3,
+           color="tab:blue")
+    ax.set_xticks(list(x), [r["method"] for r in ind], rotation=30, ha="right")
+    ax.set(ylabel=m, title=f"{meta['task']}: performance (95 % CI over seeds)")
+    return _save(fig, out, f"{meta['task']}_b_performance")
+
+
+def panel_sweep(meta: dict, rows: list[dict], sweep: dict, out: Path) -> list[Path]:
+    m, cond = meta["metric"], sweep["condition"]
+    sel = [r for r in rows if r["condition"] == cond]
+    fig = Figure(figsize=(4.6, 3.2))
+    ax = fig.add_subplot()
+    for method in dict.fromkeys(r["method"] for r in sel):
+        pts = sorted((_f(r["value"]), _f(r[f"{m}_mean"]), _f(r[f"{m}_ci95"])) for r in sel if r["method"] == method)
+        xs, ys, es = zip(*pts)
+        ax.errorbar(xs, ys, yerr=es, marker="o", capsize=3, label=method)
+    if sweep.get("training"):
+        lo, hi = sweep["training"]
+        pad = 0.1 if lo == hi else 0.0
+        ax.axvspan(float(lo) - pad, float(hi) + pad, color="0.85", zorder=0, label="training range")
+    panel = "d" if sweep.get("kind", "generalisation") == "generalisation" else "e"
+    ax.set(xlabel=sweep.get("label") or cond, ylabel=m,
+           title=f"{meta['task']}: {'generalisation' if panel == 'd' else 'out of distribution'}")
+    ax.legend(fontsize=7)
+    return _save(fig, out, f"{meta['task']}_{panel}_{cond}")
+
+
+def panel_training(curves: list[Path], root: Path, out: Path) -> list[Path]:
+    fig = Figure(figsize=(4.6, 3.2))
+    ax = fig.add_subplot()
+    for c in curves:
+        rows = _read(c)
+        label = str(c.parent.relative_to(root))
+        ax.plot([_f(r["frames"]) for r in rows], [_f(r["mean_return"]) for r in rows], label=label)
+    ax.set(xlabel="environment steps", ylabel="mean episode return", title="training curves")
+    ax.legend(fontsize=7)
+    return _save(fig, out, "c_training")
+
+
+def _markdown(rows: list[dict], metric: str) -> str:
+    head = "| method | condition | value | seeds | episodes | " + f"{metric} (mean ± 95 % CI) |"
+    lines = [head, "|" + "---|" * 6]
+    for r in rows:
+        lines.append(f"| {r['method']} | {r['condition']} | {r['value']} | {r['seeds']} | {r['episodes']} | "
+                     f"{_f(r[f'{metric}_mean']):.3f} ± {_f(r[f'{metric}_ci95']):.3f} |")
+    return "\n".join(lines)
+
+
+def draw_figures(root: str | Path, out: str | Path | None = None) -> dict:
+    """Draw every panel the tables under ``root`` allow into ``out`` (default ``root/figures``)."""
+    root = Path(root)
+    if not root.is_dir():
+        raise FileNotFoundError(f"no folder {root}: give the --out folder of `wtfg eval` (or `wtfg train`)")
+    out = Path(out) if out else root / "figures"
+    out.mkdir(parents=True, exist_ok=True)
+    evaluations = find_evaluations(root)
+    curves = sorted(p for p in root.rglob("curve.csv") if out not in p.parents)
+    if not evaluations and not curves:
+        raise ValueError(f"{root}: found neither evaluation tables (summary.csv + evaluation.json) nor curve.csv")
+    figures, page = [], ["# Results", ""]
+    for meta, rows in evaluations:
+        figures += panel_performance(meta, rows, out)
+        page += [f"## {meta['task']}", "", f"![performance]({figures[-2].name})", ""]
+        for sweep in meta.get("sweeps", []):
+            if any(r["condition"] == sweep["condition"] for r in rows):
+                figures += panel_sweep(meta, rows, sweep, out)
+                page += [f"![{sweep['condition']}]({figures[-2].name})", ""]
+        page += [_markdown(rows, meta["metric"]), ""]
+    if curves:
+        figures += panel_training(curves, root, out)
+        page += ["## Training curves", "", f"![training]({figures[-2].name})", ""]
+    (out / "results.md").write_text("\n".join(page))
+    return {"figures": [str(p) for p in figures], "page": str(out / "results.md")}
