@@ -91,7 +91,7 @@ def _estimate_plaza(args) -> int:
 
 # Task packages that add `wtfg run TASK` and `wtfg demos TASK`: each module has
 # register(run, demos), where run and demos are argparse sub-parser collections.
-TASK_COMMANDS = ("wtfg.tasks.search.cli", "wtfg.tasks.handover.cli")
+TASK_COMMANDS = ("wtfg.tasks.search.cli", "wtfg.tasks.handover.cli", "wtfg.tasks.pressure_plate.cli")
 
 
 def _eval(args) -> int:

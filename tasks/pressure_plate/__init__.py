@@ -1,0 +1,1 @@
+"""Task 3: the multi-robot pressure-plate puzzle (ground robots + quadrotor, pymunk)."""
