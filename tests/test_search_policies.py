@@ -181,3 +181,16 @@ def test_wtfg_demos_search_records_the_experts_labels(tmp_path):
     tr = run_episode("tsp-planner", 2, SearchConfig(targets=3, max_steps=50))
     goals = [f"reach_target_{i}" for i in range(3)]
     assert [goals[i] if i >= 0 else None for i in lab] == tr.choices
+
+
+def test_search_runs_under_the_evaluation_protocol(tmp_path):
+    import dataclasses
+
+    from wtfg.tasks.search.evaluation import EVALUATION
+
+    from wtfg.evaluation import evaluate
+
+    small = dataclasses.replace(EVALUATION, sweeps=(dataclasses.replace(EVALUATION.sweeps[0], values=(2,)),))
+    rows = evaluate(small, ["tsp-optimum"], seeds=1, episodes=1, out=tmp_path, backend="serial")
+    assert {r["condition"] for r in rows} == {"in_distribution", "targets"}
+    assert all(0 < float(r["efficiency"]) < 1 and float(r["all_found"]) == 1.0 for r in rows)

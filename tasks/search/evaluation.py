@@ -1,0 +1,41 @@
+"""The search task under the evaluation protocol (``wtfg eval search`` once registered in
+``wtfg.evaluation.TASKS`` as ``"search": "wtfg.tasks.search.evaluation:EVALUATION"``).
+
+Methods: the policies that need no learning (:data:`wtfg.tasks.search.policies.POLICIES`).
+Metrics: ``efficiency`` (the main one), ``all_found``, ``found_fraction``, ``steps``, ``return``.
+Sweeps (paper fig. 3d-e): the number of targets (generalisation; the paper trained on 2-6) and the
+number of static obstacles (out of distribution).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from wtfg.tasks.search.policies import POLICIES
+
+from wtfg.evaluation import EpisodeSpec, Sweep, TaskEvaluation
+
+
+def run_episode(spec: EpisodeSpec) -> dict:
+    """One search episode under ``spec``'s method and condition (5 targets, no obstacles by default)."""
+    import torch
+    from wtfg.tasks.search.env import SearchConfig
+    from wtfg.tasks.search.experiment import run_episode as episode
+
+    torch.set_num_threads(1)
+    env = SearchConfig()
+    if spec.condition == "targets":
+        env = dataclasses.replace(env, targets=int(spec.value))
+    elif spec.condition == "obstacles":
+        env = dataclasses.replace(env, obstacles=int(spec.value))
+    m = episode(spec.method, spec.env_seed, env).metrics
+    return {"efficiency": m.efficiency, "all_found": float(m.all_found_at is not None),
+            "found_fraction": m.found / m.targets, "steps": float(m.steps), "return": m.episode_return}
+
+
+EVALUATION = TaskEvaluation(
+    name="search", methods=tuple(POLICIES), run_episode=run_episode, metric="efficiency",
+    sweeps=(Sweep("targets", (2, 4, 6, 8, 10), "generalisation", training=(2, 6), label="number of targets"),
+            Sweep("obstacles", (0, 2, 4, 6), "ood", label="number of static obstacles")),
+    quick={"seeds": 2, "episodes": 1, "values": 2},
+)
