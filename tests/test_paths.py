@@ -394,3 +394,20 @@ def test_goal_reading_an_estimator_twice_is_not_counted_twice():
     res = world.step({"zx": [0.3, -0.2]}, {"v": [1.0, 2.0]})
     assert [p.trace for p in world.paths] == [("g", "x", "v")]
     torch.testing.assert_close(res.paths.goal_total("g", "v"), world.total_gradients()[("g", "v")], atol=1e-12, rtol=0)
+
+
+def test_path_gradients_are_the_same_inside_no_grad():
+    """A training loop collects rollouts under torch.no_grad(); the graph's gradients must not vanish there."""
+    from wtfg.demo import DemoConfig, build_graph
+
+    def gradients(ctx):
+        g = build_graph(DemoConfig()).build()
+        z = {"robot_position": [0.01, 0.0], "target_range_bearing": [1.2, 0.3]}
+        with ctx():
+            return g.step(z, {"velocity": [0.0, 0.0]}).paths.for_action("velocity").gradients
+
+    import contextlib
+
+    plain, inside = gradients(contextlib.nullcontext), gradients(torch.no_grad)
+    assert plain.abs().max() > 1e-3
+    assert torch.allclose(plain, inside)

@@ -126,6 +126,7 @@ def _leaf(t: torch.Tensor) -> torch.Tensor:
     return t.detach().requires_grad_(True)
 
 
+@torch.enable_grad()  # path gradients are autograd: a caller's no_grad() would silently zero them
 def compute_paths(
     graph, records, u: dict[str, torch.Tensor], available: dict[str, bool], *, connected: bool = False
 ) -> PathGradients | dict[tuple[str, str], torch.Tensor]:
