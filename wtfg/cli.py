@@ -122,6 +122,27 @@ def _eval(args) -> int:
     return 0
 
 
+def _train(args) -> int:
+    import torch
+
+    from wtfg.learning import train_task
+
+    torch.set_num_threads(args.threads)
+    out = Path(args.out or f"runs/train/{args.task}/{args.method}/seed{args.seed}")
+    try:
+        r = train_task(args.task, args.method, seed=args.seed, out=out, iterations=args.iterations,
+                       frames_per_batch=args.frames_per_batch, progress=not args.quiet)
+    except (ValueError, FileNotFoundError) as err:
+        print(f"wtfg train: {err}", file=sys.stderr)
+        return 2
+    print(f"wtfg train {r['task']} --method {r['method']} --seed {r['seed']}: {r.get('iterations', '-')} iterations, "
+          f"{r.get('frames', '-')} environment steps, {r['wall_s']:.1f} s")
+    if "final_mean_return" in r:
+        print(f"  mean episode return in the last iteration: {r['final_mean_return']:.2f}")
+    print(f"  {out}/model.pt (policy), curve.csv / curve.png, checkpoint.pt (rerun the command to resume)")
+    return 0
+
+
 def _figures(args) -> int:
     from wtfg.figures import draw_figures
 
@@ -225,6 +246,26 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--out", default="runs/eval", help="output folder (default: %(default)s)")
     ev.add_argument("--quiet", action="store_true", help="no progress bar")
     ev.set_defaults(func=_eval)
+
+    from wtfg.learning import METHODS, TRAINABLE
+
+    tr = sub.add_parser(
+        "train", help="train the task factor (rl, ld) or an end-to-end baseline (mlp, rnn, mamba, transformer)",
+        description="PPO with per-robot advantages on the gradient-path modulator (rl), the same with the expert "
+        "bonus or the task's demonstration learner (ld), or direct-action PPO baselines. Writes curve.csv/png, a "
+        "resumable checkpoint.pt and model.pt; run the same command again to resume an interrupted run.",
+    )
+    tr.add_argument("task", choices=sorted(TRAINABLE), help="the task")
+    tr.add_argument("--method", choices=METHODS, default="rl", help="what to train (default: %(default)s)")
+    tr.add_argument("--seed", type=int, default=0, help="seed (default: %(default)s)")
+    tr.add_argument("--iterations", type=int, default=None, help="PPO iterations (default: the task's budget)")
+    tr.add_argument("--frames-per-batch", type=int, default=None,
+                    help="environment steps per PPO iteration (default: the task's)")
+    tr.add_argument("--threads", type=int, default=1, help="torch threads (default: %(default)s; small models "
+                    "run fastest on one)")
+    tr.add_argument("--out", default=None, help="output folder (default: runs/train/TASK/METHOD/seedS)")
+    tr.add_argument("--quiet", action="store_true", help="no progress bar")
+    tr.set_defaults(func=_train)
 
     fig = sub.add_parser(
         "figures", help="draw the result panels (performance, training, generalisation, OOD) and a results page",

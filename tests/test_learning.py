@@ -1,0 +1,60 @@
+"""`wtfg train`: every method runs on the demo task, writes its model, and resumes."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import pytest
+import torch
+
+from wtfg.checkpoint import load_checkpoint
+from wtfg.cli import main
+from wtfg.learning import METHODS, task_training, train_task
+
+
+def _rows(path):
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def test_train_rl_writes_model_curve_and_record_and_resumes(tmp_path):
+    out = tmp_path / "rl"
+    assert main(["train", "demo", "--method", "rl", "--iterations", "1", "--frames-per-batch", "60",
+                 "--out", str(out), "--quiet"]) == 0
+    assert len(_rows(out / "curve.csv")) == 1
+    assert main(["train", "demo", "--method", "rl", "--iterations", "2", "--frames-per-batch", "60",
+                 "--out", str(out), "--quiet"]) == 0  # resumes: one more iteration, not two
+    rows = _rows(out / "curve.csv")
+    assert [int(r["iteration"]) for r in rows] == [1, 2]
+    record = json.loads((out / "training.json").read_text())
+    assert record["method"] == "rl" and record["frames"] == int(rows[-1]["frames"]) >= 120
+    model = load_checkpoint(out / "model.pt")
+    policy = task_training("demo").modulator()
+    policy.load_state_dict(model["state_dict"])  # the shipped state rebuilds the policy
+
+
+@pytest.mark.parametrize("method", ["ld", "mamba"])
+def test_other_methods_train_on_the_demo(method, tmp_path):
+    r = train_task("demo", method, seed=1, out=tmp_path, iterations=1, frames_per_batch=40)
+    assert r["iterations"] == 1 and r["frames"] >= 40
+    assert (tmp_path / "model.pt").is_file()
+
+
+def test_unknown_task_and_method_give_clear_errors(tmp_path, capsys):
+    with pytest.raises(ValueError, match="choose one of rl, ld, mlp"):
+        train_task("demo", "svm", out=tmp_path)
+    with pytest.raises(SystemExit):
+        main(["train", "nonsense"])
+    assert set(METHODS) == {"rl", "ld", "mlp", "rnn", "mamba", "transformer"}
+
+
+def test_the_demo_modulator_env_exposes_both_paths_and_an_expert():
+    env = task_training("demo").modulator_env()
+    inp = env.reset(0)
+    assert inp.paths.shape[:3] == (1, 1, 2) and bool(inp.path_mask.all())
+    assert env.expert().shape == (1,)
+    with torch.no_grad():  # as in rollout collection: the gradients must still be there
+        d = task_training("demo").modulator()(inp)
+        inp, reward, done, _ = env.step(d)
+    assert inp.paths.abs().max() > 0 and reward.shape == (1,)

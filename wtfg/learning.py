@@ -1,0 +1,113 @@
+"""``wtfg train TASK --method M``: one entry point for the task factor and the end-to-end baselines.
+
+A task offers a :class:`TaskTraining`: how to make its environment as the task factor sees it
+(a :class:`wtfg.ppo.ModulatorEnv`, with ``expert()`` for learning from demonstrations), the
+modulator and critic sizes, its Gymnasium-style environment for the end-to-end baselines, and
+its default budgets. Methods:
+
+* ``rl`` — PPO on the modulator with per-robot advantages (:mod:`wtfg.ppo`);
+* ``ld`` — the same PPO with the expert bonus (:class:`wtfg.supervised.ExpertBonus`), or the
+  task's own demonstration learner where it has one (the handover's soft-label selector);
+* ``mlp``, ``rnn``, ``mamba``, ``transformer`` — direct-action PPO (:mod:`wtfg.end_to_end`).
+
+Everything goes to ``out``: ``curve.csv``/``curve.png``, ``checkpoint.pt`` (resumable) and
+``model.pt`` (the trained policy with what is needed to rebuild it), plus ``training.json``
+(method, seed, budget, frames, wall time).
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import torch
+
+from wtfg.checkpoint import save_checkpoint
+from wtfg.end_to_end import KINDS, DirectPolicy, DirectPPO
+from wtfg.ppo import PPO, PPOConfig
+from wtfg.supervised import ExpertBonus
+from wtfg.training import train
+
+METHODS = ("rl", "ld") + KINDS
+
+# Tasks that can be trained: name → "module:attribute" of their TaskTraining (imported when used).
+TRAINABLE = {"demo": "wtfg.demo_learning:TRAINING"}
+
+
+@dataclass(frozen=True)
+class TaskTraining:
+    """What ``wtfg train`` needs from a task.
+
+    Attributes:
+        modulator_env: ``() → ModulatorEnv`` (with ``expert()`` if the task has an oracle).
+        modulator: ``() → nn.Module`` the task factor (a :class:`wtfg.modulator.PathModulator`).
+        critic: ``() → nn.Module`` the centralised critic.
+        direct_env: ``() → env`` with ``reset(seed=)`` / ``step(action)`` for the baselines.
+        direct_dims: ``(observation size, action size)`` of ``direct_env``.
+        ppo: the task's PPO settings (budget per iteration etc.).
+        iterations: default PPO iterations per method (key ``"default"`` for the rest).
+        ld: the task's own learner from demonstrations, ``(out, seed, progress) → dict``, or None.
+    """
+
+    name: str
+    modulator_env: Callable
+    modulator: Callable
+    critic: Callable
+    direct_env: Callable
+    direct_dims: tuple
+    ppo: PPOConfig = PPOConfig()
+    iterations: dict = field(default_factory=lambda: {"default": 20})
+    ld: Callable | None = None
+    bonus: float = 0.3
+
+
+def task_training(name: str) -> TaskTraining:
+    """The registered training of task ``name``."""
+    if name not in TRAINABLE:
+        raise ValueError(f"task {name!r} cannot be trained; trainable tasks: {', '.join(sorted(TRAINABLE))}")
+    module, attr = TRAINABLE[name].split(":")
+    return getattr(importlib.import_module(module), attr)
+
+
+def train_task(task: TaskTraining | str, method: str, *, seed: int = 0, out, iterations: int | None = None,
+               frames_per_batch: int | None = None, progress: bool = False) -> dict:
+    """Train ``method`` on ``task`` into ``out`` (resuming a run found there); returns the training record."""
+    task = task_training(task) if isinstance(task, str) else task
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(seed)
+    iterations = iterations or task.iterations.get(method, task.iterations["default"])
+    config = task.ppo if frames_per_batch is None else replace(task.ppo, frames_per_batch=frames_per_batch)
+    t0 = time.perf_counter()
+    if method == "ld" and task.ld is not None:
+        record = task.ld(out, seed, progress)
+    else:
+        if method in ("rl", "ld"):
+            policy = task.modulator()
+            trainer = PPO(policy, task.critic(), config)
+            env = task.modulator_env()
+            if method == "ld":
+                env = ExpertBonus(env, task.bonus)
+            spec = {"kind": "modulator"}
+        else:
+            obs_dim, action_dim = task.direct_dims
+            policy = DirectPolicy(method, obs_dim, action_dim)
+            trainer = DirectPPO(policy, config)
+            env = task.direct_env()
+            spec = {"kind": "direct", "encoder": method, "obs_dim": obs_dim, "action_dim": action_dim}
+        curve = train(trainer, env, iterations, out, seed=seed, progress=progress)
+        save_checkpoint(out / "model.pt", {"task": task.name, "method": method, "spec": spec,
+                                           "state_dict": policy.state_dict()})
+        record = {"iterations": len(curve), "frames": int(curve[-1]["frames"]) if curve else 0,
+                  "episodes": int(curve[-1]["episodes"]) if curve else 0,
+                  "final_mean_return": float(curve[-1]["mean_return"]) if curve else float("nan")}
+    record = {"task": task.name, "method": method, "seed": seed, "wall_s": time.perf_counter() - t0,
+              "ppo": asdict(config), **record}
+    (out / "training.json").write_text(json.dumps(record, indent=2))
+    return record
