@@ -195,3 +195,32 @@ def test_vanished_gradients_give_no_steepest_and_a_zero_command():
         c = arm_candidates(flat, arm)
         assert c.steepest is None and not bool(c.valid.any())
         assert torch.equal(HandoverController().displacement(c, c.steepest), torch.zeros(3, dtype=torch.float64))
+
+
+def test_conditions_vary_one_factor_outside_the_training_support():
+    from wtfg.tasks.handover.conditions import CONDITIONS, sample_scenario
+    from wtfg.tasks.handover.layout import OBJECT_REFERENCE
+
+    for seed in range(20):
+        ref = sample_scenario(np.random.default_rng(seed))
+        wall = ref.obstacles[0]
+        assert abs(wall.center[0]) <= 0.03 and 0.10 <= wall.half_size[0] <= 0.16 and ref.object_kind == "hammer"
+        dx, dy = ref.object_xy[0] - OBJECT_REFERENCE[0], ref.object_xy[1] - OBJECT_REFERENCE[1]
+        assert abs(dx) <= 0.1 and abs(dy) <= 0.05
+        for c in CONDITIONS:
+            s = sample_scenario(np.random.default_rng(seed), c)
+            w = s.obstacles[0]
+            changed = {
+                "yaw": s.yaw_offsets != (0.0, 0.0),
+                "shift": abs(w.center[0]) > 0.05,
+                "size": w.half_size[0] > 0.17,
+                "x": abs(s.object_xy[0] - OBJECT_REFERENCE[0]) > 0.1,
+                "y": abs(s.object_xy[1] - OBJECT_REFERENCE[1]) > 0.05,
+                "object": s.object_kind != "hammer",
+            }
+            expected = {"in_distribution": set(), "robot_yaw": {"yaw"}, "obstacle_shift": {"shift"},
+                        "obstacle_large": {"size"}, "object_x": {"x"}, "object_y": {"y"}}.get(c, {"object"})
+            assert {k for k, v in changed.items() if v} == expected, (c, seed)
+            assert all(abs(v) <= 0.5 for v in s.yaw_offsets)
+    with pytest.raises(ValueError, match="unknown handover condition"):
+        sample_scenario(np.random.default_rng(0), "mars")
