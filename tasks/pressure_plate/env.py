@@ -1,0 +1,300 @@
+"""The pressure-plate environment (paper appendix D.3): two rooms, a door held open by plates.
+
+A PettingZoo ``ParallelEnv`` on pymunk (the search task's :class:`PlanarWorld`, LiDAR and grid
+sensor, reused). Agents ``robot_0 … robot_{N-1}`` (colliding discs, radius 0.1 m, holonomic,
+12-ray LiDAR of range 0.6 m whose hit IDs tell the two plates from walls) and ``quadrotor``
+(non-colliding, a ``G × G`` grid sensor over the arena and plate sightings within 1 m).
+
+The door (a solid segment across the gap, see :mod:`wtfg.tasks.pressure_plate.layout`) is open
+exactly while some ground robot's centre lies on either plate (within ``plate_radius``),
+re-evaluated after every physics step. The episode terminates when all robots are within
+``goal_reach`` of the goal centre, and is truncated after ``max_steps``. Rewards and the stage
+machine: :mod:`wtfg.tasks.pressure_plate.stage`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from pettingzoo import ParallelEnv
+from wtfg.tasks.pressure_plate.layout import HIGH, LOW, Layout, on_right, sample_layout
+from wtfg.tasks.pressure_plate.stage import StageMachine, StepFacts, team_reward
+from wtfg.tasks.search.grid import GridSpec, grid_reading, occupancy_of
+from wtfg.tasks.search.lidar import Lidar
+from wtfg.tasks.search.world import Arena, PlanarWorld
+
+from wtfg.config import option
+
+QUADROTOR = "quadrotor"
+PLATES = ("plate_left", "plate_right")
+
+
+def robot_agent(i: int) -> str:
+    """The PettingZoo name of ground robot ``i``."""
+    return f"robot_{i}"
+
+
+@dataclass(frozen=True)
+class PressurePlateConfig:
+    """The pressure-plate world (each one a ``wtfg run pressure-plate`` option)."""
+
+    robots: int = option(3, "number of ground robots N (>= 1; the puzzle needs N >= 2)")
+    obstacles: int = option(0, "number of static obstacles (out-of-distribution sweeps)")
+    max_steps: int = option(300, "episode length limit [steps]")
+    dt: float = option(0.1, "control period [s]")
+    ground_radius: float = option(0.1, "ground robot radius [m]")
+    ground_speed: float = option(0.5, "ground robot speed limit [m/s]")
+    drone_speed: float = option(1.0, "quadrotor speed limit [m/s]")
+    drone_radius: float = option(1.0, "quadrotor sensing radius R [m]")
+    grid: int = option(10, "grid cells per side G over the arena")
+    lidar_rays: int = option(12, "LiDAR rays")
+    lidar_range: float = option(0.6, "LiDAR range [m]")
+    plate_radius: float = option(0.15, "pressure-plate radius: a robot whose centre is within it presses [m]")
+    goal_radius: float = option(0.3, "goal zone radius [m]")
+    goal_reach: float = option(0.45, "a robot is at the goal within this distance of its centre [m]")
+    door_width: float = option(0.5, "width of the door gap [m]")
+    door_y: float = option(0.0, "y of the door gap's centre [m]")
+    wall_thickness: float = option(0.1, "thickness of the central wall [m]")
+    obstacle_radius: float = option(0.15, "obstacle radius [m]")
+    sensor_noise: float = option(0.01, "std of the quadrotor's position, sightings and door/goal readings [m]")
+    ground_noise: float = option(0.01, "std of a ground robot's position sensor [m]")
+
+    def check(self) -> None:
+        """Raise ``ValueError`` naming any impossible option."""
+        problems = []
+        if self.robots < 1:
+            problems.append(f"--robots must be >= 1, got {self.robots}")
+        for name in ("obstacles", "sensor_noise", "ground_noise"):
+            if getattr(self, name) < 0:
+                problems.append(f"--{name.replace('_', '-')} must be >= 0, got {getattr(self, name)}")
+        for name in ("max_steps", "dt", "ground_radius", "ground_speed", "drone_speed", "drone_radius", "grid",
+                     "lidar_rays", "lidar_range", "plate_radius", "goal_radius", "goal_reach", "door_width",
+                     "wall_thickness", "obstacle_radius"):
+            if getattr(self, name) <= 0:
+                problems.append(f"--{name.replace('_', '-')} must be > 0, got {getattr(self, name)}")
+        if self.door_width <= 2 * self.ground_radius:
+            problems.append(f"--door-width {self.door_width} m is too narrow for a robot of radius "
+                            f"{self.ground_radius} m: make it wider than {2 * self.ground_radius} m")
+        if abs(self.door_y) + self.door_width / 2 > HIGH - 0.3:
+            problems.append(f"--door-y {self.door_y} puts the door gap outside the wall: keep "
+                            f"|door_y| + door_width/2 below {HIGH - 0.3} m")
+        if self.robots > 12:
+            problems.append(f"--robots {self.robots} do not fit in the left room: at most 12")
+        if self.obstacles > 6:
+            problems.append(f"--obstacles {self.obstacles}: at most 6 keep the rooms passable")
+        if problems:
+            raise ValueError("invalid pressure-plate options: " + "; ".join(problems))
+
+
+class PressurePlateEnv(ParallelEnv):
+    """The pressure-plate task as a PettingZoo ``ParallelEnv``.
+
+    Observations (flat ``float32`` boxes, appendix D.3): a ground robot sees its position and
+    velocity, the door's and the goal's positions and its LiDAR (distances, then hit IDs: 1 the
+    left plate, 2 the right plate, 0 a wall, obstacle or nothing); the quadrotor sees its position
+    and velocity, every ground robot's position, the door's position and open flag, the goal's
+    position and the grid it has charted (0.5 unexplored, 0 free, 1 a plate or obstacle).
+    ``readings`` holds the raw sensor readings the AICON graph takes
+    (:class:`wtfg.tasks.pressure_plate.driver.PressurePlateDriver`).
+    """
+
+    metadata = {"name": "wtfg_pressure_plate_v0", "render_modes": []}
+
+    def __init__(self, config: PressurePlateConfig | None = None):
+        from gymnasium import spaces
+
+        config = config or PressurePlateConfig()
+        config.check()
+        self.config = c = config
+        self.arena = Arena(LOW, HIGH)
+        self.spec = GridSpec(LOW, HIGH, c.grid)
+        self.lidar = Lidar(c.lidar_rays, c.lidar_range)
+        self.robot_agents = [robot_agent(i) for i in range(c.robots)]
+        self.possible_agents = self.robot_agents + [QUADROTOR]
+        self.agents: list[str] = []
+        n = c.lidar_rays
+        self._obs_spaces = {a: spaces.Box(-np.inf, np.inf, (8 + 2 * n,), np.float32) for a in self.robot_agents}
+        self._obs_spaces[QUADROTOR] = spaces.Box(-np.inf, np.inf, (4 + 2 * c.robots + 5 + self.spec.cells,),
+                                                 np.float32)
+        self._act_spaces = {a: spaces.Box(-c.ground_speed, c.ground_speed, (2,), np.float64)
+                            for a in self.robot_agents}
+        self._act_spaces[QUADROTOR] = spaces.Box(-c.drone_speed, c.drone_speed, (2,), np.float64)
+        self.stages = StageMachine(c.robots)
+        self._rng = np.random.default_rng(0)
+
+    def observation_space(self, agent: str):
+        """The agent's flat ``float32`` observation box."""
+        return self._obs_spaces[agent]
+
+    def action_space(self, agent: str):
+        """The agent's velocity box ``[-speed, speed]²`` [m/s]."""
+        return self._act_spaces[agent]
+
+    # -- episode ---------------------------------------------------------------------------
+
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        """Start an episode (same seed, same layout, same noise). Returns ``(observations, infos)``."""
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+        c = self.config
+        self.layout: Layout = sample_layout(c, self._rng)
+        self.world = w = PlanarWorld(self.arena, c.dt)
+        t, h = c.wall_thickness / 2, c.door_width / 2
+        w.add_segment((0.0, LOW - 0.25), (0.0, c.door_y - h - t), radius=t)  # end caps flush with the gap
+        w.add_segment((0.0, c.door_y + h + t), (0.0, HIGH + 0.25), radius=t)
+        self._door_ends = ((0.0, c.door_y - h + t), (0.0, c.door_y + h - t))
+        self._door_shape = None
+        for o in self.layout.obstacles:
+            w.add_obstacle(o, c.obstacle_radius)
+        for name, p in zip(PLATES, (self.layout.plate_left, self.layout.plate_right)):
+            w.add_marker(name, p, c.plate_radius)
+        self._marker_ids = {name: k for k, name in enumerate(PLATES)}
+        for a, p in zip(self.robot_agents, self.layout.robots):
+            w.add_robot(a, p, c.ground_radius)
+        w.add_flyer(QUADROTOR, self.layout.quadrotor)
+        self.steps = 0
+        self.stages.reset()
+        self.reached = np.zeros(c.robots, dtype=bool)
+        self.charted = np.full(self.spec.cells, 0.5)
+        self._static_occupancy = occupancy_of(
+            self.spec, [(p, c.plate_radius) for p in (self.layout.plate_left, self.layout.plate_right)]
+            + [(o, c.obstacle_radius) for o in self.layout.obstacles])
+        self.agents = list(self.possible_agents)
+        self._set_door(self._facts().on_left.any() or self._facts().on_right_plate.any())
+        self._sense()
+        return self._observations(), self._infos()
+
+    def step(self, actions: dict):
+        """Apply every velocity; returns ``(observations, rewards, terminations, truncations, infos)``."""
+        if not self.agents:
+            raise RuntimeError("the episode is over: call reset() before step()")
+        c = self.config
+        v = {}
+        for agent in self.possible_agents:
+            a = np.asarray(actions.get(agent, np.zeros(2)), dtype=float).reshape(-1)
+            if a.shape != (2,) or not np.isfinite(a).all():
+                raise ValueError(f"action of '{agent}' must be a finite (2,) velocity, got {a}")
+            space = self._act_spaces[agent]
+            v[agent] = np.clip(a, space.low, space.high)
+        stage = self.stages.stage
+        self.world.step(v)
+        self.steps += 1
+        facts = self._facts()
+        self._set_door(bool(facts.on_left.any() or facts.on_right_plate.any()))
+        newly = facts.at_goal & ~self.reached
+        self.reached |= facts.at_goal
+        self.stages.update(facts, self.steps)
+        reward = team_reward(stage, facts, int(newly.sum()))
+        self._sense()
+        done = bool(facts.at_goal.all())
+        truncated = not done and self.steps >= c.max_steps
+        obs, infos = self._observations(), self._infos()
+        rewards = {a: reward for a in self.agents}
+        terms = {a: done for a in self.agents}
+        truncs = {a: truncated for a in self.agents}
+        if done or truncated:
+            self.agents = []
+        return obs, rewards, terms, truncs, infos
+
+    @property
+    def finished(self) -> bool:
+        """Whether the episode has ended."""
+        return not self.agents
+
+    @property
+    def door_open(self) -> bool:
+        """Whether the door gap is open now."""
+        return self._door_shape is None
+
+    # -- internals --------------------------------------------------------------------------
+
+    def robot_positions(self) -> np.ndarray:
+        """``(N, 2)`` true ground-robot positions."""
+        return np.array([self.world.position(a) for a in self.robot_agents])
+
+    def _facts(self) -> StepFacts:
+        c, lay = self.config, self.layout
+        p = self.robot_positions()
+        on_l = np.linalg.norm(p - lay.plate_left, axis=1) <= c.plate_radius
+        on_r = np.linalg.norm(p - lay.plate_right, axis=1) <= c.plate_radius
+        at_goal = np.linalg.norm(p - lay.goal, axis=1) <= c.goal_reach
+        return StepFacts(on_l, on_r, on_right(p), at_goal)
+
+    def _set_door(self, open_: bool) -> None:
+        if open_ and self._door_shape is not None:
+            self.world.space.remove(self._door_shape)
+            self._door_shape = None
+        elif not open_ and self._door_shape is None:
+            self._door_shape = self.world.add_segment(*self._door_ends, radius=self.config.wall_thickness / 2)
+
+    def _sense(self) -> None:
+        c, rng, lay = self.config, self._rng, self.layout
+        quad = self.world.position(QUADROTOR)
+        seen, values = grid_reading(self.spec, quad, c.drone_radius, self._static_occupancy, rng)
+        self.charted = np.where(seen > 0, values, self.charted)
+        plates = np.stack([lay.plate_left, lay.plate_right])
+        rel = plates - quad
+        in_view = (rel**2).sum(1) <= c.drone_radius**2
+        sightings = {PLATES[k]: rel[k] + rng.normal(0.0, c.sensor_noise, 2) for k in np.flatnonzero(in_view)}
+        orel = lay.obstacles - quad
+        obstacle_sightings = {k: orel[k] + rng.normal(0.0, c.sensor_noise, 2)
+                              for k in np.flatnonzero((orel**2).sum(1) <= c.drone_radius**2)}
+        door = np.array([0.0, c.door_y])
+        readings = {
+            "drone_position": quad + rng.normal(0.0, c.sensor_noise, 2),
+            "grid_seen": seen, "grid_values": values,
+            "plate_sightings": sightings, "obstacle_sightings": obstacle_sightings,
+            "door_sighting": door - quad + rng.normal(0.0, c.sensor_noise, 2),
+            "goal_sighting": lay.goal - quad + rng.normal(0.0, c.sensor_noise, 2),
+            "door_open": float(self.door_open),
+        }
+        self.scans = []
+        positions, lidar = [], []
+        for a in self.robot_agents:
+            p = self.world.position(a)
+            scan = self.lidar.scan(self.world, p, self._marker_ids)
+            self.scans.append(scan)
+            fixes = {}
+            for k in np.unique(scan.hits[scan.hits >= 0]):
+                rays = np.flatnonzero((scan.hits == k) & (scan.distances > 1e-6))  # from on top: no fix
+                if len(rays) == 0:
+                    continue
+                j = rays[np.argmin(scan.distances[rays])]
+                d = scan.distances[j] + c.plate_radius  # the ray meets the rim; the centre lies one radius on
+                fixes[PLATES[int(k)]] = d * np.array([np.cos(scan.angles[j]), np.sin(scan.angles[j])])
+            positions.append(p + rng.normal(0.0, c.ground_noise, 2))
+            lidar.append(fixes)
+        readings["robot_positions"] = positions
+        readings["lidar_plates"] = lidar
+        self._readings = readings
+
+    def _observations(self) -> dict[str, np.ndarray]:
+        c, lay = self.config, self.layout
+        door = np.array([0.0, c.door_y])
+        obs = {}
+        for a, scan in zip(self.robot_agents, self.scans):
+            obs[a] = np.concatenate([self.world.position(a), self.world.velocity(a), door, lay.goal,
+                                     scan.distances, scan.hits + 1.0]).astype(np.float32)
+        quad = self.world.position(QUADROTOR)
+        obs[QUADROTOR] = np.concatenate([quad, self.world.velocity(QUADROTOR), self.robot_positions().ravel(), door,
+                                         [float(self.door_open)], lay.goal, self.charted]).astype(np.float32)
+        return {a: obs[a] for a in self.agents}
+
+    def _infos(self) -> dict[str, dict]:
+        return {a: {"stage": self.stages.stage} for a in self.agents}
+
+    def ground_truth(self) -> dict[str, np.ndarray]:
+        """True positions (robots, quadrotor, plates, goal, door, obstacles), door state and stage."""
+        lay = self.layout
+        return {
+            "robots": self.robot_positions(), "quadrotor": self.world.position(QUADROTOR),
+            "plate_left": lay.plate_left.copy(), "plate_right": lay.plate_right.copy(), "goal": lay.goal.copy(),
+            "door": np.array([0.0, self.config.door_y]), "obstacles": lay.obstacles.copy(),
+            "door_open": float(self.door_open), "stage": float(self.stages.stage),
+        }
+
+    @property
+    def readings(self) -> dict:
+        """The latest raw sensor readings (every robot)."""
+        return self._readings
