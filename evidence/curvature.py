@@ -1,0 +1,255 @@
+"""The curvature of the negative log-likelihood at the MAP, in four structures.
+
+The Laplace posterior precision is ``H = s·C + diag(α)``: ``C = ∇²_θ L`` the curvature of the
+misfit (see :mod:`wtfg.evidence.likelihoods`), ``s = 1/σ²`` (Gaussian) or 1, ``α`` the prior
+precision of each parameter. Structures of ``C``:
+
+* ``exact`` — the full Hessian ``∇²_θ L`` by ``torch.func`` (reverse over reverse: small ``d``);
+* ``ggn`` — the generalised Gauss–Newton ``Σ_n J_nᵀ Λ_n J_n`` (``J_n = ∂f_n/∂θ``), equal to the
+  exact Hessian when the outputs are affine in ``θ``;
+* ``kron`` — Kronecker-factored GGN (K-FAC): per ``linear`` block ``(out, in+1)`` with inputs
+  ``a_n`` and output-gradient factors ``b_n = ∂f_n/∂s_nᵀ R_n``, ``C_block ≈ (1/N) (Σ b bᵀ) ⊗ (Σ a aᵀ)``;
+  ``dense`` blocks keep their full GGN block; blocks do not couple;
+* ``diag`` — the diagonal of the GGN.
+
+Every structure gives ``log|H|`` in closed form from eigenvalues (a Kronecker product's are the
+products of its factors'), differentiable in ``s`` and ``α``, which is what the evidence-optimal
+hyperparameters need.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+
+import torch
+from torch.func import jacrev
+from wtfg.evidence.likelihoods import misfit, output_hessian_root
+
+STRUCTURES = ("exact", "ggn", "kron", "diag")
+
+
+class LaplaceError(RuntimeError):
+    """The Laplace approximation cannot be formed (a non-positive-definite posterior precision, a NaN)."""
+
+
+def _check_logdet(values: torch.Tensor, structure: str) -> None:
+    if not bool((values > 0).all()):
+        raise LaplaceError(f"the posterior precision ({structure} structure) is not positive definite at the MAP "
+                           f"(smallest eigenvalue {float(values.min()):.3g}): the fit has not reached a mode or the "
+                           "mode is a saddle; raise max_iter, or use the ggn/kron/diag structures, which are "
+                           "positive semidefinite by construction")
+
+
+class Curvature(ABC):
+    """``C`` at the MAP; :meth:`logdet` gives ``log|s·C + diag(α)|``."""
+
+    structure: str
+    dim: int
+
+    @abstractmethod
+    def logdet(self, scale: torch.Tensor, alpha: torch.Tensor, group_index: torch.Tensor) -> torch.Tensor:
+        """``log|s·C + diag(α[group_index])|``; ``alpha`` is ``(G,)`` per prior group, ``group_index`` ``(d,)``."""
+
+    @abstractmethod
+    def trace_inverse(self, scale: torch.Tensor, alpha: torch.Tensor, group_index: torch.Tensor) -> torch.Tensor:
+        """``(G,)``: per prior group, the trace of ``(s·C + diag(α))⁻¹`` over the group's parameters."""
+
+    @abstractmethod
+    def dense(self) -> torch.Tensor:
+        """``C`` as a ``(d, d)`` matrix (for tests and small models)."""
+
+
+class DenseCurvature(Curvature):
+    """A full ``(d, d)`` matrix (the ``exact`` and ``ggn`` structures)."""
+
+    def __init__(self, matrix: torch.Tensor, structure: str):
+        self.matrix = 0.5 * (matrix + matrix.T)
+        self.structure = structure
+        self.dim = matrix.shape[0]
+        self._eig = torch.linalg.eigvalsh(self.matrix) if self.dim else self.matrix.new_zeros(0)
+
+    def logdet(self, scale, alpha, group_index):
+        if self.dim == 0:
+            return scale.new_zeros(())
+        if len(alpha) == 1:
+            values = scale * self._eig + alpha[0]
+            _check_logdet(values.detach(), self.structure)
+            return torch.log(values).sum()
+        h = scale * self.matrix + torch.diag(alpha[group_index])
+        _check_logdet(torch.linalg.eigvalsh(h.detach()), self.structure)
+        return torch.linalg.slogdet(h)[1]
+
+    def trace_inverse(self, scale, alpha, group_index):
+        if len(alpha) == 1:
+            values = scale * self._eig + alpha[0]
+            _check_logdet(values, self.structure)
+            return (1.0 / values).sum().reshape(1)
+        h = scale * self.matrix + torch.diag(alpha[group_index])
+        _check_logdet(torch.linalg.eigvalsh(h), self.structure)
+        diag = torch.linalg.inv(h).diagonal()
+        return torch.zeros(len(alpha), dtype=diag.dtype).index_add(0, group_index, diag)
+
+    def dense(self):
+        return self.matrix
+
+
+class DiagonalCurvature(Curvature):
+    """The diagonal ``(d,)`` of ``C``."""
+
+    structure = "diag"
+
+    def __init__(self, diagonal: torch.Tensor):
+        self.diagonal = diagonal
+        self.dim = diagonal.shape[0]
+
+    def logdet(self, scale, alpha, group_index):
+        values = scale * self.diagonal + alpha[group_index]
+        _check_logdet(values.detach(), self.structure)
+        return torch.log(values).sum()
+
+    def trace_inverse(self, scale, alpha, group_index):
+        values = scale * self.diagonal + alpha[group_index]
+        _check_logdet(values, self.structure)
+        return torch.zeros(len(alpha), dtype=values.dtype).index_add(0, group_index, 1.0 / values)
+
+    def dense(self):
+        return torch.diag(self.diagonal)
+
+
+class KroneckerCurvature(Curvature):
+    """Block-diagonal ``C``: ``(1/N) G ⊗ A`` per linear block, full matrices for the dense blocks.
+
+    ``kron`` is a list of ``(index (out·(in+1),), G (out, out), A (in+1, in+1), n)``; ``dense`` a list
+    of ``(index, matrix)``.
+    """
+
+    structure = "kron"
+
+    def __init__(self, dim: int, kron: list, dense: list):
+        self.dim = dim
+        self.kron = kron
+        self.dense_blocks = dense
+        self._kron_eig = [(torch.linalg.eigvalsh(g) / n, torch.linalg.eigvalsh(a)) for _, g, a, n in kron]
+        self._dense = [DenseCurvature(m, "kron") for _, m in dense]
+
+    def _block_values(self, scale, alpha, group_index):
+        for (index, *_), (eg, ea) in zip(self.kron, self._kron_eig):
+            groups = group_index[index].unique()
+            if len(groups) != 1:
+                raise LaplaceError("a Kronecker block spans two prior groups; give each linear block one group")
+            values = scale * torch.outer(eg, ea).reshape(-1) + alpha[groups[0]]
+            _check_logdet(values.detach(), self.structure)
+            yield int(groups[0]), values
+
+    def logdet(self, scale, alpha, group_index):
+        total = scale.new_zeros(()) if isinstance(scale, torch.Tensor) else torch.zeros((), dtype=torch.float64)
+        for _, values in self._block_values(scale, alpha, group_index):
+            total = total + torch.log(values).sum()
+        for (index, _), block in zip(self.dense_blocks, self._dense):
+            local_groups, local_index = group_index[index].unique(return_inverse=True)
+            total = total + block.logdet(scale, alpha[local_groups], local_index)
+        return total
+
+    def trace_inverse(self, scale, alpha, group_index):
+        out = torch.zeros(len(alpha), dtype=torch.float64)
+        for g, values in self._block_values(scale, alpha, group_index):
+            out[g] += (1.0 / values).sum()
+        for (index, _), block in zip(self.dense_blocks, self._dense):
+            local_groups, local_index = group_index[index].unique(return_inverse=True)
+            out = out.index_add(0, local_groups, block.trace_inverse(scale, alpha[local_groups], local_index))
+        return out
+
+    def dense(self):
+        c = torch.zeros(self.dim, self.dim, dtype=torch.float64)
+        for index, g, a, n in self.kron:
+            c[index.unsqueeze(1), index.unsqueeze(0)] = torch.kron(g, a) / n
+        for index, m in self.dense_blocks:
+            c[index.unsqueeze(1), index.unsqueeze(0)] = m
+        return c
+
+
+def _chunks(n: int, k: int, d: int, budget: int = 4_000_000):
+    """Row ranges whose Jacobians ``(rows, K, d)`` stay within ``budget`` numbers."""
+    step = max(1, budget // max(1, k * d))
+    for start in range(0, n, step):
+        yield slice(start, min(n, start + step))
+
+
+def _ggn_pieces(policy, data, theta, index=None):
+    """Yield ``R_nᵀ J_n`` ``(rows, K, d')`` chunk by chunk (``J`` w.r.t. ``theta[index]`` if given)."""
+    k = policy.predict(theta.detach(), data.head(1)).shape[1]
+    sub_dim = theta.numel() if index is None else len(index)
+    for rows in _chunks(len(data), k, sub_dim):
+        part = data.subset(rows)
+        if index is None:
+            jac = jacrev(lambda t, part=part: policy.predict(t, part))(theta)
+        else:
+            def f(sub, part=part):
+                return policy.predict(theta.index_put((index,), sub), part)
+            jac = jacrev(f)(theta[index])
+        root = output_hessian_root(policy.likelihood, policy.predict(theta.detach(), part))
+        yield torch.einsum("nkj,nkd->njd", root, jac)
+
+
+def _ggn_matrix(policy, data, theta, index=None) -> torch.Tensor:
+    d = theta.numel() if index is None else len(index)
+    c = torch.zeros(d, d, dtype=torch.float64)
+    for m in _ggn_pieces(policy, data, theta, index):
+        flat = m.reshape(-1, d)
+        c += flat.T @ flat
+    return c
+
+
+def _kron(policy, data, theta, layout) -> KroneckerCurvature:
+    linear = [b for b in layout.blocks if b.kind == "linear"]
+    theta_g = theta.detach().clone().requires_grad_(True)
+    record: list = []
+    f = policy.outputs(layout.unflatten(theta_g), data, record)
+    recorded = {name: (a, s) for name, a, s in record}
+    missing = [b.name for b in linear if b.name not in recorded]
+    if missing:
+        raise LaplaceError(f"{policy.name}: linear blocks {missing} were not recorded by its forward pass; "
+                           "pass record to every MLP call")
+    root = output_hessian_root(policy.likelihood, f)
+    names = [b.name for b in linear]
+    g_factors = {name: torch.zeros(recorded[name][1].shape[1], recorded[name][1].shape[1], dtype=torch.float64)
+                 for name in names}
+    for j in range(f.shape[1]):
+        grads = torch.autograd.grad(f, [recorded[name][1] for name in names], grad_outputs=root[:, :, j],
+                                    retain_graph=True, allow_unused=True)
+        for name, g in zip(names, grads):
+            if g is not None:
+                g_factors[name] += g.T @ g
+    n = len(data)
+    kron = [(torch.arange(layout.slices[b.name].start, layout.slices[b.name].stop), g_factors[b.name],
+             recorded[b.name][0].detach().T @ recorded[b.name][0].detach(), n) for b in linear]
+    dense_index = [torch.arange(layout.slices[b.name].start, layout.slices[b.name].stop)
+                   for b in layout.blocks if b.kind == "dense"]
+    dense = []
+    if dense_index:
+        index = torch.cat(dense_index)
+        dense = [(index, _ggn_matrix(policy, data, theta.detach(), index))]
+    return KroneckerCurvature(layout.dim, kron, dense)
+
+
+def curvature(policy, data, theta: torch.Tensor, structure: str) -> Curvature:
+    """``C`` of ``policy`` on ``data`` at ``theta`` ``(d,)`` in the given structure (one of :data:`STRUCTURES`)."""
+    if structure not in STRUCTURES:
+        raise ValueError(f"structure must be one of {STRUCTURES}, got {structure!r}")
+    theta = theta.detach()
+    layout = policy.layout(data)
+    if structure == "exact":
+        c = jacrev(jacrev(lambda t: misfit(policy.likelihood, policy.predict(t, data), data)))(theta)
+        result: Curvature = DenseCurvature(c, "exact")
+    elif structure == "ggn":
+        result = DenseCurvature(_ggn_matrix(policy, data, theta), "ggn")
+    elif structure == "diag":
+        diag = torch.zeros(layout.dim, dtype=torch.float64)
+        for m in _ggn_pieces(policy, data, theta):
+            diag += (m**2).sum(dim=(0, 1))
+        result = DiagonalCurvature(diag)
+    else:
+        result = _kron(policy, data, theta, layout)
+    if isinstance(result, DenseCurvature) and not bool(torch.isfinite(result.matrix).all()):
+        raise LaplaceError(f"{policy.name}: the {structure} curvature has NaN or inf entries")
+    return result
