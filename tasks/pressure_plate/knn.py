@@ -70,9 +70,10 @@ class KnnClassifier:
         """``(Q,)`` labels of the queries ``X`` ``(Q, F)``."""
         if self.X is None:
             raise RuntimeError("KNN: call fit() before predict()")
-        Q = (np.asarray(X, dtype=float) - self.mean) / self.std
+        Q = np.asarray(X, dtype=float)
         if Q.ndim != 2 or Q.shape[1] != self.X.shape[1]:
             raise ValueError(f"KNN: queries must be (Q, {self.X.shape[1]}), got {Q.shape}")
+        Q = (Q - self.mean) / self.std
         d = ((Q[:, None, :] - self.X[None, :, :]) ** 2).sum(-1)
         k = min(self.k, len(self.y))
         near = np.argsort(d, axis=1, kind="stable")[:, :k]
