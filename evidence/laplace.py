@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import torch
 from wtfg.evidence.classes import PolicyClass
-from wtfg.evidence.curvature import STRUCTURES, Curvature, LaplaceError, curvature
+from wtfg.evidence.curvature import STRUCTURES, Curvature, DenseCurvature, LaplaceError, curvature
 from wtfg.evidence.dataset import PolicyDataset
 from wtfg.evidence.likelihoods import GAUSSIAN, check_targets, log_likelihood, misfit, n_targets
 from wtfg.evidence.parameters import Layout
@@ -131,6 +131,27 @@ def _map(policy, layout, data, theta0, prior_mean, alpha_vec, scale, max_iter,
     return theta.detach(), float(grad.norm())
 
 
+def _newton_polish(policy, layout, data, theta, prior_mean, alpha_vec, scale, curv, structure):
+    """One Newton step ``θ ← θ - H⁻¹ ∇J`` on the MAP objective (exact for a quadratic one), kept if ``J`` decreases."""
+    def objective(t):
+        fit = misfit(policy.likelihood, policy.outputs(layout.unflatten(t), data), data)
+        return scale * fit + 0.5 * (alpha_vec * (t - prior_mean) ** 2).sum()
+
+    t = theta.clone().requires_grad_(True)
+    value = objective(t)
+    (grad,) = torch.autograd.grad(value, t)
+    h = scale * curv.dense() + torch.diag(alpha_vec)
+    try:
+        step = torch.linalg.solve(h, grad)
+    except RuntimeError:
+        return theta, curv
+    candidate = theta - step
+    with torch.no_grad():
+        if not bool(objective(candidate) <= value):
+            return theta, curv
+    return candidate, curvature(policy, data, candidate, structure)
+
+
 def _update_hyper(policy, layout, data, theta, prior_mean, log_alpha, log_noise, curv, config):
     """MacKay's fixed-point updates of ``log α`` and ``log σ`` at fixed ``θ*`` and ``C``.
 
@@ -162,7 +183,8 @@ def _update_hyper(policy, layout, data, theta, prior_mean, log_alpha, log_noise,
         new_la = torch.log(gamma / dev2.clamp_min(1e-300)).clamp(-30.0, 30.0) if config.optimize_prior else la
         new_ln = ln
         if gaussian and config.optimize_noise:
-            new_ln = 0.5 * torch.log(torch.tensor(2 * fit_value / max(m - float(gamma.sum()), 1.0))).clamp(-30.0, 30.0)
+            residual = 2 * fit_value / max(m - float(gamma.sum()), 1.0)
+            new_ln = 0.5 * torch.log(torch.tensor(residual, dtype=torch.float64)).clamp(-30.0, 30.0)
         change = float((new_la - la).abs().max())
         if new_ln is not None:
             change = max(change, float((new_ln - ln).abs()))
@@ -239,6 +261,8 @@ def fit_laplace(policy: PolicyClass, data: PolicyDataset, config: LaplaceConfig 
         if change < config.tolerance:
             hyper_converged = True
             break
+    if isinstance(curv, DenseCurvature):
+        theta, curv = _newton_polish(policy, layout, data, theta, prior_mean, alpha_vec, scale, curv, structure)
     fit_value = misfit(policy.likelihood, policy.predict(theta, data), data).detach()
     terms = {k: float(v) for k, v in log_evidence_terms(policy, layout, data, fit_value, theta, prior_mean,
                                                          log_alpha, log_noise, curv).items()}

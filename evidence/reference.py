@@ -16,6 +16,7 @@ import math
 import numpy as np
 import torch
 from scipy.optimize import minimize_scalar
+from torch.func import vmap
 from wtfg.evidence.classes import PolicyClass
 from wtfg.evidence.dataset import PolicyDataset
 from wtfg.evidence.likelihoods import log_likelihood, misfit, n_targets
@@ -54,15 +55,16 @@ def log_evidence_by_quadrature(policy: PolicyClass, data: PolicyDataset, prior_p
                         float(m) + half_width / math.sqrt(prior_precision), points) for m in mean]
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, d)
     m = n_targets(policy.likelihood, data)
-    values = []
+
+    def log_joint(theta):
+        ell = log_likelihood(policy.likelihood, misfit(policy.likelihood, policy.predict(theta, data), data), m, noise)
+        return ell + 0.5 * d * math.log(prior_precision / (2 * math.pi)) \
+            - 0.5 * prior_precision * ((theta - mean) ** 2).sum()
+
+    thetas = torch.as_tensor(grid, dtype=torch.float64)
     with torch.no_grad():
-        for theta in torch.as_tensor(grid, dtype=torch.float64):
-            ell = log_likelihood(policy.likelihood, misfit(policy.likelihood, policy.predict(theta, data), data), m,
-                                 noise)
-            log_prior = 0.5 * d * math.log(prior_precision / (2 * math.pi)) \
-                - 0.5 * prior_precision * float(((theta - mean) ** 2).sum())
-            values.append(float(ell) + log_prior)
-    logf = np.array(values).reshape([points] * d)
+        values = torch.cat([vmap(log_joint)(chunk) for chunk in thetas.split(4096)])
+    logf = values.numpy().reshape([points] * d)
     weights = [np.full(points, ax[1] - ax[0]) for ax in axes]
     for w in weights:
         w[0] *= 0.5
