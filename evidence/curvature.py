@@ -214,7 +214,7 @@ def _kron(policy, data, theta, layout) -> KroneckerCurvature:
     names = [b.name for b in linear]
     g_factors = {name: torch.zeros(recorded[name][1].shape[1], recorded[name][1].shape[1], dtype=torch.float64)
                  for name in names}
-    for j in range(f.shape[1]):
+    for j in range(f.shape[1] if names else 0):
         grads = torch.autograd.grad(f, [recorded[name][1] for name in names], grad_outputs=root[:, :, j],
                                     retain_graph=True, allow_unused=True)
         for name, g in zip(names, grads):
