@@ -5,6 +5,13 @@ from wtfg.factors.direct import DirectMeasurement
 from wtfg.factors.distance import Distance, RangeBearing2D
 from wtfg.factors.frames import Abs2Rel2D, Abs2Rel3D
 from wtfg.factors.likelihood import LikelihoodFromDistance
+from wtfg.factors.occupancy import (
+    GridCell,
+    MaskedGridObservation,
+    bernoulli_entropy,
+    cell_centres,
+    expected_map_entropy,
+)
 from wtfg.factors.planar import BeaconRange, PlanarOdometry
 from wtfg.factors.switching import SwitchedCoupling
 
@@ -15,9 +22,14 @@ __all__ = [
     "DirectMeasurement",
     "Displacement",
     "Distance",
+    "GridCell",
     "LikelihoodFromDistance",
+    "MaskedGridObservation",
     "PlanarOdometry",
     "RangeBearing2D",
     "SwitchedCoupling",
     "Velocity",
+    "bernoulli_entropy",
+    "cell_centres",
+    "expected_map_entropy",
 ]
