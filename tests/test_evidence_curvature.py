@@ -143,3 +143,19 @@ def test_dataset_errors_name_the_tensor_and_the_fix():
     with pytest.raises(DatasetError, match="choices"):
         from wtfg.evidence.laplace import fit_laplace
         fit_laplace(StructureOnly("selector"), SyntheticWorldTask().sample(4))
+
+
+def test_the_closed_form_2x2_exponential_is_rules_spd_with_its_hessian():
+    from wtfg.evidence.classes import symmetric_exp
+
+    from wtfg.rules import spd
+
+    def sym(u):
+        return torch.stack([torch.stack([u[0], u[1]]), torch.stack([u[1], u[2]])])
+
+    for u in (torch.zeros(3, dtype=torch.float64), torch.tensor([1e-5, -2e-5, 3e-5], dtype=torch.float64),
+              torch.tensor([0.7, -1.3, 0.2], dtype=torch.float64)):
+        assert torch.allclose(symmetric_exp(sym(u)), spd(sym(u)), atol=1e-13)
+        ours = jacrev(jacrev(lambda v: (symmetric_exp(sym(v)) ** 2).sum()))(u)
+        ref = jacrev(jacrev(lambda v: (spd(sym(v)) ** 2).sum()))(u)
+        assert torch.allclose(ours, ref, atol=1e-10)
