@@ -146,3 +146,12 @@ def test_the_expert_solves_the_puzzle_for_other_team_sizes(robots):
     tr = run_episode("expert", 1, PressurePlateConfig(robots=robots, max_steps=500))
     assert tr.metrics.success and tr.metrics.stage == 3
     assert list(tr.metrics.stage_steps) == sorted(tr.metrics.stage_steps)
+
+
+def test_an_obstacle_episode_runs_and_keeps_the_robots_out_of_the_obstacles():
+    env = PressurePlateConfig(robots=2, obstacles=2, max_steps=25)
+    tr = run_episode("expert", 0, env)
+    obstacles = np.asarray(tr.truth["obstacles"])
+    assert obstacles.shape == (2, 2) and tr.metrics.steps == 25
+    d = np.linalg.norm(tr.robots[:, :, None, :] - obstacles[None, None], axis=-1)
+    assert d.min() >= env.obstacle_radius + env.ground_radius - 0.01  # pymunk's contacts keep them apart
