@@ -35,7 +35,7 @@ from wtfg.training import train
 METHODS = ("rl", "ld") + KINDS
 
 # Tasks that can be trained: name → "module:attribute" of their TaskTraining (imported when used).
-TRAINABLE = {"demo": "wtfg.demo_learning:TRAINING"}
+TRAINABLE = {"demo": "wtfg.demo_learning:TRAINING", "search": "wtfg.tasks.search.training:TRAINING"}
 
 
 @dataclass(frozen=True)

@@ -68,7 +68,7 @@ def register(run, demos) -> None:
     from wtfg.tasks.search.env import SearchConfig
     from wtfg.tasks.search.experiment import RunConfig
     from wtfg.tasks.search.graph import GraphConfig
-    from wtfg.tasks.search.policies import POLICIES, PolicyConfig
+    from wtfg.tasks.search.policies import LEARNED, POLICIES, PolicyConfig
 
     from wtfg.cli import add_config_arguments
 
@@ -80,7 +80,7 @@ def register(run, demos) -> None:
     add_config_arguments(p, RunConfig)
     for action in p._actions:
         if action.dest == "policy":
-            action.choices = sorted(POLICIES)
+            action.choices = sorted(POLICIES) + list(LEARNED)
     add_config_arguments(p, SearchConfig)
     add_config_arguments(p, GraphConfig)
     add_config_arguments(p, PolicyConfig)

@@ -41,6 +41,7 @@ class PolicyConfig:
     drone_gain: float = option(2000.0, "gain w on the quadrotor's gradient [m/s per unit gradient]")
     ground_gain: float = option(50.0, "gain w on the ground robot's gradient")
     clearance_gain: float = option(50.0, "gain on the obstacles' keep-clear gradients")
+    checkpoint: str = option("", "model.pt of a trained task factor for --policy rl/ld (default: the shipped one)")
 
 
 def clip_norm(v: torch.Tensor, limit: float) -> torch.Tensor:
@@ -215,11 +216,22 @@ class TspOptimum(SearchPolicy):
 
 
 POLICIES = {p.name: p for p in (Aicon, MaxGrad, TspPlanner, TspOptimum)}
-"""The policies by their command-line name."""
+"""The policies that need no learning, by their command-line name."""
+
+LEARNED = ("rl", "ld")
+"""The learned task factors (trained by ``wtfg train search``; the shipped models by default)."""
 
 
 def make_policy(name: str, names: SearchNames, env: SearchConfig, config: PolicyConfig | None = None):
-    """The policy called ``name`` (one of :data:`POLICIES`)."""
+    """The policy called ``name`` (one of :data:`POLICIES` or :data:`LEARNED`)."""
+    if name in LEARNED:
+        from wtfg.tasks.search.modulated import Modulated, modulator
+
+        from wtfg.models import load_policy
+
+        config = config or PolicyConfig()
+        policy = load_policy(lambda: modulator(config.ground_gain), "search", name, config.checkpoint or None)
+        return Modulated(names, env, config, policy=policy)
     if name not in POLICIES:
-        raise ValueError(f"unknown search policy '{name}': choose one of {sorted(POLICIES)}")
+        raise ValueError(f"unknown search policy '{name}': choose one of {sorted(POLICIES) + list(LEARNED)}")
     return POLICIES[name](names, env, config)

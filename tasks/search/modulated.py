@@ -1,0 +1,158 @@
+"""The learned task factor on the search task: what the modulator sees, the training env, the policy.
+
+The ground robot is the modulated robot: per step the modulator chooses which target goal it
+follows and with what gain, ``v = clip(−κ ∇_a g_choice)`` (plus the obstacles' keep-clear
+commands); the quadrotor keeps following its map goal. Its inputs (appendix B.1, in the
+count-invariant form of :class:`wtfg.modulator.PathModulator`):
+
+* robot: identifier, the ground robot's own position estimate, its last velocity;
+* context: the drone's position estimate, the mean cell entropy of the map, the sensor-noise
+  scalar the quadrotor observes, the fraction of the step budget used;
+* one entry per target goal: the first two components of its gradient into the ground robot's
+  velocity (scaled by ``κ_base``, so 1 means "saturates the speed"), and the robot-frame
+  estimate of the target; available while the goal is (seen by the drone, not collected).
+
+:class:`SearchModulatorEnv` is the task as :class:`wtfg.ppo.ModulatorEnv` (rewards from the
+env, the TSP expert as ``expert()``, a 5-step AICON warm-up, the number of targets drawn from
+``targets`` per episode); :class:`Modulated` runs a trained modulator as a search policy.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from wtfg.tasks.search.env import SearchConfig, SearchEnv
+from wtfg.tasks.search.graph import GraphConfig, build_search_graph
+from wtfg.tasks.search.policies import PolicyConfig, SearchPolicy, TspExpert, clip_norm
+
+from wtfg.modulator import Decision, ModulatorInput, PathModulator
+
+ROBOT_FEATURES, CONTEXT_FEATURES, PATH_FEATURES = 5, 5, 4
+WARMUP = 5
+
+
+def modulator(kappa_base: float = PolicyConfig().ground_gain) -> PathModulator:
+    """A fresh search modulator (its input sizes are this module's)."""
+    return PathModulator(ROBOT_FEATURES, CONTEXT_FEATURES, PATH_FEATURES, kappa_base=kappa_base)
+
+
+def features(result, names, env: SearchConfig, velocity, step: int, kappa_base: float) -> ModulatorInput:
+    """The modulator's view of one step of the search graph (a batch of one team of one robot)."""
+    b = result.beliefs
+    ground = b[names.ground].mean.numpy()
+    robot = torch.tensor([[[0.5, *ground, *np.asarray(velocity) / env.ground_speed]]], dtype=torch.float32)
+    entropy = float(result.goal_costs[names.map_goal]) / max(len(names.occupancy), 1)
+    context = torch.tensor([[*b[names.drone].mean.numpy(), entropy, env.sensor_noise * 10, step / env.max_steps]],
+                           dtype=torch.float32)
+    rows, mask = [], []
+    for goal, rel in zip(names.goals, names.relatives):
+        g = result.paths.goal_total(goal, names.ground_action).numpy() * kappa_base / env.ground_speed
+        rows.append([*np.clip(g[:2], -10, 10), *b[rel].mean.numpy()])
+        mask.append(bool(result.goal_available[goal]))
+    paths = torch.tensor([[rows]], dtype=torch.float32)
+    return ModulatorInput(robot, context, paths, torch.ones(1, 1, dtype=torch.bool), torch.tensor([[mask]]))
+
+
+class Modulated(SearchPolicy):
+    """A trained modulator as a search policy: the ground robot follows its greedy choice and gain."""
+
+    name = "modulated"
+
+    def __init__(self, names, env, config=None, *, policy: PathModulator):
+        super().__init__(names, env, config)
+        self.policy, self.steps, self.velocity = policy.eval(), 0, np.zeros(2)
+
+    def reset(self, frame):
+        super().reset(frame)
+        self.steps, self.velocity = 0, np.zeros(2)
+
+    def __call__(self, frame, result):
+        n, c = self.names, self.config
+        drone = self.follow(result, n.map_goal, n.drone_action, c.drone_gain)
+        inp = features(result, n, self.env, self.velocity, self.steps, self.policy.head.kappa_base)
+        with torch.no_grad():
+            d = self.policy(inp, greedy=True)
+        k = int(d.selection[0, 0])
+        self.choice = None if k < 0 else n.goals[k]
+        ground = self.clearance(result)
+        if self.choice is not None:
+            ground = ground + self.follow(result, self.choice, n.ground_action, float(d.gain[0, 0]))
+        ground = clip_norm(ground, self.env.ground_speed)
+        self.velocity, self.steps = ground.numpy(), self.steps + 1
+        return {n.drone_action: clip_norm(drone, self.env.drone_speed), n.ground_action: ground}
+
+
+class SearchModulatorEnv:
+    """The search task seen by the task factor (:class:`wtfg.ppo.ModulatorEnv`).
+
+    Args:
+        targets: the target counts an episode draws from (count variation within batches).
+        env: the rest of the world's options.
+    """
+
+    def __init__(self, targets=(2, 3, 4, 5), env: SearchConfig | None = None, graph: GraphConfig | None = None,
+                 policy: PolicyConfig | None = None):
+        self.targets, self.base = tuple(targets), env or SearchConfig()
+        self.graph_config, self.policy_config = graph or GraphConfig(), policy or PolicyConfig()
+        self._built: dict[int, tuple] = {}
+
+    def _world(self, m: int):
+        if m not in self._built:
+            import dataclasses
+
+            config = dataclasses.replace(self.base, targets=m)
+            g, names = build_search_graph(config, self.graph_config)
+            self._built[m] = (config, g.build(), names)
+        return self._built[m]
+
+    def reset(self, seed: int) -> ModulatorInput:
+        from wtfg.tasks.search.driver import SearchDriver
+
+        m = self.targets[np.random.default_rng(seed).integers(len(self.targets))]
+        self.config, self.graph, self.names = self._world(m)
+        self.driver = SearchDriver(SearchEnv(self.config), self.names)
+        self.graph.reset()
+        self.helper = SearchPolicy(self.names, self.config, self.policy_config)
+        self.expert_oracle = TspExpert(self.names)
+        self.velocity, self.steps, self.infos = np.zeros(2), 0, {}
+        frame = self.driver.reset(seed)
+        for _ in range(WARMUP):  # the estimates settle while the drone explores; the ground robot waits
+            result = self.graph.step(frame.measurements, frame.actions)
+            drone = self.helper.follow(result, self.names.map_goal, self.names.drone_action,
+                                       self.policy_config.drone_gain)
+            frame = self.driver.step({self.names.drone_action: clip_norm(drone, self.config.drone_speed).numpy(),
+                                      self.names.ground_action: np.zeros(2)})
+        return self._observe(frame)
+
+    def _observe(self, frame) -> ModulatorInput:
+        self.frame = frame
+        self.result = self.graph.step(frame.measurements, frame.actions)
+        return features(self.result, self.names, self.config, self.velocity, self.steps,
+                        self.policy_config.ground_gain)
+
+    def expert(self) -> torch.Tensor:
+        goal = self.expert_oracle.label(self.result)[self.names.ground_action]
+        return torch.tensor([-1 if goal is None else self.names.goals.index(goal)])
+
+    def step(self, decision: Decision):
+        n, r = self.names, self.result
+        drone = self.helper.follow(r, n.map_goal, n.drone_action, self.policy_config.drone_gain)
+        k = int(decision.selection[0, 0])
+        ground = self.helper.clearance(r)
+        if k >= 0 and bool(r.goal_available[n.goals[k]]):
+            ground = ground + self.helper.follow(r, n.goals[k], n.ground_action, float(decision.gain[0, 0].detach()))
+        ground = clip_norm(ground, self.config.ground_speed)
+        before = self.driver.episode_return
+        frame = self.driver.step({n.drone_action: clip_norm(drone, self.config.drone_speed).numpy(),
+                                  n.ground_action: ground.numpy()})
+        self.velocity, self.steps = ground.numpy(), self.steps + 1
+        reward = self.driver.episode_return - before
+        done = bool(self.driver.done)
+        info = {}
+        if done:
+            from wtfg.tasks.search.metrics import episode_metrics
+
+            m = episode_metrics(self.driver.collected_at, self.driver.env.steps, self.config.max_steps,
+                                self.driver.episode_return)
+            info = {"efficiency": m.efficiency, "found": m.found, "targets": m.targets}
+        return self._observe(frame), torch.tensor([reward], dtype=torch.float32), done, info

@@ -1,0 +1,61 @@
+"""The search task for ``wtfg train search`` (registered in :data:`wtfg.learning.TRAINABLE`).
+
+* ``rl`` / ``ld``: :class:`~wtfg.tasks.search.modulated.SearchModulatorEnv` (2–5 targets per
+  episode, the TSP expert as the LD oracle) with the search modulator;
+* end-to-end baselines: :class:`SearchDirectEnv`, both robots' flat observations concatenated
+  (the charted and target grids, positions, velocities, LiDAR, sensor noise) in, both
+  velocities out (a 4-vector in units of each robot's speed), the env's own rewards.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from wtfg.tasks.search.env import GROUND, QUADROTOR, SearchConfig, SearchEnv
+from wtfg.tasks.search.modulated import CONTEXT_FEATURES, PATH_FEATURES, ROBOT_FEATURES, SearchModulatorEnv, modulator
+
+from wtfg.learning import TaskTraining
+from wtfg.ppo import CentralCritic, PPOConfig
+
+
+class SearchDirectEnv:
+    """Gymnasium-style single-agent view of the search env for the end-to-end baselines."""
+
+    def __init__(self, targets=(2, 3, 4, 5), env: SearchConfig | None = None):
+        import dataclasses
+
+        base = env or SearchConfig()
+        self.targets = tuple(targets)
+        self.envs = {m: SearchEnv(dataclasses.replace(base, targets=m)) for m in self.targets}
+
+    @property
+    def observation_size(self) -> int:
+        e = next(iter(self.envs.values()))
+        return e.observation_space(QUADROTOR).shape[0] + e.observation_space(GROUND).shape[0]
+
+    def reset(self, seed=None):
+        m = self.targets[np.random.default_rng(seed).integers(len(self.targets))]
+        self.env = self.envs[m]
+        obs, _ = self.env.reset(seed=seed)
+        self.last = np.concatenate([obs[QUADROTOR], obs[GROUND]])
+        return self.last, {}
+
+    def step(self, action):
+        c = self.env.config
+        a = np.clip(np.asarray(action, dtype=float), -1.0, 1.0)
+        obs, rewards, terms, truncs, infos = self.env.step({QUADROTOR: a[:2] * c.drone_speed,
+                                                            GROUND: a[2:] * c.ground_speed})
+        if obs:
+            self.last = np.concatenate([obs[QUADROTOR], obs[GROUND]])
+        return self.last, float(rewards[GROUND]), bool(terms[GROUND]), bool(truncs[GROUND]), {}
+
+
+TRAINING = TaskTraining(
+    name="search",
+    modulator_env=SearchModulatorEnv,
+    modulator=modulator,
+    critic=lambda: CentralCritic(ROBOT_FEATURES, CONTEXT_FEATURES, PATH_FEATURES),
+    direct_env=SearchDirectEnv,
+    direct_dims=(SearchDirectEnv(targets=(2,)).observation_size, 4),
+    ppo=PPOConfig(frames_per_batch=800, minibatch=200),
+    iterations={"default": 10},
+)

@@ -1,0 +1,50 @@
+"""The task factor on the search task: its view of the graph, the training env, a trained model as a policy."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from wtfg.tasks.search.env import SearchConfig
+from wtfg.tasks.search.modulated import SearchModulatorEnv, modulator
+
+from wtfg.checkpoint import save_checkpoint
+from wtfg.modulator import Decision
+
+
+def _follow(label, gain=50.0):
+    return Decision(action=torch.zeros(1, 1, 2), log_prob=torch.zeros(1, 1), entropy=torch.zeros(1, 1),
+                    selection=label.view(1, 1), gain=torch.tensor([[gain]]))
+
+
+def test_following_the_tsp_expert_through_the_modulator_env_collects_every_target():
+    env = SearchModulatorEnv(targets=(2,))
+    inp = env.reset(7)
+    assert inp.paths.shape[:3] == (1, 1, 2)
+    done, steps, info = False, 0, {}
+    while not done:
+        label = env.expert()
+        avail = [bool(env.result.goal_available[g]) for g in env.names.goals]
+        assert inp.path_mask[0, 0].tolist() == avail  # the mask is the goals' availability
+        if label >= 0:
+            assert avail[int(label)]  # the expert only labels available goals
+        inp, reward, done, info = env.step(_follow(label))
+        steps += 1
+    assert info["found"] == 2 and info["efficiency"] > 0.3, info
+    assert reward.shape == (1,)
+
+
+def test_a_trained_model_runs_as_a_search_policy(tmp_path):
+    from wtfg.tasks.search.experiment import run_episode
+    from wtfg.tasks.search.policies import PolicyConfig
+
+    torch.manual_seed(0)
+    path = save_checkpoint(tmp_path / "model.pt", {"task": "search", "method": "rl", "spec": {"kind": "modulator"},
+                                                   "state_dict": modulator().state_dict()})
+    trace = run_episode("rl", 3, SearchConfig(targets=2, max_steps=60), policy=PolicyConfig(checkpoint=str(path)))
+    assert trace.metrics.steps <= 60 and len(trace.choices) == trace.metrics.steps + 1
+    assert any(c is not None for c in trace.choices)  # the modulator chose target goals once they were seen
+    save_checkpoint(tmp_path / "other.pt", {"task": "handover", "method": "rl", "spec": {"kind": "modulator"},
+                                            "state_dict": {}})
+    with pytest.raises(ValueError, match="not a search task-factor model"):
+        run_episode("rl", 3, SearchConfig(targets=2, max_steps=5),
+                    policy=PolicyConfig(checkpoint=str(tmp_path / "other.pt")))

@@ -1,0 +1,33 @@
+"""The trained task factors the project ships, and loading any ``model.pt`` that ``wtfg train`` wrote.
+
+Shipped models live beside their task, ``tasks/<task>/models/<method>.pt`` (installed as package
+data); ``wtfg run TASK --policy rl`` uses them unless ``--checkpoint PATH`` names another.
+"""
+
+from __future__ import annotations
+
+import importlib
+from pathlib import Path
+
+from wtfg.checkpoint import load_checkpoint
+
+
+def shipped_model(task: str, method: str) -> Path:
+    """Where the shipped ``method`` model of ``task`` lies (it may not exist)."""
+    package = importlib.import_module(f"wtfg.tasks.{task.replace('-', '_')}")
+    return Path(package.__file__).parent / "models" / f"{method}.pt"
+
+
+def load_policy(factory, task: str, method: str, checkpoint: str | Path | None = None):
+    """Build ``factory()`` and load the trained weights (``checkpoint`` or the shipped model) into it."""
+    path = Path(checkpoint) if checkpoint else shipped_model(task, method)
+    if not path.is_file():
+        raise ValueError(f"no trained '{method}' model for {task} at {path}: train one with "
+                         f"`wtfg train {task} --method {method} --out DIR` and pass --checkpoint DIR/model.pt")
+    state = load_checkpoint(path)
+    if state.get("task") != task or state.get("spec", {}).get("kind") != "modulator":
+        raise ValueError(f"{path} holds a {state.get('task')!r} {state.get('method')!r} model, "
+                         f"not a {task} task-factor model")
+    policy = factory()
+    policy.load_state_dict(state["state_dict"])
+    return policy.eval()
