@@ -105,11 +105,11 @@ def log_evidence_terms(policy: PolicyClass, layout: Layout, data: PolicyDataset,
 
 
 def _map(policy, layout, data, theta0, prior_mean, alpha_vec, scale, max_iter,
-         grad_tol=1e-9) -> tuple[torch.Tensor, float]:
+         grad_tol=1e-7) -> tuple[torch.Tensor, float]:
     """L-BFGS on ``(s·L(θ) + ½ Σ α (θ-θ₀)²) / N``; returns ``θ*`` and the final gradient norm."""
     n = len(data)
     theta = theta0.detach().clone().requires_grad_(True)
-    opt = torch.optim.LBFGS([theta], lr=1.0, max_iter=max_iter, tolerance_grad=grad_tol, tolerance_change=1e-13,
+    opt = torch.optim.LBFGS([theta], lr=1.0, max_iter=max_iter, tolerance_grad=grad_tol, tolerance_change=1e-12,
                             history_size=50, line_search_fn="strong_wolfe")
 
     def objective():
@@ -132,7 +132,10 @@ def _map(policy, layout, data, theta0, prior_mean, alpha_vec, scale, max_iter,
 
 
 def _newton_polish(policy, layout, data, theta, prior_mean, alpha_vec, scale, curv, structure):
-    """One Newton step ``θ ← θ - H⁻¹ ∇J`` on the MAP objective (exact for a quadratic one), kept if ``J`` decreases."""
+    """One Newton step ``θ ← θ - H⁻¹ ∇J`` on the MAP objective (exact for a quadratic one), kept if ``J`` decreases.
+
+    Returns ``(θ, C, improved)``.
+    """
     def objective(t):
         fit = misfit(policy.likelihood, policy.outputs(layout.unflatten(t), data), data)
         return scale * fit + 0.5 * (alpha_vec * (t - prior_mean) ** 2).sum()
@@ -144,12 +147,12 @@ def _newton_polish(policy, layout, data, theta, prior_mean, alpha_vec, scale, cu
     try:
         step = torch.linalg.solve(h, grad)
     except RuntimeError:
-        return theta, curv
+        return theta, curv, False
     candidate = theta - step
     with torch.no_grad():
-        if not bool(objective(candidate) <= value):
-            return theta, curv
-    return candidate, curvature(policy, data, candidate, structure)
+        if not bool(objective(candidate) < value):
+            return theta, curv, False
+    return candidate, curvature(policy, data, candidate, structure), True
 
 
 def _update_hyper(policy, layout, data, theta, prior_mean, log_alpha, log_noise, curv, config):
@@ -262,7 +265,11 @@ def fit_laplace(policy: PolicyClass, data: PolicyDataset, config: LaplaceConfig 
             hyper_converged = True
             break
     if isinstance(curv, DenseCurvature):
-        theta, curv = _newton_polish(policy, layout, data, theta, prior_mean, alpha_vec, scale, curv, structure)
+        for _ in range(3):
+            theta, curv, improved = _newton_polish(policy, layout, data, theta, prior_mean, alpha_vec, scale, curv,
+                                                   structure)
+            if not improved:
+                break
     fit_value = misfit(policy.likelihood, policy.predict(theta, data), data).detach()
     terms = {k: float(v) for k, v in log_evidence_terms(policy, layout, data, fit_value, theta, prior_mean,
                                                          log_alpha, log_noise, curv).items()}

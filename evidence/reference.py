@@ -41,6 +41,24 @@ def linear_regression_optimal_precision(features: torch.Tensor, targets: torch.T
     return float(math.exp(res.x))
 
 
+def laplace_against_quadrature(policy: PolicyClass, datasets, prior_precision: float,
+                               noise: float | None = None, structure: str = "exact") -> list[dict]:
+    """Laplace and quadrature log evidence of ``policy`` (``d ≤ 2``) at fixed hyperparameters, one row per dataset.
+
+    Rows: ``{"n", "laplace", "quadrature", "error"}`` (``error = laplace - quadrature``).
+    """
+    from wtfg.evidence.laplace import LaplaceConfig, fit_laplace
+
+    cfg = LaplaceConfig(structure=structure, prior_precision=prior_precision, noise=noise or 1.0,
+                        optimize_prior=False, optimize_noise=False)
+    rows = []
+    for data in datasets:
+        laplace = fit_laplace(policy, data, cfg).report.log_evidence
+        quad = log_evidence_by_quadrature(policy, data, prior_precision, noise=noise)
+        rows.append({"n": len(data), "laplace": laplace, "quadrature": quad, "error": laplace - quad})
+    return rows
+
+
 def log_evidence_by_quadrature(policy: PolicyClass, data: PolicyDataset, prior_precision: float,
                                noise: float | None = None, half_width: float = 8.0, points: int = 2001) -> float:
     """``log P(D|M)`` by a trapezoid rule over ``θ₀ ± half_width/√α`` in each of ``d ≤ 2`` dimensions."""

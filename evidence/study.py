@@ -16,7 +16,7 @@ from tqdm.auto import tqdm
 from wtfg.evidence.classes import EndToEnd, PolicyClass, StructureOnly, WorldTask
 from wtfg.evidence.dataset import PolicyDataset
 from wtfg.evidence.laplace import LaplaceConfig, fit_laplace
-from wtfg.evidence.report import EvidenceTable, _atomic_write
+from wtfg.evidence.report import EvidenceRatio, EvidenceTable, _atomic_write, evidence_ratio
 
 
 def standard_classes(form: str = "continuous", e2e_hidden: Sequence[int] = (16,)) -> list[PolicyClass]:
@@ -57,6 +57,10 @@ class EvidenceCurve:
     def log_evidence(self, name: str) -> list[float]:
         """``log P(D_n | M)`` of class ``name`` at every size."""
         return [t[name].log_evidence for t in self.tables]
+
+    def ratios(self, numerator: str, denominator: str) -> list[EvidenceRatio]:
+        """The eq. ``evidence_ratio`` decomposition of ``numerator`` over ``denominator`` at every size."""
+        return [evidence_ratio(t[numerator], t[denominator]) for t in self.tables]
 
     def winners(self) -> list[str]:
         """The class with the highest evidence at every size."""
