@@ -12,7 +12,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-from tqdm.auto import tqdm
+from tqdm import tqdm
 from wtfg.evidence.classes import EndToEnd, PolicyClass, StructureOnly, WorldTask
 from wtfg.evidence.dataset import PolicyDataset
 from wtfg.evidence.laplace import LaplaceConfig, fit_laplace

@@ -109,3 +109,19 @@ def test_bad_configuration_is_named():
         fit_laplace(LinearContext(), data, LaplaceConfig(prior_precision=0.0))
     with pytest.raises(ValueError, match="theta0"):
         fit_laplace(LinearContext(), data, theta0=torch.zeros(3))
+
+
+def test_docstring_examples_of_the_evidence_package_run():
+    import doctest
+    import importlib
+    import pkgutil
+
+    import wtfg.evidence
+
+    names = ["wtfg.evidence"] + [m.name for m in pkgutil.iter_modules(wtfg.evidence.__path__, "wtfg.evidence.")]
+    attempted = 0
+    for name in names:
+        result = doctest.testmod(importlib.import_module(name), optionflags=doctest.ELLIPSIS)
+        assert result.failed == 0, name
+        attempted += result.attempted
+    assert attempted >= 3
