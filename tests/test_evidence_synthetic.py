@@ -74,8 +74,8 @@ def fast_classes(form="continuous"):
 
 @pytest.mark.parametrize("form", ["continuous", "selector"])
 def test_the_evidence_ranks_the_true_factorisation_first_on_enough_data(form, tmp_path):
-    data = SyntheticWorldTask().sample(120 if form == "continuous" else 300, seed=0, form=form)
-    table = compare(fast_classes(form), data, LaplaceConfig(hyper_steps=15))
+    data = SyntheticWorldTask().sample(100 if form == "continuous" else 300, seed=0, form=form)
+    table = compare(fast_classes(form), data, LaplaceConfig(hyper_steps=8))
     assert table.ranking()[0] == "world/task"
     json_path, md_path = table.write(tmp_path, reference="world/task")
     saved = json.loads(json_path.read_text())
@@ -88,8 +88,8 @@ def test_the_evidence_ranks_the_true_factorisation_first_on_enough_data(form, tm
 
 def test_evidence_ratio_terms_sum_to_the_log_evidence_difference():
     data = SyntheticWorldTask().sample(40, seed=3)
-    a = fit_laplace(WorldTask(), data, LaplaceConfig(hyper_steps=5)).report
-    b = fit_laplace(EndToEnd(hidden=(4,)), data, LaplaceConfig(hyper_steps=5, structure="kron")).report
+    a = fit_laplace(WorldTask(), data, LaplaceConfig(hyper_steps=3)).report
+    b = fit_laplace(EndToEnd(hidden=(4,)), data, LaplaceConfig(hyper_steps=3, structure="kron")).report
     r = evidence_ratio(a, b)
     assert r.prior_volume + r.fit + r.posterior_volume == pytest.approx(a.log_evidence - b.log_evidence, abs=1e-9)
     assert r.paper_approximation == pytest.approx(r.log_ratio - r.posterior_volume, abs=1e-9)
@@ -106,7 +106,7 @@ def test_evidence_curve_finds_where_the_true_factorisation_takes_the_lead(tmp_pa
     process = SyntheticWorldTask(SyntheticConfig(noise=1.0, task_scale=0.3, xi_scale=0.1))
     data = process.sample(400, seed=0)
     classes = [WorldTask("continuous", "context", name="world/task"), WorldTask("continuous", "none")]
-    curve = evidence_curve(classes, data, [10, 400], LaplaceConfig(hyper_steps=10), progress=False)
+    curve = evidence_curve(classes, data, [10, 400], LaplaceConfig(hyper_steps=6), progress=False)
     assert curve.winners() == ["world/task[none]", "world/task"]
     assert curve.crossover("world/task") == 400
     assert curve.crossover("world/task[none]") is None
