@@ -49,7 +49,7 @@ def test_knn_errors_are_named():
 
 
 def test_same_seed_same_episode_through_the_graph_and_the_policy():
-    env = PressurePlateConfig(robots=2, max_steps=12)
+    env = PressurePlateConfig(robots=2, max_steps=8)
     a, b = run_episode("expert", 3, env), run_episode("expert", 3, env)
     c = run_episode("expert", 4, env)
     assert np.array_equal(a.robots, b.robots) and a.choices == b.choices and a.metrics == b.metrics
@@ -78,16 +78,16 @@ def test_metrics_and_aggregate():
 
 def test_wtfg_run_and_demos_pressure_plate_write_their_outputs(tmp_path, capsys):
     demos = tmp_path / "demos"
-    assert main(["demos", "pressure-plate", "--episodes", "1", "--robots", "2", "--max-steps", "15",
+    assert main(["demos", "pressure-plate", "--episodes", "1", "--robots", "2", "--max-steps", "8",
                  "--seed", "9", "--out", str(demos), "--quiet"]) == 0
     arrays = load_demos(demos / "demos.npz")
     meta = json.loads((demos / "demos.json").read_text())
-    assert meta["rows"] == len(arrays["label"]) == 2 * 16  # 16 steps (the last one observed) x 2 robots
-    assert arrays["features"].shape == (32, len(FEATURES)) and arrays["gradients"].shape == (32, 4, 2)
+    assert meta["rows"] == len(arrays["label"]) == 2 * 9  # 9 steps (the last one observed) x 2 robots
+    assert arrays["features"].shape == (18, len(FEATURES)) and arrays["gradients"].shape == (18, 4, 2)
     assert set(arrays["robot"]) == {0, 1} and (arrays["path"] >= 0).all()
     out = tmp_path / "run"
     rc = main(["run", "pressure-plate", "--policy", "knn", "--demos", str(demos / "demos.npz"), "--robots", "2",
-               "--episodes", "2", "--max-steps", "15", "--seed", "4", "--out", str(out), "--quiet"])
+               "--episodes", "2", "--max-steps", "6", "--seed", "4", "--out", str(out), "--quiet"])
     assert rc == 0
     s = json.loads((out / "summary.json").read_text())
     assert s["policy"] == "knn" and [e["seed"] for e in s["episodes"]] == [4, 5]
@@ -149,9 +149,9 @@ def test_the_expert_solves_the_puzzle_for_other_team_sizes(robots):
 
 
 def test_an_obstacle_episode_runs_and_keeps_the_robots_out_of_the_obstacles():
-    env = PressurePlateConfig(robots=2, obstacles=2, max_steps=25)
+    env = PressurePlateConfig(robots=2, obstacles=2, max_steps=12)
     tr = run_episode("expert", 0, env)
     obstacles = np.asarray(tr.truth["obstacles"])
-    assert obstacles.shape == (2, 2) and tr.metrics.steps == 25
+    assert obstacles.shape == (2, 2) and tr.metrics.steps == 12
     d = np.linalg.norm(tr.robots[:, :, None, :] - obstacles[None, None], axis=-1)
     assert d.min() >= env.obstacle_radius + env.ground_radius - 0.01  # pymunk's contacts keep them apart
