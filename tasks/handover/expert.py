@@ -4,7 +4,8 @@ The giver approaches the object from above, closes, lifts, carries it sideways t
 point beside the reference wall and then towards the receiver; the receiver waits beside the wall
 on its side, then, once the object is at the handover point, the receiver moves above its grasp
 point and both reduce the distance between that grasp point and the receiver's end-effector (the
-receiver descends onto it, the giver nudges the object towards it); the receiver closes, the giver
+receiver descends onto it, the giver holds the handover pose and nudges the object towards it by at
+most 2 cm horizontally); the receiver closes, the giver
 opens and retreats. Commands are world-frame Cartesian displacements (see :mod:`.controller`).
 """
 
@@ -17,6 +18,8 @@ from wtfg.tasks.handover.layout import MAX_DISPLACEMENT
 
 CARRY_Z = 1.0
 """Height of the object while it is carried and handed over [m]."""
+DESCEND_PATIENCE = 25
+"""Steps after which a stalled receiver descent (fingers on a tilted object) closes within 3 cm."""
 SIDE_CLEARANCE = 0.15
 """Distance of the handover point from the wall's end along x: the Panda hand is ≈0.2 m wide there."""
 
@@ -102,7 +105,10 @@ class ScriptedExpert:
         elif st.giver == "transfer":
             grip_g = 1.0
             # Both reduce the distance between the object's receiver grasp point and the receiver.
-            tgt_g = ee_g + 0.3 * (ee_r - gp_r) if st.receiver in ("descend", "close") else ee_g
+            tgt_g = hp + offset_g
+            if st.receiver in ("descend", "close"):  # a horizontal nudge of at most 2 cm towards the receiver
+                nudge = 0.5 * (ee_r - gp_r) * [1.0, 1.0, 0.0]
+                tgt_g = tgt_g + nudge * min(1.0, 0.02 / max(np.linalg.norm(nudge), 1e-9))
             if st.receiver == "hold":
                 st.giver, st.timer = "release", 0
         elif st.giver == "release":
@@ -119,10 +125,12 @@ class ScriptedExpert:
         elif st.receiver == "approach":  # above the grasp point first: the fingers straddle it from above
             tgt_r = gp_r + [0, 0, 0.08]
             if np.linalg.norm(tgt_r - ee_r) < 0.015:
-                st.receiver = "descend"
+                st.receiver, st.timer = "descend", 0
         elif st.receiver == "descend":
             tgt_r = gp_r + [0, 0, -0.003]
-            if np.linalg.norm(tgt_r - ee_r) < 0.01:
+            st.timer += 1
+            err = np.linalg.norm(tgt_r - ee_r)
+            if err < 0.01 or (st.timer > DESCEND_PATIENCE and err < 0.03):  # close anyway when the descent stalls
                 st.receiver, st.timer = "close", 0
         elif st.receiver == "close":
             tgt_r, grip_r = gp_r + [0, 0, -0.003], 1.0
