@@ -99,6 +99,35 @@ class PolicyDataset:
                                    "fix the availability mask or drop the row")
             setf("choices", choices)
 
+    @classmethod
+    def from_steps(cls, steps, context, actions=None, choices=None, raw=None) -> PolicyDataset:
+        """Stack per-step :class:`wtfg.paths.ActionPaths` (one action's paths at each decision) into a dataset.
+
+        Args:
+            steps: ``N`` ``ActionPaths`` of one action, with the same paths in the same order.
+            context: ``(N, C)``; ``actions`` ``(N, A)``, ``choices`` ``(N,)`` and ``raw`` ``(N, R)`` as in the class.
+
+        >>> import torch
+        >>> from wtfg.paths import ActionPaths, GradientPath
+        >>> p = (GradientPath(("g", "x", "v")), GradientPath(("h", "x", "v")))
+        >>> steps = [ActionPaths("v", p, torch.ones(2, 2), torch.tensor([True, False]))] * 3
+        >>> data = PolicyDataset.from_steps(steps, context=torch.zeros(3, 1), actions=torch.zeros(3, 2))
+        >>> tuple(data.gradients.shape), data.available[:, 1].tolist()
+        ((3, 2, 2), [False, False, False])
+        """
+        steps = list(steps)
+        if not steps:
+            raise DatasetError("from_steps needs at least one step")
+        traces = [tuple(p.trace for p in s.paths) for s in steps]
+        if any(t != traces[0] for t in traces):
+            bad = next(i for i, t in enumerate(traces) if t != traces[0])
+            raise DatasetError(f"step {bad} has other gradient paths than step 0; stack steps of one graph and "
+                               "one action (or pad the missing paths as unavailable)")
+        gradients = torch.stack([torch.as_tensor(s.gradients, dtype=torch.float64) for s in steps])
+        available = torch.stack([torch.as_tensor(s.available, dtype=torch.bool) for s in steps])
+        return cls(context=context, actions=actions, choices=choices, gradients=gradients, available=available,
+                   raw=raw)
+
     def __len__(self) -> int:
         return self.context.shape[0]
 

@@ -159,3 +159,19 @@ def test_the_closed_form_2x2_exponential_is_rules_spd_with_its_hessian():
         ours = jacrev(jacrev(lambda v: (symmetric_exp(sym(v)) ** 2).sum()))(u)
         ref = jacrev(jacrev(lambda v: (spd(sym(v)) ** 2).sum()))(u)
         assert torch.allclose(ours, ref, atol=1e-10)
+
+
+def test_from_steps_stacks_action_paths_and_rejects_mixed_graphs():
+    from wtfg.paths import ActionPaths, GradientPath
+
+    a = (GradientPath(("g", "x", "v")), GradientPath(("h", "x", "v")))
+    b = (GradientPath(("g", "x", "v")), GradientPath(("k", "x", "v")))
+    g = torch.arange(4.0).reshape(2, 2)
+    steps = [ActionPaths("v", a, g, torch.tensor([True, True])),
+             ActionPaths("v", a, 2 * g, torch.tensor([False, True]))]
+    data = PolicyDataset.from_steps(steps, context=torch.zeros(2, 1), choices=torch.tensor([0, 1]))
+    assert torch.equal(data.gradients[1], 2 * g.double())
+    assert data.available.tolist() == [[True, True], [False, True]]
+    with pytest.raises(DatasetError, match="other gradient paths"):
+        PolicyDataset.from_steps([steps[0], ActionPaths("v", b, g, torch.tensor([True, True]))],
+                                 context=torch.zeros(2, 1), choices=torch.tensor([0, 1]))
