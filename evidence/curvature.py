@@ -250,6 +250,13 @@ def curvature(policy, data, theta: torch.Tensor, structure: str) -> Curvature:
         result = DiagonalCurvature(diag)
     else:
         result = _kron(policy, data, theta, layout)
-    if isinstance(result, DenseCurvature) and not bool(torch.isfinite(result.matrix).all()):
-        raise LaplaceError(f"{policy.name}: the {structure} curvature has NaN or inf entries")
+    if isinstance(result, DenseCurvature):
+        pieces = [result.matrix]
+    elif isinstance(result, DiagonalCurvature):
+        pieces = [result.diagonal]
+    else:
+        pieces = [m for _, g, a, _ in result.kron for m in (g, a)] + [m for _, m in result.dense_blocks]
+    if not all(bool(torch.isfinite(p).all()) for p in pieces):
+        raise LaplaceError(f"{policy.name}: the {structure} curvature has NaN or inf entries; check the dataset's "
+                           "scale and the MAP fit")
     return result

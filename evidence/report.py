@@ -103,7 +103,8 @@ def evidence_ratio(a: EvidenceReport, b: EvidenceReport) -> EvidenceRatio:
                          posterior_volume=a.log_posterior_volume - b.log_posterior_volume)
 
 
-def _atomic_write(path: Path, text: str) -> None:
+def write_text_atomic(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file and a rename (never a half-written file)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(path.suffix + ".tmp")
     tmp.write_text(text)
@@ -145,14 +146,14 @@ class EvidenceTable:
         """Two Markdown tables: the terms of every class, and the ratio decomposition against ``reference``."""
         reference = reference or self.ranking()[0]
         lines = ["| class | N | d | structure | log evidence | ℓ* (fit) | log Occam | log V_prior | log V_post "
-                 "| α | σ |", "|---|---:|---:|---|---:|---:|---:|---:|---:|---|---:|"]
+                 "| α | σ | converged |", "|---|---:|---:|---|---:|---:|---:|---:|---:|---|---:|---|"]
         for name in self.ranking():
             r = self[name]
             alpha = ", ".join(f"{g}={v:.3g}" for g, v in r.prior_precision.items())
             noise = "" if r.noise is None else f"{r.noise:.4g}"
             lines.append(f"| {r.name} | {r.n} | {r.d} | {r.structure} | {r.log_evidence:.2f} | {r.log_likelihood:.2f} "
                          f"| {r.log_occam:.2f} | {r.log_prior_volume:.2f} | {r.log_posterior_volume:.2f} | {alpha} "
-                         f"| {noise} |")
+                         f"| {noise} | {'yes' if r.converged else 'no'} |")
         lines += ["", f"log P(D|{reference}) - log P(D|other) = prior volume + fit + posterior volume:", "",
                   "| other | log ratio | log V_other/V_ref | ℓ*_ref - ℓ*_other | log V_post ratio "
                   "| eq. evidence_ratio |",
@@ -167,6 +168,6 @@ class EvidenceTable:
         """Write ``{stem}.json`` and ``{stem}.md`` into ``out_dir`` (atomically); returns both paths."""
         out = Path(out_dir)
         json_path, md_path = out / f"{stem}.json", out / f"{stem}.md"
-        _atomic_write(json_path, json.dumps(self.to_dict(reference), indent=2))
-        _atomic_write(md_path, self.to_markdown(reference))
+        write_text_atomic(json_path, json.dumps(self.to_dict(reference), indent=2))
+        write_text_atomic(md_path, self.to_markdown(reference))
         return json_path, md_path

@@ -16,7 +16,7 @@ from tqdm import tqdm
 from wtfg.evidence.classes import EndToEnd, PolicyClass, StructureOnly, WorldTask
 from wtfg.evidence.dataset import PolicyDataset
 from wtfg.evidence.laplace import LaplaceConfig, fit_laplace
-from wtfg.evidence.report import EvidenceRatio, EvidenceTable, _atomic_write, evidence_ratio
+from wtfg.evidence.report import EvidenceRatio, EvidenceTable, evidence_ratio, write_text_atomic
 
 
 def standard_classes(form: str = "continuous", e2e_hidden: Sequence[int] = (16,)) -> list[PolicyClass]:
@@ -94,8 +94,8 @@ class EvidenceCurve:
     def write(self, out_dir, stem: str = "evidence_curve") -> tuple[Path, Path]:
         """Write ``{stem}.json`` and ``{stem}.md`` into ``out_dir``; returns both paths."""
         out = Path(out_dir)
-        _atomic_write(out / f"{stem}.json", json.dumps(self.to_dict(), indent=2))
-        _atomic_write(out / f"{stem}.md", self.to_markdown())
+        write_text_atomic(out / f"{stem}.json", json.dumps(self.to_dict(), indent=2))
+        write_text_atomic(out / f"{stem}.md", self.to_markdown())
         return out / f"{stem}.json", out / f"{stem}.md"
 
 

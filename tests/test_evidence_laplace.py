@@ -95,9 +95,11 @@ def test_the_terms_add_up_and_the_prior_volume_splits_by_group():
 
 
 def test_same_seed_same_report():
-    data, _, _ = regression()
-    a = fit_laplace(LinearContext(), data, LaplaceConfig(seed=4)).report
-    b = fit_laplace(LinearContext(), data, LaplaceConfig(seed=4)).report
+    from wtfg.evidence.classes import EndToEnd
+
+    data = SyntheticWorldTask().sample(15, seed=0)
+    a = fit_laplace(EndToEnd(hidden=(3,)), data, LaplaceConfig(seed=4, hyper_steps=2)).report
+    b = fit_laplace(EndToEnd(hidden=(3,)), data, LaplaceConfig(seed=4, hyper_steps=2)).report
     assert a == b
 
 
