@@ -1,7 +1,8 @@
 """The search task under the evaluation protocol (``wtfg eval search`` once registered in
 ``wtfg.evaluation.TASKS`` as ``"search": "wtfg.tasks.search.evaluation:EVALUATION"``).
 
-Methods: the policies that need no learning (:data:`wtfg.tasks.search.policies.POLICIES`).
+Methods: the policies that need no learning (:data:`wtfg.tasks.search.policies.POLICIES`) and the
+shipped task factors ``rl`` and ``ld`` (:data:`~wtfg.tasks.search.policies.LEARNED`).
 Metrics: ``efficiency`` (the main one), ``all_found``, ``found_fraction``, ``steps``, ``return``.
 Sweeps (paper fig. 3d-e): the number of targets (generalisation; the paper trained on 2-6) and the
 number of static obstacles (out of distribution).
@@ -11,7 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from wtfg.tasks.search.policies import POLICIES
+from wtfg.tasks.search.policies import LEARNED, POLICIES
 
 from wtfg.evaluation import EpisodeSpec, Sweep, TaskEvaluation
 
@@ -34,7 +35,7 @@ def run_episode(spec: EpisodeSpec) -> dict:
 
 
 EVALUATION = TaskEvaluation(
-    name="search", methods=tuple(POLICIES), run_episode=run_episode, metric="efficiency",
+    name="search", methods=tuple(POLICIES) + LEARNED, run_episode=run_episode, metric="efficiency",
     sweeps=(Sweep("targets", (2, 4, 6, 8, 10), "generalisation", training=(2, 6), label="number of targets"),
             Sweep("obstacles", (0, 2, 4, 6), "ood", label="number of static obstacles")),
     quick={"seeds": 2, "episodes": 1, "values": 2},
