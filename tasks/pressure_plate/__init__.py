@@ -1,1 +1,19 @@
-"""Task 3: the multi-robot pressure-plate puzzle (ground robots + quadrotor, pymunk)."""
+"""Task 3: the multi-robot pressure-plate puzzle (ground robots + quadrotor, pymunk).
+
+Module map:
+
+* :mod:`~wtfg.tasks.pressure_plate.layout` — the two rooms, the door gap, a seeded layout.
+* :mod:`~wtfg.tasks.pressure_plate.stage` — the internal stage machine and the team reward (D.3).
+* :mod:`~wtfg.tasks.pressure_plate.env` — the PettingZoo ``ParallelEnv`` on the search task's
+  pymunk world, LiDAR and grid sensor; the door open exactly while a plate is pressed.
+* :mod:`~wtfg.tasks.pressure_plate.graph` — the AICON graph: the search sub-builders, unchanged,
+  plus the door state and four D.3 goals per ground robot.
+* :mod:`~wtfg.tasks.pressure_plate.driver` — the environment's readings under the graph's names.
+* :mod:`~wtfg.tasks.pressure_plate.expert` — the E.3 assignment rules, a path labeller.
+* :mod:`~wtfg.tasks.pressure_plate.knn` — the KNN baseline's features and classifier.
+* :mod:`~wtfg.tasks.pressure_plate.policies` — AICON (steepest path), the expert, KNN.
+* :mod:`~wtfg.tasks.pressure_plate.metrics` — stage fraction, success, episode length.
+* :mod:`~wtfg.tasks.pressure_plate.experiment` — seeded runs: summary.json, MCAP logs, PNG.
+* :mod:`~wtfg.tasks.pressure_plate.plots`, :mod:`~wtfg.tasks.pressure_plate.demos`,
+  :mod:`~wtfg.tasks.pressure_plate.cli` — the figure, ``wtfg demos pressure-plate``, the commands.
+"""
