@@ -202,6 +202,13 @@ def _update_hyper(policy, layout, data, theta, prior_mean, log_alpha, log_noise,
     return la, ln
 
 
+def _effective_parameters(policy, layout, log_alpha, log_noise, curv) -> float:
+    """MacKay's ``γ = d - Σ_g α_g tr_g(H⁻¹)``."""
+    scale = torch.exp(-2 * log_noise) if policy.likelihood == GAUSSIAN else torch.ones((), dtype=torch.float64)
+    alpha = torch.exp(log_alpha)
+    return float(layout.dim - (alpha * curv.trace_inverse(scale, alpha, layout.group_index())).sum())
+
+
 def fit_laplace(policy: PolicyClass, data: PolicyDataset, config: LaplaceConfig | None = None,
                 theta0: torch.Tensor | None = None) -> LaplaceFit:
     """Fit ``policy`` to ``data`` and score it: the MAP, the curvature, the evidence-optimal hyperparameters.
@@ -281,7 +288,8 @@ def fit_laplace(policy: PolicyClass, data: PolicyDataset, config: LaplaceConfig 
         parameters_by_group=layout.group_sizes(),
         prior_precision={g: float(math.exp(v)) for g, v in zip(layout.groups, log_alpha.tolist())},
         noise=None if log_noise is None else float(torch.exp(log_noise)),
-        converged=bool(hyper_converged and gnorm < 1e-5), hyper_steps=steps)
+        converged=bool(hyper_converged and gnorm < 1e-5), hyper_steps=steps,
+        effective_parameters=_effective_parameters(policy, layout, log_alpha, log_noise, curv))
     report.check()
     return LaplaceFit(policy=policy, layout=layout, theta=theta, prior_mean=prior_mean, curvature=curv, report=report)
 

@@ -32,7 +32,12 @@ from pathlib import Path
 
 @dataclass(frozen=True)
 class EvidenceReport:
-    """The Laplace evidence of one policy class on one dataset, term by term (natural logs)."""
+    """The Laplace evidence of one policy class on one dataset, term by term (natural logs).
+
+    ``effective_parameters`` is MacKay's ``γ = Σ_i (1 - α_i [H⁻¹]_ii)``, the number of parameters the
+    data determine; ``γ`` close to the number of Gaussian targets means the class interpolates the
+    data (its noise estimate collapses) and its Laplace evidence is not to be trusted.
+    """
 
     name: str
     likelihood: str
@@ -50,6 +55,7 @@ class EvidenceReport:
     noise: float | None = None
     converged: bool = True
     hyper_steps: int = 0
+    effective_parameters: float | None = None
 
     def check(self, tol: float = 1e-8) -> None:
         """Raise ``ValueError`` if the terms do not add up or any is not finite."""
@@ -146,14 +152,15 @@ class EvidenceTable:
         """Two Markdown tables: the terms of every class, and the ratio decomposition against ``reference``."""
         reference = reference or self.ranking()[0]
         lines = ["| class | N | d | structure | log evidence | ℓ* (fit) | log Occam | log V_prior | log V_post "
-                 "| α | σ | converged |", "|---|---:|---:|---|---:|---:|---:|---:|---:|---|---:|---|"]
+                 "| α | σ | γ | converged |", "|---|---:|---:|---|---:|---:|---:|---:|---:|---|---:|---:|---|"]
         for name in self.ranking():
             r = self[name]
             alpha = ", ".join(f"{g}={v:.3g}" for g, v in r.prior_precision.items())
             noise = "" if r.noise is None else f"{r.noise:.4g}"
+            gamma = "" if r.effective_parameters is None else f"{r.effective_parameters:.1f}"
             lines.append(f"| {r.name} | {r.n} | {r.d} | {r.structure} | {r.log_evidence:.2f} | {r.log_likelihood:.2f} "
                          f"| {r.log_occam:.2f} | {r.log_prior_volume:.2f} | {r.log_posterior_volume:.2f} | {alpha} "
-                         f"| {noise} | {'yes' if r.converged else 'no'} |")
+                         f"| {noise} | {gamma} | {'yes' if r.converged else 'no'} |")
         lines += ["", f"log P(D|{reference}) - log P(D|other) = prior volume + fit + posterior volume:", "",
                   "| other | log ratio | log V_other/V_ref | ℓ*_ref - ℓ*_other | log V_post ratio "
                   "| eq. evidence_ratio |",

@@ -127,3 +127,11 @@ def test_docstring_examples_of_the_evidence_package_run():
         assert result.failed == 0, name
         attempted += result.attempted
     assert attempted >= 3
+
+
+def test_effective_parameters_match_the_eigenvalue_formula():
+    data, xa, _ = regression(noise=0.3)
+    r = fit_laplace(LinearContext(), data, LaplaceConfig(structure="exact", noise=0.3, **FIXED)).report
+    lam = torch.linalg.eigvalsh(xa.T @ xa) / 0.3**2  # per output column; two outputs share it
+    assert r.effective_parameters == pytest.approx(2 * float((lam / (lam + 1.0)).sum()), rel=1e-10)
+    assert 0 < r.effective_parameters < r.d
