@@ -157,3 +157,33 @@ def test_expert_handles_every_condition(condition, tmp_path):
 def test_expert_with_four_obstacles(tmp_path):
     s = run_handover("expert", EnvConfig(obstacles=4), RunConfig(episodes=2, seed=0, plots=0, log=False), tmp_path)
     assert s["success_rate"] >= 0.5
+
+
+@pytest.mark.slow
+def test_offscreen_snapshots_survive_hard_resets():
+    import os
+    import subprocess
+    import sys
+
+    from wtfg.tasks.handover.env import offscreen_available
+
+    if not offscreen_available():
+        pytest.skip("no EGL/OSMesa off-screen OpenGL on this machine")
+    code = (
+        "import numpy as np\n"
+        "from wtfg.tasks.handover.env import EnvConfig, HandoverEnv\n"
+        "env = HandoverEnv(EnvConfig(render_offscreen=True))\n"
+        "imgs = []\n"
+        "for seed in (5, 6, 5):\n"
+        "    env.reset(seed=seed)\n"
+        "    imgs.append(env.render().astype(int))\n"
+        "env.close()\n"
+        "print(int(np.abs(imgs[0] - imgs[2]).max()), int(np.abs(imgs[0] - imgs[1]).mean() > 0.1), "
+        "float((imgs[2] > 200).all(-1).mean()))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], env=dict(os.environ, MUJOCO_GL="egl"), capture_output=True,
+                         text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    same, differ, white = out.stdout.split()[-3:]
+    assert int(same) == 0 and int(differ) == 1  # the same scenario renders the same picture after two rebuilds
+    assert float(white) > 0.1  # the white table fills a good part of the front view (noise: ≈ 1 %, black: 0)

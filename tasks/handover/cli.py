@@ -7,8 +7,6 @@ from pathlib import Path
 
 
 def _setup(args):
-    import os
-
     import torch
 
     torch.set_num_threads(1)  # tiny tensors: more intra-op threads only add overhead (see DESIGN.md)
@@ -17,10 +15,7 @@ def _setup(args):
 
     from wtfg.cli import config_from_args
 
-    env = config_from_args(EnvConfig, args)
-    if env.render_offscreen:
-        os.environ.setdefault("MUJOCO_GL", "egl")
-    return env, config_from_args(RunConfig, args)
+    return config_from_args(EnvConfig, args), config_from_args(RunConfig, args)
 
 
 def _print_summary(prog: str, s: dict) -> None:

@@ -15,9 +15,10 @@ object type: the receiver's fingers touch the object (for the hammer: its handle
 asks), the giver's do not, and the object's lowest point is at least 0.1 m above the table. For the
 hammer it equals robosuite's check up to robosuite's tilt correction of the hammer height.
 
-Rendering is off by default. ``render_offscreen=True`` asks robosuite for an off-screen OpenGL
-context (robosuite picks ``MUJOCO_GL=egl`` on Linux; on the headless development machine EGL works
-and OSMesa does not); :func:`offscreen_available` checks without building an environment.
+Rendering is off by default. With ``render_offscreen=True``, :meth:`HandoverEnv.render` draws a
+camera of the arena with a ``mujoco.Renderer`` of its own (``MUJOCO_GL=egl``, which robosuite also
+picks on Linux; on the headless development machine EGL works and OSMesa does not);
+:func:`offscreen_available` checks without building an environment.
 """
 
 from __future__ import annotations
@@ -52,7 +53,7 @@ class EnvConfig:
     condition: str = option("in_distribution", "evaluation condition (see wtfg.tasks.handover.conditions)")
     obstacles: int = option(1, "number of active box obstacles, 1-4 (reference, right, left, overhead)")
     horizon: int = option(HORIZON, "episode step limit at 20 Hz")
-    render_offscreen: bool = option(False, "create robosuite's off-screen renderer (needs EGL or OSMesa)")
+    render_offscreen: bool = option(False, "allow off-screen pictures (MuJoCo renderer; needs EGL or OSMesa)")
 
 
 def _suite_class():
@@ -157,6 +158,19 @@ def offscreen_available() -> bool:
     return False
 
 
+def _select_offscreen_gl() -> None:
+    """Pick MuJoCo's headless EGL backend (``MUJOCO_GL``), which must happen before mujoco is imported."""
+    import os
+    import sys
+
+    if "mujoco" not in sys.modules:
+        os.environ.setdefault("MUJOCO_GL", "egl")
+    elif os.environ.get("MUJOCO_GL", "").lower() not in ("egl", "osmesa"):
+        raise RuntimeError(
+            "off-screen rendering needs MuJoCo's EGL or OSMesa backend, but mujoco was imported with "
+            f"MUJOCO_GL={os.environ.get('MUJOCO_GL')!r}: set MUJOCO_GL=egl in the environment before starting Python")
+
+
 class HandoverEnv:
     """Gymnasium environment of the bimanual handover (``gymnasium.Env`` interface).
 
@@ -179,6 +193,8 @@ class HandoverEnv:
             raise ValueError(f"horizon must be positive, got {config.horizon}")
         sample_scenario(np.random.default_rng(0), config.condition, config.obstacles)  # validates the condition
         self.config = config
+        if config.render_offscreen:
+            _select_offscreen_gl()
         box = gym.spaces.Box
         inf = np.inf
         self.action_space = box(-1.0, 1.0, (8,), np.float64)
@@ -218,6 +234,7 @@ class HandoverEnv:
             self._build(scenario)
         else:
             self.suite.scenario = scenario
+        self._free_render_context()
         self.suite.reset()
         self.steps = 0
         return self.observation(), {"scenario": scenario, "success": False}
@@ -293,8 +310,24 @@ class HandoverEnv:
         """
         if not self.config.render_offscreen:
             raise RuntimeError("rendering is off: build the env with EnvConfig(render_offscreen=True)")
+        self.suite.sim._render_context_offscreen.gl_ctx.make_current()
         img = self.suite.sim.render(camera_name=camera, width=width, height=height)
-        return np.asarray(img)[::-1]
+        return np.asarray(img)[::-1].copy()
+
+    def _free_render_context(self) -> None:
+        """Free robosuite's off-screen context before a hard reset builds the next one.
+
+        Freed later (when the old simulator is collected) it tears down the EGL state the new context
+        uses, and every picture after the second reset comes out as noise.
+        """
+        sim = self.suite.sim
+        ctx = getattr(sim, "_render_context_offscreen", None) if sim is not None else None
+        if ctx is not None:
+            import gc
+
+            sim._render_context_offscreen = None
+            del ctx
+            gc.collect()
 
     def close(self) -> None:
         """Release the simulator."""
