@@ -226,6 +226,9 @@ def fit_laplace(policy: PolicyClass, data: PolicyDataset, config: LaplaceConfig 
     check_targets(policy.likelihood, data)
     if config.prior_precision <= 0 or config.noise <= 0:
         raise ValueError(f"prior_precision and noise must be positive, got {config.prior_precision}, {config.noise}")
+    if config.max_iter < 1 or config.inner_steps < 1 or config.hyper_steps < 0:
+        raise ValueError("max_iter and inner_steps must be at least 1 and hyper_steps at least 0, got "
+                         f"{config.max_iter}, {config.inner_steps}, {config.hyper_steps}")
     layout = policy.layout(data)
     structure = config.structure_for(layout.dim)
     prior_mean = policy.prior_mean(layout)
