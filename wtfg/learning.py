@@ -111,3 +111,20 @@ def train_task(task: TaskTraining | str, method: str, *, seed: int = 0, out, ite
               "ppo": asdict(config), **record}
     (out / "training.json").write_text(json.dumps(record, indent=2))
     return record
+
+
+def run_direct_episode(task: TaskTraining | str, method: str, seed: int, *, checkpoint=None, env=None) -> dict:
+    """One greedy episode of a trained end-to-end baseline; returns the env's final ``info`` (its metrics)."""
+    from wtfg.end_to_end import History
+    from wtfg.models import load_direct
+
+    task = task_training(task) if isinstance(task, str) else task
+    policy = load_direct(task.name, method, checkpoint)
+    ppo, env = DirectPPO(policy), env if env is not None else task.direct_env()
+    history = History(policy.window)
+    obs, _ = env.reset(seed=seed)
+    window, done, info = history.reset(obs), False, {}
+    while not done:
+        obs, _, terminated, truncated, info = env.step(ppo.act(window, greedy=True))
+        window, done = history.push(obs), terminated or truncated
+    return info

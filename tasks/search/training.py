@@ -37,16 +37,30 @@ class SearchDirectEnv:
         self.env = self.envs[m]
         obs, _ = self.env.reset(seed=seed)
         self.last = np.concatenate([obs[QUADROTOR], obs[GROUND]])
+        self.collected_at, self.episode_return = np.full(m, -1), 0.0
         return self.last, {}
 
     def step(self, action):
+        """Both velocities in units of the speeds; at the episode's end ``info`` holds its search metrics."""
+        from wtfg.tasks.search.metrics import episode_metrics
+
         c = self.env.config
         a = np.clip(np.asarray(action, dtype=float), -1.0, 1.0)
         obs, rewards, terms, truncs, infos = self.env.step({QUADROTOR: a[:2] * c.drone_speed,
                                                             GROUND: a[2:] * c.ground_speed})
         if obs:
             self.last = np.concatenate([obs[QUADROTOR], obs[GROUND]])
-        return self.last, float(rewards[GROUND]), bool(terms[GROUND]), bool(truncs[GROUND]), {}
+        for i in infos.get(GROUND, {}).get("collected_now", []):
+            self.collected_at[i] = self.env.steps
+        reward = float(rewards[GROUND])
+        self.episode_return += reward
+        term, trunc = bool(terms[GROUND]), bool(truncs[GROUND])
+        info = {}
+        if term or trunc:
+            m = episode_metrics(self.collected_at, self.env.steps, c.max_steps, self.episode_return)
+            info = {"efficiency": m.efficiency, "found": m.found, "targets": m.targets, "steps": m.steps,
+                    "return": m.episode_return}
+        return self.last, reward, term, trunc, info
 
 
 TRAINING = TaskTraining(
