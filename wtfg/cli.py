@@ -143,6 +143,26 @@ def _train(args) -> int:
     return 0
 
 
+def _evidence(args) -> int:
+    import torch
+
+    from wtfg.evidence.tasks import task_evidence
+
+    torch.set_num_threads(1)
+    sizes = [int(s) for s in args.sizes.split(",")] if args.sizes else None
+    try:
+        r = task_evidence(args.task, args.data, args.out, sizes=sizes, max_rows=args.max_rows)
+    except (FileNotFoundError, ValueError) as err:
+        print(f"wtfg evidence: {err}", file=sys.stderr)
+        return 2
+    print(f"wtfg evidence {args.task}: {r['rows']} decisions from {args.data}")
+    for rep in r["table"].reports:
+        print(f"  {rep.name:<18} log evidence {rep.log_evidence:10.2f}   fit {rep.log_likelihood:10.2f}   d = {rep.d}")
+    print(f"  ranking: {' > '.join(r['ranking'])}")
+    print(f"  {args.out}/evidence.json|md (table, eq. evidence_ratio terms), evidence_curve.json|md|png (vs N)")
+    return 0
+
+
 def _figures(args) -> int:
     from wtfg.figures import draw_figures
 
@@ -266,6 +286,21 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--out", default=None, help="output folder (default: runs/train/TASK/METHOD/seedS)")
     tr.add_argument("--quiet", action="store_true", help="no progress bar")
     tr.set_defaults(func=_train)
+
+    from wtfg.evidence.tasks import READERS
+
+    evd = sub.add_parser(
+        "evidence", help="Laplace model evidence of structure-only, world/task and end-to-end classes on task data",
+        description="Reads a task's recorded demonstrations (e.g. `wtfg demos search --out DIR`), fits every policy "
+        "class (MAP + Laplace, evidence-optimal priors) and writes the evidence table with the eq. evidence_ratio "
+        "decomposition (JSON + Markdown) and the evidence against dataset size (JSON, Markdown, PNG).",
+    )
+    evd.add_argument("task", choices=sorted(READERS), help="the task whose recordings --data holds")
+    evd.add_argument("--data", required=True, help="the folder a task's `wtfg demos` command wrote")
+    evd.add_argument("--out", default="runs/evidence", help="output folder (default: %(default)s)")
+    evd.add_argument("--sizes", default="", help="comma-separated dataset sizes for the curve (default: 10,30,100,...)")
+    evd.add_argument("--max-rows", type=int, default=None, help="use only the first this many decisions")
+    evd.set_defaults(func=_evidence)
 
     fig = sub.add_parser(
         "figures", help="draw the result panels (performance, training, generalisation, OOD) and a results page",
