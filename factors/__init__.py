@@ -4,7 +4,10 @@ from wtfg.factors.action_state import Displacement, Velocity
 from wtfg.factors.direct import DirectMeasurement
 from wtfg.factors.distance import Distance, RangeBearing2D
 from wtfg.factors.frames import Abs2Rel2D, Abs2Rel3D
+from wtfg.factors.grasp import GraspLikelihood, GraspPointDistance
+from wtfg.factors.kinematics import PandaKinematics
 from wtfg.factors.likelihood import LikelihoodFromDistance
+from wtfg.factors.obstacles import SmoothedBoxDistance, box_signed_distance, smoothed_box_distance
 from wtfg.factors.occupancy import (
     GridCell,
     MaskedGridObservation,
@@ -22,14 +25,20 @@ __all__ = [
     "DirectMeasurement",
     "Displacement",
     "Distance",
+    "GraspLikelihood",
+    "GraspPointDistance",
     "GridCell",
     "LikelihoodFromDistance",
     "MaskedGridObservation",
+    "PandaKinematics",
     "PlanarOdometry",
     "RangeBearing2D",
+    "SmoothedBoxDistance",
     "SwitchedCoupling",
     "Velocity",
     "bernoulli_entropy",
+    "box_signed_distance",
     "cell_centres",
     "expected_map_entropy",
+    "smoothed_box_distance",
 ]
