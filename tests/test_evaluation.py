@@ -102,3 +102,18 @@ def test_cli_eval_and_figures_write_tables_panels_and_a_page(tmp_path):
         assert (figs / f"{name}.png").stat().st_size > 1000 and (figs / f"{name}.pdf").is_file()
     assert "| aicon |" in (figs / "results.md").read_text()
     assert main(["figures", str(tmp_path / "missing")]) == 2
+
+
+def test_named_conditions_get_grouped_bars(tmp_path):
+    from wtfg.figures import draw_figures
+
+    named = TaskEvaluation("named", ("a", "b"), _nan_free_episode, "score",
+                           sweeps=(Sweep("object", ("cylinder", "wrench"), "ood"),))
+    rows = evaluate(named, seeds=2, episodes=1, out=tmp_path, backend="serial")
+    assert {r["value"] for r in rows} == {"", "cylinder", "wrench"}
+    made = draw_figures(tmp_path)
+    assert any(p.endswith("named_e_object.png") for p in made["figures"])
+
+
+def _nan_free_episode(spec):
+    return {"score": float(spec.env_seed % 5) + (0.5 if spec.value == "wrench" else 0.0)}

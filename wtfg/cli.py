@@ -135,11 +135,16 @@ def _train(args) -> int:
     except (ValueError, FileNotFoundError) as err:
         print(f"wtfg train: {err}", file=sys.stderr)
         return 2
-    print(f"wtfg train {r['task']} --method {r['method']} --seed {r['seed']}: {r.get('iterations', '-')} iterations, "
-          f"{r.get('frames', '-')} environment steps, {r['wall_s']:.1f} s")
-    if "final_mean_return" in r:
+    head = f"wtfg train {r['task']} --method {r['method']} --seed {r['seed']}:"
+    if "iterations" in r:
+        print(f"{head} {r['iterations']} PPO iterations, {r['frames']} environment steps, {r['wall_s']:.1f} s")
         print(f"  mean episode return in the last iteration: {r['final_mean_return']:.2f}")
-    print(f"  {out}/model.pt (policy), curve.csv / curve.png, checkpoint.pt (rerun the command to resume)")
+        print(f"  {out}/model.pt (policy), curve.csv / curve.png, checkpoint.pt (rerun the command to resume)")
+    else:
+        extra = ", ".join(f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}" for k, v in r.items()
+                          if k not in ("task", "method", "seed", "wall_s"))
+        print(f"{head} {r['wall_s']:.1f} s; {extra}")
+        print(f"  {out}/model.pt (policy), training.json")
     return 0
 
 

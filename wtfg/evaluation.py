@@ -32,7 +32,8 @@ IN_DISTRIBUTION = "in_distribution"
 KEY = ("task", "method", "seed", "episode", "condition", "value")
 
 # Tasks with an evaluation: name → "module:attribute" of their TaskEvaluation (imported when used).
-TASKS = {"demo": "wtfg.demo_evaluation:EVALUATION", "search": "wtfg.tasks.search.evaluation:EVALUATION"}
+TASKS = {"demo": "wtfg.demo_evaluation:EVALUATION", "search": "wtfg.tasks.search.evaluation:EVALUATION",
+         "handover": "wtfg.tasks.handover.evaluation:EVALUATION"}
 
 
 @dataclass(frozen=True)

@@ -71,6 +71,9 @@ def panel_performance(meta: dict, rows: list[dict], out: Path) -> list[Path]:
 def panel_sweep(meta: dict, rows: list[dict], sweep: dict, out: Path) -> list[Path]:
     m, cond = meta["metric"], sweep["condition"]
     sel = [r for r in rows if r["condition"] == cond]
+    panel = "d" if sweep.get("kind", "generalisation") == "generalisation" else "e"
+    if any(_f(r["value"]) != _f(r["value"]) for r in sel):  # named conditions: grouped bars
+        return _panel_categorical(meta, sel, sweep, out, panel)
     fig = Figure(figsize=(4.6, 3.2))
     ax = fig.add_subplot()
     for method in dict.fromkeys(r["method"] for r in sel):
@@ -81,9 +84,26 @@ def panel_sweep(meta: dict, rows: list[dict], sweep: dict, out: Path) -> list[Pa
         lo, hi = sweep["training"]
         pad = 0.1 if lo == hi else 0.0
         ax.axvspan(float(lo) - pad, float(hi) + pad, color="0.85", zorder=0, label="training range")
-    panel = "d" if sweep.get("kind", "generalisation") == "generalisation" else "e"
     ax.set(xlabel=sweep.get("label") or cond, ylabel=m,
            title=f"{meta['task']}: {'generalisation' if panel == 'd' else 'out of distribution'}")
+    ax.legend(fontsize=7)
+    return _save(fig, out, f"{meta['task']}_{panel}_{cond}")
+
+
+def _panel_categorical(meta: dict, sel: list[dict], sweep: dict, out: Path, panel: str) -> list[Path]:
+    m, cond = meta["metric"], sweep["condition"]
+    values = list(dict.fromkeys(r["value"] for r in sel))
+    methods = list(dict.fromkeys(r["method"] for r in sel))
+    fig = Figure(figsize=(1.5 + 0.9 * len(values), 3.4))
+    ax = fig.add_subplot()
+    width = 0.8 / max(len(methods), 1)
+    for k, method in enumerate(methods):
+        by = {r["value"]: r for r in sel if r["method"] == method}
+        xs = [i + k * width for i, v in enumerate(values) if v in by]
+        ax.bar(xs, [_f(by[v][f"{m}_mean"]) for v in values if v in by],
+               yerr=[_f(by[v][f"{m}_ci95"]) for v in values if v in by], width=width, capsize=2, label=method)
+    ax.set_xticks([i + 0.4 - width / 2 for i in range(len(values))], values, rotation=30, ha="right")
+    ax.set(ylabel=m, title=f"{meta['task']}: {sweep.get('label') or cond}")
     ax.legend(fontsize=7)
     return _save(fig, out, f"{meta['task']}_{panel}_{cond}")
 

@@ -35,7 +35,8 @@ from wtfg.training import train
 METHODS = ("rl", "ld") + KINDS
 
 # Tasks that can be trained: name → "module:attribute" of their TaskTraining (imported when used).
-TRAINABLE = {"demo": "wtfg.demo_learning:TRAINING", "search": "wtfg.tasks.search.training:TRAINING"}
+TRAINABLE = {"demo": "wtfg.demo_learning:TRAINING", "search": "wtfg.tasks.search.training:TRAINING",
+             "handover": "wtfg.tasks.handover.training:TRAINING"}
 
 
 @dataclass(frozen=True)
@@ -51,18 +52,20 @@ class TaskTraining:
         ppo: the task's PPO settings (budget per iteration etc.).
         iterations: default PPO iterations per method (key ``"default"`` for the rest).
         ld: the task's own learner from demonstrations, ``(out, seed, progress) → dict``, or None.
+        unavailable: method → why the task does not offer it here.
     """
 
     name: str
-    modulator_env: Callable
-    modulator: Callable
-    critic: Callable
-    direct_env: Callable
-    direct_dims: tuple
+    modulator_env: Callable | None = None
+    modulator: Callable | None = None
+    critic: Callable | None = None
+    direct_env: Callable | None = None
+    direct_dims: tuple = ()
     ppo: PPOConfig = PPOConfig()
     iterations: dict = field(default_factory=lambda: {"default": 20})
     ld: Callable | None = None
     bonus: float = 0.3
+    unavailable: dict = field(default_factory=dict)
 
 
 def task_training(name: str) -> TaskTraining:
@@ -79,6 +82,8 @@ def train_task(task: TaskTraining | str, method: str, *, seed: int = 0, out, ite
     task = task_training(task) if isinstance(task, str) else task
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
+    if method in task.unavailable:
+        raise ValueError(f"{task.name}: method {method!r} is not available: {task.unavailable[method]}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(seed)
@@ -107,8 +112,9 @@ def train_task(task: TaskTraining | str, method: str, *, seed: int = 0, out, ite
         record = {"iterations": len(curve), "frames": int(curve[-1]["frames"]) if curve else 0,
                   "episodes": int(curve[-1]["episodes"]) if curve else 0,
                   "final_mean_return": float(curve[-1]["mean_return"]) if curve else float("nan")}
-    record = {"task": task.name, "method": method, "seed": seed, "wall_s": time.perf_counter() - t0,
-              "ppo": asdict(config), **record}
+    record = {"task": task.name, "method": method, "seed": seed, "wall_s": time.perf_counter() - t0, **record}
+    if "iterations" in record:
+        record["ppo"] = asdict(config)
     (out / "training.json").write_text(json.dumps(record, indent=2))
     return record
 

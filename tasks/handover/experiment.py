@@ -24,7 +24,7 @@ from wtfg.tasks.handover.layout import ARMS
 
 from wtfg.config import option
 
-POLICIES = ("aicon", "expert")
+POLICIES = ("aicon", "expert", "ld")
 
 
 @dataclass(frozen=True)
@@ -35,13 +35,20 @@ class RunConfig:
     seed: int = option(0, "seed of the first episode (episode i uses seed + i)")
     log: bool = option(True, "write one MCAP log per episode")
     plots: int = option(3, "draw the path plot (and snapshot, if rendering) of the first this many episodes")
+    checkpoint: str = option("", "model.pt of a trained LD selector for --policy ld (default: the shipped one)")
 
 
-def _make_policy(kind: str, driver):
+def _make_policy(kind: str, driver, checkpoint: str = ""):
     from wtfg.tasks.handover.policies import AiconPolicy, ExpertPolicy
 
     if kind not in POLICIES:
         raise ValueError(f"unknown handover policy {kind!r}: choose one of {', '.join(POLICIES)}")
+    if kind == "ld":
+        from wtfg.tasks.handover.learned import SelectorPolicy, selector
+
+        from wtfg.models import load_policy
+
+        return SelectorPolicy(load_policy(selector, "handover", "ld", checkpoint or None))
     return AiconPolicy() if kind == "aicon" else ExpertPolicy(driver)
 
 
@@ -123,7 +130,7 @@ def _episodes(policy_kind: str, env_config: EnvConfig, run: RunConfig, out: Path
     elif env.config != env_config:
         raise ValueError(f"the environment given was built for {env.config}, not {env_config}")
     driver = HandoverDriver(env)
-    policy = _make_policy(policy_kind, driver)
+    policy = _make_policy(policy_kind, driver, run.checkpoint)
     driver.on_reset = policy.reset
     graphs: dict[str, object] = {}
     records, files = [], {"logs": [], "plots": [], "snapshots": []}
