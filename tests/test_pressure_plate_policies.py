@@ -72,6 +72,8 @@ def test_metrics_and_aggregate():
     a = aggregate([m, episode_metrics(3, 3, (10, 50, 90), True, 90, 60.0)])
     assert a["stage_fraction"]["mean"] == pytest.approx((2 / 3 + 1) / 2) and a["success_rate"] == 0.5
     assert a["stage_counts"] == [0, 0, 1, 1]
+    # a success the stage machine did not follow (everyone let across by a right-plate holder) completes all 3
+    assert episode_metrics(3, 0, (-1, -1, -1), True, 61, 57.0).stage_fraction == 1.0
     with pytest.raises(ValueError, match="stage"):
         episode_metrics(3, 4, (), False, 1, 0.0)
 

@@ -15,7 +15,12 @@ class EpisodeMetrics:
     Attributes:
         robots: the number of ground robots ``N``.
         stage: the stage reached, 0 to 3 (:class:`wtfg.tasks.pressure_plate.stage.StageMachine`).
-        stage_fraction: stages completed / 3.
+        stage_fraction: stages completed / 3: the stage machine's ``stage / 3``, and 1 for a
+            success. The machine follows D.3's intended order (the last robot in the left room
+            crosses while a right-plate holder keeps the door open *after* a left-plate holder
+            let everyone else through); a team that gets everyone across another way (e.g. a
+            right-plate holder lets every left robot through at once) completes the mission
+            without the machine leaving stage 0, and the mission is what the metric measures.
         success: whether all robots were in the goal zone at once (the episode terminated).
         steps: the episode length [steps].
         stage_steps: the step at which stages 1, 2, 3 were entered (-1: never).
@@ -40,7 +45,7 @@ def episode_metrics(robots: int, stage: int, stage_steps, success: bool, steps: 
     """The metrics of one episode."""
     if not 0 <= stage <= STAGES:
         raise ValueError(f"stage must lie in 0..{STAGES}, got {stage}")
-    return EpisodeMetrics(int(robots), int(stage), stage / STAGES, bool(success), int(steps),
+    return EpisodeMetrics(int(robots), int(stage), 1.0 if success else stage / STAGES, bool(success), int(steps),
                           tuple(int(s) for s in stage_steps), float(episode_return))
 
 
