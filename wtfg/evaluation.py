@@ -33,7 +33,8 @@ KEY = ("task", "method", "seed", "episode", "condition", "value")
 
 # Tasks with an evaluation: name → "module:attribute" of their TaskEvaluation (imported when used).
 TASKS = {"demo": "wtfg.demo_evaluation:EVALUATION", "search": "wtfg.tasks.search.evaluation:EVALUATION",
-         "handover": "wtfg.tasks.handover.evaluation:EVALUATION"}
+         "handover": "wtfg.tasks.handover.evaluation:EVALUATION",
+         "pressure-plate": "wtfg.tasks.pressure_plate.evaluation:EVALUATION"}
 
 
 @dataclass(frozen=True)

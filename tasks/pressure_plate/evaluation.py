@@ -1,0 +1,53 @@
+"""The pressure plate under the evaluation protocol (``wtfg eval pressure-plate``).
+
+Methods: steepest-path AICON, the appendix E.3 expert and the KNN baseline (fitted once per worker
+process on ``knn_episodes`` expert episodes of the same team size, seeds 10⁶ + k, as
+``wtfg run pressure-plate --policy knn`` does). Metrics: ``stage_fraction`` (the main one),
+``success``, ``stage``, ``steps``, ``return``. Sweeps (paper fig. 3d–e): the number of ground robots
+(generalisation; the paper trained on 2–4) and static obstacles never seen in training (OOD).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from functools import lru_cache
+
+from wtfg.tasks.pressure_plate.policies import POLICIES
+
+from wtfg.evaluation import EpisodeSpec, Sweep, TaskEvaluation
+
+
+@lru_cache(maxsize=8)
+def _knn(env):
+    from wtfg.tasks.pressure_plate.experiment import RunConfig, build, knn_classifier
+    from wtfg.tasks.pressure_plate.graph import GraphConfig
+    from wtfg.tasks.pressure_plate.policies import PolicyConfig
+
+    graph = GraphConfig()
+    return knn_classifier(RunConfig(policy="knn"), env, graph, PolicyConfig(), build(env, graph))
+
+
+def run_episode(spec: EpisodeSpec) -> dict:
+    """One pressure-plate episode under ``spec``'s method and condition (3 robots by default)."""
+    import torch
+    from wtfg.tasks.pressure_plate.env import PressurePlateConfig
+    from wtfg.tasks.pressure_plate.experiment import run_episode as episode
+
+    torch.set_num_threads(1)
+    env = PressurePlateConfig()
+    if spec.condition == "robots":
+        env = dataclasses.replace(env, robots=int(spec.value))
+    elif spec.condition == "obstacles":
+        env = dataclasses.replace(env, obstacles=int(spec.value))
+    classifier = _knn(env) if spec.method == "knn" else None
+    m = episode(spec.method, spec.env_seed, env, classifier=classifier).metrics
+    return {"stage_fraction": m.stage_fraction, "success": float(m.success), "stage": float(m.stage),
+            "steps": float(m.steps), "return": m.episode_return}
+
+
+EVALUATION = TaskEvaluation(
+    name="pressure-plate", methods=tuple(POLICIES), run_episode=run_episode, metric="stage_fraction",
+    sweeps=(Sweep("robots", (2, 3, 4, 5, 6), "generalisation", training=(2, 4), label="number of ground robots"),
+            Sweep("obstacles", (0, 2, 4), "ood", label="number of static obstacles")),
+    quick={"seeds": 2, "episodes": 1, "values": 2},
+)
