@@ -36,7 +36,8 @@ METHODS = ("rl", "ld") + KINDS
 
 # Tasks that can be trained: name → "module:attribute" of their TaskTraining (imported when used).
 TRAINABLE = {"demo": "wtfg.demo_learning:TRAINING", "search": "wtfg.tasks.search.training:TRAINING",
-             "handover": "wtfg.tasks.handover.training:TRAINING"}
+             "handover": "wtfg.tasks.handover.training:TRAINING",
+             "pressure-plate": "wtfg.tasks.pressure_plate.training:TRAINING"}
 
 
 @dataclass(frozen=True)

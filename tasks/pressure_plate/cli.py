@@ -68,7 +68,7 @@ def register(run, demos) -> None:
     from wtfg.tasks.pressure_plate.env import PressurePlateConfig
     from wtfg.tasks.pressure_plate.experiment import RunConfig
     from wtfg.tasks.pressure_plate.graph import GraphConfig
-    from wtfg.tasks.pressure_plate.policies import POLICIES, PolicyConfig
+    from wtfg.tasks.pressure_plate.policies import LEARNED, POLICIES, PolicyConfig
 
     from wtfg.cli import add_config_arguments
 
@@ -81,7 +81,7 @@ def register(run, demos) -> None:
     add_config_arguments(p, RunConfig)
     for action in p._actions:
         if action.dest == "policy":
-            action.choices = sorted(POLICIES)
+            action.choices = sorted(POLICIES) + list(LEARNED)
     add_config_arguments(p, PressurePlateConfig)
     add_config_arguments(p, GraphConfig)
     add_config_arguments(p, PolicyConfig)

@@ -12,7 +12,7 @@ from wtfg.tasks.pressure_plate.driver import PressurePlateDriver
 from wtfg.tasks.pressure_plate.env import PressurePlateConfig, PressurePlateEnv
 from wtfg.tasks.pressure_plate.graph import GraphConfig, build_pressure_plate_graph
 from wtfg.tasks.pressure_plate.metrics import EpisodeMetrics, aggregate, episode_metrics
-from wtfg.tasks.pressure_plate.policies import POLICIES, PolicyConfig, make_policy
+from wtfg.tasks.pressure_plate.policies import LEARNED, POLICIES, PolicyConfig, make_policy
 
 from wtfg.config import option
 
@@ -21,7 +21,7 @@ from wtfg.config import option
 class RunConfig:
     """What to run (each one a ``wtfg run pressure-plate`` option)."""
 
-    policy: str = option("aicon", "aicon, expert or knn")
+    policy: str = option("aicon", "aicon, expert, knn, or a learned task factor: rl, ld")
     episodes: int = option(5, "number of episodes")
     seed: int = option(0, "seed of the first episode (episode k uses seed + k)")
     demos: str = option("", "KNN: train on this demos.npz (from `wtfg demos pressure-plate`); empty: record "
@@ -126,8 +126,9 @@ def run_pressure_plate(run: RunConfig, env: PressurePlateConfig | None = None, g
     env, graph, policy = env or PressurePlateConfig(), graph or GraphConfig(), policy or PolicyConfig()
     if run.episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {run.episodes}")
-    if run.policy not in POLICIES:
-        raise ValueError(f"unknown pressure-plate policy '{run.policy}': choose one of {sorted(POLICIES)}")
+    if run.policy not in POLICIES and run.policy not in LEARNED:
+        raise ValueError(f"unknown pressure-plate policy '{run.policy}': "
+                         f"choose one of {sorted(POLICIES) + list(LEARNED)}")
     if run.demos and not Path(run.demos).is_file():
         raise ValueError(f"--demos {run.demos}: no such file (record one with `wtfg demos pressure-plate`)")
     if policy.knn_k < 1 or policy.knn_episodes < 1:

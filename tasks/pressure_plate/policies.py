@@ -39,6 +39,7 @@ class PolicyConfig:
     clearance_gain: float = option(50.0, "gain on the obstacles' keep-clear gradients")
     knn_k: int = option(5, "neighbours of the KNN baseline")
     knn_episodes: int = option(5, "expert episodes the KNN baseline is trained on (seeds 10^6 + k)")
+    checkpoint: str = option("", "model.pt of a trained task factor for --policy rl/ld (default: the shipped one)")
 
 
 class PressurePlatePolicy:
@@ -142,14 +143,25 @@ class Knn(PressurePlatePolicy):
 
 
 POLICIES = {p.name: p for p in (Aicon, Expert, Knn)}
-"""The policies by their command-line name."""
+"""The policies that need no reinforcement learning, by their command-line name."""
+
+LEARNED = ("rl", "ld")
+"""The learned task factors (trained by ``wtfg train pressure-plate``; the shipped models by default)."""
 
 
 def make_policy(name: str, names: PressurePlateNames, env: PressurePlateConfig, config: PolicyConfig | None = None,
                 classifier: KnnClassifier | None = None) -> PressurePlatePolicy:
-    """The policy called ``name`` (one of :data:`POLICIES`); ``knn`` needs a fitted ``classifier``."""
+    """The policy called ``name`` (:data:`POLICIES` or :data:`LEARNED`); ``knn`` needs a fitted ``classifier``."""
+    if name in LEARNED:
+        from wtfg.tasks.pressure_plate.modulated import Modulated, modulator
+
+        from wtfg.models import load_policy
+
+        config = config or PolicyConfig()
+        policy = load_policy(lambda: modulator(config.ground_gain), "pressure-plate", name, config.checkpoint or None)
+        return Modulated(names, env, config, policy=policy)
     if name not in POLICIES:
-        raise ValueError(f"unknown pressure-plate policy '{name}': choose one of {sorted(POLICIES)}")
+        raise ValueError(f"unknown pressure-plate policy '{name}': choose one of {sorted(POLICIES) + list(LEARNED)}")
     if name == "knn":
         return Knn(names, env, config, classifier)
     return POLICIES[name](names, env, config)

@@ -1,0 +1,164 @@
+"""The learned task factor on the pressure plate: its view of the graph, the training env, the policy.
+
+Every ground robot is a modulated robot: per step the modulator chooses which of its four goals
+(left plate, right plate, door, goal) it follows and with what gain, ``v = clip(−κ ∇_a g)`` (plus
+the keep-clear commands); the quadrotor keeps following its map goal. Inputs, per robot
+(appendix B.1): a randomly permuted normalised identifier, its position estimate and last
+velocity; shared context: the door-state estimate, the drone's position estimate, the fraction of
+the step budget used; per goal: the first two components of its gradient into the robot's
+velocity (scaled by ``κ_base`` over the speed) and the robot-frame estimate of its target,
+available while the goal is.
+
+:class:`PressurePlateModulatorEnv` is the task as :class:`wtfg.ppo.ModulatorEnv` (team sizes drawn
+from ``robots`` per episode, the shared team reward for every robot, the E.3 oracle as
+``expert()``, a 5-step warm-up); :class:`Modulated` runs a trained modulator as a policy.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import torch
+from wtfg.tasks.pressure_plate.env import PressurePlateConfig, PressurePlateEnv
+from wtfg.tasks.pressure_plate.expert import PressurePlateExpert
+from wtfg.tasks.pressure_plate.graph import GraphConfig
+from wtfg.tasks.pressure_plate.policies import PolicyConfig, PressurePlatePolicy
+from wtfg.tasks.search.policies import clip_norm
+
+from wtfg.modulator import Decision, ModulatorInput, PathModulator, robot_ids
+
+ROBOT_FEATURES, CONTEXT_FEATURES, PATH_FEATURES = 5, 4, 4
+WARMUP = 5
+
+
+def modulator(kappa_base: float = PolicyConfig().ground_gain) -> PathModulator:
+    """A fresh pressure-plate modulator."""
+    return PathModulator(ROBOT_FEATURES, CONTEXT_FEATURES, PATH_FEATURES, kappa_base=kappa_base)
+
+
+def features(result, names, env: PressurePlateConfig, velocities, ids, step: int, kappa_base: float):
+    """The modulator's view of one step (a batch of one team)."""
+    b = result.beliefs
+    robots, paths, mask = [], [], []
+    for i, robot in enumerate(names.robots):
+        robots.append([float(ids[i]), *b[robot].mean.numpy(), *np.asarray(velocities[i]) / env.ground_speed])
+        rows, avail = [], []
+        for goal, rel in zip(names.goals[i], names.relatives[i]):
+            g = result.paths.goal_total(goal, names.actions[i]).numpy() * kappa_base / env.ground_speed
+            rows.append([*np.clip(g[:2], -10, 10), *b[rel].mean.numpy()])
+            avail.append(bool(result.goal_available[goal]))
+        paths.append(rows)
+        mask.append(avail)
+    context = [float(b[names.door_state].mean[0]), *b[names.drone].mean.numpy(), step / env.max_steps]
+    n = len(names.robots)
+    return ModulatorInput(torch.tensor([robots], dtype=torch.float32), torch.tensor([context], dtype=torch.float32),
+                          torch.tensor([paths], dtype=torch.float32), torch.ones(1, n, dtype=torch.bool),
+                          torch.tensor([mask]))
+
+
+def _commands(helper: PressurePlatePolicy, result, decision: Decision, names, env: PressurePlateConfig):
+    """Velocities of every robot for the modulator's ``decision`` (and the drone's map goal)."""
+    c = helper.config
+    out = {names.drone_action: clip_norm(helper.follow(result, names.map_goal, names.drone_action, c.drone_gain),
+                                         env.drone_speed)}
+    for i, action in enumerate(names.actions):
+        k = int(decision.selection[0, i])
+        v = helper.clearance(result, i)
+        helper.choices[i] = None
+        if k >= 0:
+            goal = names.goals[i][k]
+            helper.choices[i] = goal
+            v = v + helper.follow(result, goal, action, float(decision.gain[0, i].detach()))
+        out[action] = clip_norm(v, env.ground_speed)
+    return out
+
+
+class Modulated(PressurePlatePolicy):
+    """A trained modulator as a pressure-plate policy (greedy choices and gains)."""
+
+    name = "modulated"
+
+    def __init__(self, names, env, config=None, *, policy: PathModulator):
+        super().__init__(names, env, config)
+        self.policy = policy.eval()
+        self.reset()
+
+    def reset(self):
+        super().reset()
+        n = len(self.names.robots)
+        self.steps, self.velocities = 0, np.zeros((n, 2))
+        self.ids = robot_ids(n, torch.Generator().manual_seed(0)).numpy()
+
+    def __call__(self, result):
+        inp = features(result, self.names, self.env, self.velocities, self.ids, self.steps,
+                       self.policy.head.kappa_base)
+        with torch.no_grad():
+            d = self.policy(inp, greedy=True)
+        out = _commands(self, result, d, self.names, self.env)
+        self.velocities = np.array([out[a].numpy() for a in self.names.actions])
+        self.steps += 1
+        return out
+
+
+class PressurePlateModulatorEnv:
+    """The pressure plate seen by the task factor (:class:`wtfg.ppo.ModulatorEnv`)."""
+
+    def __init__(self, robots=(2, 3, 4), env: PressurePlateConfig | None = None, graph: GraphConfig | None = None,
+                 policy: PolicyConfig | None = None):
+        self.robots, self.base = tuple(robots), env or PressurePlateConfig()
+        self.graph_config, self.policy_config = graph or GraphConfig(), policy or PolicyConfig()
+        self._built: dict[int, tuple] = {}
+
+    def _world(self, n: int):
+        if n not in self._built:
+            from wtfg.tasks.pressure_plate.experiment import build
+
+            config = dataclasses.replace(self.base, robots=n)
+            self._built[n] = (config, *build(config, self.graph_config))
+        return self._built[n]
+
+    def reset(self, seed: int) -> ModulatorInput:
+        from wtfg.tasks.pressure_plate.driver import PressurePlateDriver
+
+        rng = np.random.default_rng(seed)
+        n = self.robots[rng.integers(len(self.robots))]
+        self.config, self.graph, self.names = self._world(n)
+        self.driver = PressurePlateDriver(PressurePlateEnv(self.config), self.names)
+        self.graph.reset()
+        self.helper = PressurePlatePolicy(self.names, self.config, self.policy_config)
+        self.oracle = PressurePlateExpert(self.names, self.config.plate_radius)
+        self.ids = robot_ids(n, torch.Generator().manual_seed(int(seed))).numpy()
+        self.velocities, self.steps = np.zeros((n, 2)), 0
+        frame = self.driver.reset(seed)
+        for _ in range(WARMUP):  # the estimates settle while the drone explores; the robots wait
+            result = self.graph.step(frame.measurements, frame.actions)
+            actions = {a: np.zeros(2) for a in self.names.actions}
+            drone = self.helper.follow(result, self.names.map_goal, self.names.drone_action,
+                                       self.policy_config.drone_gain)
+            actions[self.names.drone_action] = clip_norm(drone, self.config.drone_speed).numpy()
+            frame = self.driver.step(actions)
+        return self._observe(frame)
+
+    def _observe(self, frame) -> ModulatorInput:
+        self.result = self.graph.step(frame.measurements, frame.actions)
+        return features(self.result, self.names, self.config, self.velocities, self.ids, self.steps,
+                        self.policy_config.ground_gain)
+
+    def expert(self) -> torch.Tensor:
+        return torch.as_tensor(self.oracle.labels(self.result), dtype=torch.long)
+
+    def step(self, decision: Decision):
+        out = _commands(self.helper, self.result, decision, self.names, self.config)
+        before = self.driver.episode_return
+        frame = self.driver.step({k: v.numpy() for k, v in out.items()})
+        self.velocities = np.array([out[a].numpy() for a in self.names.actions])
+        self.steps += 1
+        reward = self.driver.episode_return - before
+        done = bool(self.driver.done)
+        info = {}
+        if done:
+            e = self.driver.env
+            info = {"stage": int(e.stages.stage), "steps": int(e.steps)}
+        n = len(self.names.robots)
+        return self._observe(frame), torch.full((n,), float(reward)), done, info
