@@ -172,7 +172,7 @@ class PPO:
     def collect(self, env: ModulatorEnv, frames: int, seeds, generator: torch.Generator) -> Rollout:
         """Run whole episodes (seeds drawn from the iterator ``seeds``) until ``frames`` team steps."""
         out, cfg = Rollout(), self.config
-        while sum(len(a) for a in out.actions) < frames:
+        while len(out.actions) < frames:  # team steps, as the curve counts them
             inp = env.reset(next(seeds))
             steps, rewards, dones, values, ret = [], [], [], [], 0.0
             done = False
