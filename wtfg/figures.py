@@ -94,7 +94,7 @@ def _panel_categorical(meta: dict, sel: list[dict], sweep: dict, out: Path, pane
     m, cond = meta["metric"], sweep["condition"]
     values = list(dict.fromkeys(r["value"] for r in sel))
     methods = list(dict.fromkeys(r["method"] for r in sel))
-    fig = Figure(figsize=(1.5 + 0.9 * len(values), 3.4))
+    fig = Figure(figsize=(max(4.6, 1.5 + 0.9 * len(values)), 3.4))
     ax = fig.add_subplot()
     width = 0.8 / max(len(methods), 1)
     for k, method in enumerate(methods):
@@ -103,7 +103,8 @@ def _panel_categorical(meta: dict, sel: list[dict], sweep: dict, out: Path, pane
         ax.bar(xs, [_f(by[v][f"{m}_mean"]) for v in values if v in by],
                yerr=[_f(by[v][f"{m}_ci95"]) for v in values if v in by], width=width, capsize=2, label=method)
     ax.set_xticks([i + 0.4 - width / 2 for i in range(len(values))], values, rotation=30, ha="right")
-    ax.set(ylabel=m, title=f"{meta['task']}: {sweep.get('label') or cond}")
+    ax.set(ylabel=m)
+    ax.set_title(f"{meta['task']}: {sweep.get('label') or cond}", fontsize=9)
     ax.legend(fontsize=7)
     return _save(fig, out, f"{meta['task']}_{panel}_{cond}")
 
