@@ -8,8 +8,12 @@ import sys
 from pathlib import Path
 
 
-def add_config_arguments(parser: argparse.ArgumentParser, config_cls) -> None:
-    """One ``--option`` per field of a config dataclass, with its default and help."""
+def add_config_arguments(parser: argparse.ArgumentParser, config_cls, choices: dict | None = None) -> None:
+    """One ``--option`` per field of a config dataclass, with its default and help.
+
+    ``choices`` maps a field name to the values its option accepts.
+    """
+    choices = choices or {}
     for f in dataclasses.fields(config_cls):
         flag = "--" + f.name.replace("_", "-")
         help_ = f.metadata.get("help", "")
@@ -18,7 +22,8 @@ def add_config_arguments(parser: argparse.ArgumentParser, config_cls) -> None:
         else:
             type_name = f.type if isinstance(f.type, str) else f.type.__name__
             kind = {"int": int, "float": float, "str": str}.get(type_name, str)
-            parser.add_argument(flag, type=kind, default=f.default, help=f"{help_} (default: %(default)s)")
+            parser.add_argument(flag, type=kind, default=f.default, choices=choices.get(f.name),
+                                help=f"{help_} (default: %(default)s)")
 
 
 def config_from_args(config_cls, args: argparse.Namespace):

@@ -8,8 +8,9 @@ estimates, the arm id; as ``wtfg demos handover`` records them) — with invalid
 before the softmax. It is trained by cross-entropy on the demonstrations' NNLS soft labels
 (:func:`wtfg.supervised.fit_selector`: class-weighted, Adam, cosine schedule, 80/20 episode split;
 200 epochs at 3e-3 rather than the paper's 50 at 1e-3, which left the validation accuracy at 0.50
-on 10 demonstrations here against 0.69). As a policy (:class:`SelectorPolicy`) it picks the most likely valid candidate per arm;
-the handover controller executes it, with the same gripper logic as AICON's policy.
+on 10 demonstrations here against 0.69). As a policy (:class:`SelectorPolicy`) it picks the most
+likely valid candidate per arm; the handover controller executes it, with the same gripper logic
+as AICON's policy.
 """
 
 from __future__ import annotations

@@ -78,10 +78,7 @@ def register(run, demos) -> None:
         "the KNN baseline and writes summary.json (per-episode stage fraction, success, length; mean/std; "
         "options), one MCAP log per episode and episode.png (time-coloured trajectories).",
     )
-    add_config_arguments(p, RunConfig)
-    for action in p._actions:
-        if action.dest == "policy":
-            action.choices = sorted(POLICIES) + list(LEARNED)
+    add_config_arguments(p, RunConfig, choices={"policy": sorted(POLICIES) + list(LEARNED)})
     add_config_arguments(p, PressurePlateConfig)
     add_config_arguments(p, GraphConfig)
     add_config_arguments(p, PolicyConfig)

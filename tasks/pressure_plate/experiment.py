@@ -8,6 +8,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
+from wtfg.tasks.episodes import episodes_summary, write_summary
 from wtfg.tasks.pressure_plate.driver import PressurePlateDriver
 from wtfg.tasks.pressure_plate.env import PressurePlateConfig, PressurePlateEnv
 from wtfg.tasks.pressure_plate.graph import GraphConfig, build_pressure_plate_graph
@@ -170,16 +171,8 @@ def run_pressure_plate(run: RunConfig, env: PressurePlateConfig | None = None, g
         if bar is not None:
             bar.close()
     wall = time.perf_counter() - t0
-    steps = sum(t.metrics.steps for t in traces)
-    summary = {
-        "task": "pressure-plate", "policy": run.policy,
-        "options": {"run": asdict(run), "env": asdict(env), "graph": asdict(graph), "policy": asdict(policy)},
-        "episodes": [dict(seed=run.seed + k, **t.metrics.as_dict()) for k, t in enumerate(traces)],
-        "aggregate": aggregate([t.metrics for t in traces]),
-        "env_steps_per_s": steps / wall if wall > 0 else float("nan"),
-        "graph_step_ms_median": 1e3 * float(np.median(np.concatenate([t.step_seconds for t in traces]))),
-        "wall_s": wall,
-    }
+    options = {"run": asdict(run), "env": asdict(env), "graph": asdict(graph), "policy": asdict(policy)}
+    summary = episodes_summary("pressure-plate", run.policy, options, run.seed, traces, aggregate, wall)
     if out is not None:
         outputs = {"logs": logs}
         if run.plot:
@@ -191,7 +184,5 @@ def run_pressure_plate(run: RunConfig, env: PressurePlateConfig | None = None, g
             outputs["plot"] = str(png)
             outputs["plot_episode"] = k
         summary["outputs"] = outputs
-        tmp = out / "summary.json.tmp"
-        tmp.write_text(json.dumps(summary, indent=2))
-        tmp.replace(out / "summary.json")
+        write_summary(out, summary)
     return summary

@@ -77,10 +77,7 @@ def register(run, demos) -> None:
         description="Runs seeded episodes of the search task with a policy that needs no learning and writes "
         "summary.json (per-episode metrics, mean/std, options), one MCAP log per episode and episode.png.",
     )
-    add_config_arguments(p, RunConfig)
-    for action in p._actions:
-        if action.dest == "policy":
-            action.choices = sorted(POLICIES) + list(LEARNED)
+    add_config_arguments(p, RunConfig, choices={"policy": sorted(POLICIES) + list(LEARNED)})
     add_config_arguments(p, SearchConfig)
     add_config_arguments(p, GraphConfig)
     add_config_arguments(p, PolicyConfig)

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from wtfg.tasks.episodes import episodes_summary, write_summary
 from wtfg.tasks.search.driver import SearchDriver
 from wtfg.tasks.search.env import SearchConfig, SearchEnv
 from wtfg.tasks.search.graph import GraphConfig, build_search_graph
@@ -144,16 +145,8 @@ def run_search(run: RunConfig, env: SearchConfig | None = None, graph: GraphConf
         if bar is not None:
             bar.close()
     wall = time.perf_counter() - t0
-    steps = sum(t.metrics.steps for t in traces)
-    summary = {
-        "task": "search", "policy": run.policy,
-        "options": {"run": asdict(run), "env": asdict(env), "graph": asdict(graph), "policy": asdict(policy)},
-        "episodes": [dict(seed=run.seed + k, **t.metrics.as_dict()) for k, t in enumerate(traces)],
-        "aggregate": aggregate([t.metrics for t in traces]),
-        "env_steps_per_s": steps / wall if wall > 0 else float("nan"),
-        "graph_step_ms_median": 1e3 * float(np.median(np.concatenate([t.step_seconds for t in traces]))),
-        "wall_s": wall,
-    }
+    options = {"run": asdict(run), "env": asdict(env), "graph": asdict(graph), "policy": asdict(policy)}
+    summary = episodes_summary("search", run.policy, options, run.seed, traces, aggregate, wall)
     if out is not None:
         outputs = {"logs": logs}
         if run.plot:
@@ -165,7 +158,5 @@ def run_search(run: RunConfig, env: SearchConfig | None = None, graph: GraphConf
             outputs["plot"] = str(png)
             outputs["plot_episode"] = k
         summary["outputs"] = outputs
-        tmp = out / "summary.json.tmp"
-        tmp.write_text(json.dumps(summary, indent=2))
-        tmp.replace(out / "summary.json")
+        write_summary(out, summary)
     return summary
