@@ -35,6 +35,20 @@ def test_every_method_and_condition_meets_the_same_episodes():
         task_evaluation("nonsense")
 
 
+def test_sweeps_can_run_fewer_methods_and_episodes_than_the_main_grid():
+    specs = plan(COUNTING, ("a", "b"), seeds=2, episodes=3, sweep_methods=("b",), sweep_episodes=1)
+    main = [s for s in specs if s.condition == "in_distribution"]
+    swept = [s for s in specs if s.condition == "size"]
+    assert len(main) == 2 * 2 * 3 and len(swept) == 1 * 2 * 1 * 3
+    assert {s.method for s in swept} == {"b"}
+    # a sweep episode is the same episode as the main grid's with that (seed, episode)
+    assert {s.env_seed for s in swept} <= {s.env_seed for s in main}
+    with pytest.raises(ValueError, match="no method z"):
+        plan(COUNTING, ("a",), 1, 1, sweep_methods=("z",))
+    with pytest.raises(ValueError, match="at least 1"):
+        plan(COUNTING, ("a",), 1, 1, sweep_episodes=0)
+
+
 def test_an_interrupted_evaluation_resumes_without_redoing_episodes(tmp_path):
     CALLS.clear()
     full = evaluate(COUNTING, seeds=2, episodes=2, out=tmp_path / "full", backend="serial")

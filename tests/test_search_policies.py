@@ -60,6 +60,22 @@ def test_tsp_optimum_follows_the_optimal_tour_and_collects_in_its_order():
     assert tr.metrics.all_found_at == pytest.approx(length / (env.ground_speed * env.dt), rel=0.1)
 
 
+def test_seen_oracle_chooses_only_seen_targets_in_the_optimal_order():
+    env = SearchConfig(targets=4, max_steps=400)
+    tr = run_episode("seen-oracle", 3, env, keep=True)
+    first = tr.frames[0].ground_truth
+    order, _ = enumerate_open_paths(first["ground_robot"], first["targets"])
+    from wtfg.tasks.search.graph import build_search_graph
+
+    names = build_search_graph(env)[1]
+    chose = 0
+    for frame, result, choice in list(zip(tr.frames, tr.results, tr.choices))[:-1]:  # the last: episode over
+        seen = [i for i in order if frame.ground_truth["collected"][i] < 0.5 and result.goal_available[names.goals[i]]]
+        assert choice == (names.goals[seen[0]] if seen else None)
+        chose += choice is not None
+    assert chose > 10 and (np.array(tr.metrics.collected_at) >= 0).all()
+
+
 def test_expert_labels_the_first_target_of_the_shortest_path_over_the_discovered_ones():
     tr = run_episode("tsp-planner", 1, SearchConfig(targets=4, max_steps=120), keep=True)
     from wtfg.tasks.search.graph import build_search_graph

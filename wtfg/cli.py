@@ -107,9 +107,11 @@ def _eval(args) -> int:
     if args.quick:
         seeds, episodes, values = task.quick["seeds"], task.quick["episodes"], task.quick["values"]
     methods = args.methods.split(",") if args.methods else None
+    sweep_methods = args.sweep_methods.split(",") if args.sweep_methods else None
     try:
         rows = evaluate(task, methods, seeds=seeds, episodes=episodes, out=Path(args.out), sweeps=not args.no_sweeps,
-                        values=values, backend=args.backend, workers=args.workers, progress=not args.quiet)
+                        values=values, sweep_methods=sweep_methods, sweep_episodes=args.sweep_episodes,
+                        backend=args.backend, workers=args.workers, progress=not args.quiet)
     except (ValueError, RuntimeError) as err:
         print(f"wtfg eval: {err}", file=sys.stderr)
         return 2
@@ -268,6 +270,9 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--methods", default="", help="comma-separated methods (default: all of the task's)")
     ev.add_argument("--seeds", type=int, default=5, help="seeds (default: %(default)s)")
     ev.add_argument("--episodes", type=int, default=100, help="episodes per seed (default: %(default)s)")
+    ev.add_argument("--sweep-methods", default="", help="comma-separated methods of the sweeps (default: --methods)")
+    ev.add_argument("--sweep-episodes", type=int, default=None,
+                    help="episodes per seed in each sweep condition (default: --episodes)")
     ev.add_argument("--quick", action="store_true", help="a few seeds, episodes and sweep values: minutes")
     ev.add_argument("--no-sweeps", action="store_true", help="in distribution only")
     ev.add_argument("--backend", choices=("process", "serial", "ray"), default="process",

@@ -90,20 +90,26 @@ def task_evaluation(name: str) -> TaskEvaluation:
 
 
 def plan(task: TaskEvaluation, methods, seeds: int, episodes: int, *, sweeps: bool = True,
-         values: int | None = None) -> list[EpisodeSpec]:
-    """The episodes of the protocol, in a fixed order. ``values`` keeps only that many values per sweep."""
-    unknown = [m for m in methods if m not in task.methods]
+         values: int | None = None, sweep_methods=None, sweep_episodes: int | None = None) -> list[EpisodeSpec]:
+    """The episodes of the protocol, in a fixed order.
+
+    ``values`` keeps only that many values per sweep; ``sweep_methods`` (default: ``methods``) and
+    ``sweep_episodes`` (default: ``episodes``) size the sweeps apart from the in-distribution grid.
+    """
+    sweep_methods = tuple(methods if sweep_methods is None else sweep_methods)
+    sweep_episodes = episodes if sweep_episodes is None else sweep_episodes
+    unknown = [m for m in dict.fromkeys((*methods, *sweep_methods)) if m not in task.methods]
     if unknown:
         raise ValueError(f"task {task.name!r} has no method {', '.join(unknown)}; it has {', '.join(task.methods)}")
-    if seeds < 1 or episodes < 1:
-        raise ValueError(f"seeds and episodes must be at least 1, got {seeds} and {episodes}")
-    conditions = [(IN_DISTRIBUTION, None)]
+    if seeds < 1 or episodes < 1 or sweep_episodes < 1:
+        raise ValueError(f"seeds and episodes must be at least 1, got {seeds}, {episodes} (sweeps: {sweep_episodes})")
+    specs = [EpisodeSpec(task.name, m, s, e) for m in methods for s in range(seeds) for e in range(episodes)]
     if sweeps:
-        for s in task.sweeps:
-            vals = s.values if values is None else _spread(s.values, values)
-            conditions += [(s.condition, v) for v in vals]
-    return [EpisodeSpec(task.name, m, s, e, c, v) for c, v in conditions for m in methods
-            for s in range(seeds) for e in range(episodes)]
+        for sw in task.sweeps:
+            vals = sw.values if values is None else _spread(sw.values, values)
+            specs += [EpisodeSpec(task.name, m, s, e, sw.condition, v) for v in vals for m in sweep_methods
+                      for s in range(seeds) for e in range(sweep_episodes)]
+    return specs
 
 
 def _spread(values, k):
@@ -129,9 +135,9 @@ def _run_one(task: TaskEvaluation, spec: EpisodeSpec) -> dict:
 
 
 def evaluate(task: TaskEvaluation | str, methods=None, *, seeds: int = 5, episodes: int = 100, out,
-             sweeps: bool = True, values: int | None = None, backend: str = "process", workers: int | None = None,
-             progress: bool = False) -> list[dict]:
-    """Run (or resume) the protocol into ``out``; returns the sorted table rows."""
+             sweeps: bool = True, values: int | None = None, sweep_methods=None, sweep_episodes: int | None = None,
+             backend: str = "process", workers: int | None = None, progress: bool = False) -> list[dict]:
+    """Run (or resume) the protocol into ``out``; returns the sorted table rows (see :func:`plan` for the grid)."""
     from tqdm import tqdm
 
     task = task_evaluation(task) if isinstance(task, str) else task
@@ -140,7 +146,8 @@ def evaluate(task: TaskEvaluation | str, methods=None, *, seeds: int = 5, episod
     out.mkdir(parents=True, exist_ok=True)
     log = out / "episodes.csv"
     done = {tuple(r[k] for k in KEY): r for r in read_rows(log)}
-    specs = plan(task, methods, seeds, episodes, sweeps=sweeps, values=values)
+    specs = plan(task, methods, seeds, episodes, sweeps=sweeps, values=values, sweep_methods=sweep_methods,
+                 sweep_episodes=sweep_episodes)
     todo = [s for s in specs if tuple(map(str, s.key())) not in done]
     workers = workers or os.cpu_count() or 1
     bar = tqdm(total=len(specs), initial=len(specs) - len(todo), desc=f"eval {task.name}", disable=not progress)

@@ -11,6 +11,9 @@ goal's paths, ``PathGradients.goal_total``), ``v = clip(-w ∇_a g)``, clipped i
   the targets discovered so far (replanned when that set changes).
 * :class:`TspOptimum` — the shortest path through all targets, known from the start (privileged:
   it drives on the true positions, the upper bound of the comparison).
+* :class:`SeenOracle` — the optimum's visiting order on the true positions, restricted to the
+  targets the drone has seen, each followed along its goal's gradient (privileged): the best any
+  selector of the ground robot's target goals can do, since it can choose among seen targets only.
 * :class:`TspExpert` — the oracle for learning from demonstrations: per robot and step, the goal
   (and the path) the TSP planner would follow.
 
@@ -215,7 +218,30 @@ class TspOptimum(SearchPolicy):
         return None
 
 
-POLICIES = {p.name: p for p in (Aicon, MaxGrad, TspPlanner, TspOptimum)}
+class SeenOracle(SearchPolicy):
+    """The optimum's order (true positions, from the start), but only over targets already seen (privileged).
+
+    Each step the ground robot follows the goal of the first uncollected target in that order whose
+    goal is available, with the same gain as the others: a selector with perfect hindsight on the
+    order, limited like every selector to what the drone has charted.
+    """
+
+    name = "seen-oracle"
+
+    def reset(self, frame):
+        super().reset(frame)
+        t = frame.ground_truth
+        self.order, _ = shortest_open_path(t["ground_robot"], t["targets"])
+
+    def choose(self, frame, result):
+        collected = frame.ground_truth["collected"]
+        for i in self.order:
+            if collected[i] < 0.5 and result.goal_available[self.names.goals[i]]:
+                return self.names.goals[i]
+        return None
+
+
+POLICIES = {p.name: p for p in (Aicon, MaxGrad, TspPlanner, TspOptimum, SeenOracle)}
 """The policies that need no learning, by their command-line name."""
 
 LEARNED = ("rl", "ld")
