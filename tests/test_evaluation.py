@@ -131,3 +131,18 @@ def test_named_conditions_get_grouped_bars(tmp_path):
 
 def _nan_free_episode(spec):
     return {"score": float(spec.env_seed % 5) + (0.5 if spec.value == "wrench" else 0.0)}
+
+
+def test_training_curves_get_one_panel_per_task(tmp_path):
+    from wtfg.figures import draw_figures
+
+    for task, method in (("alpha", "rl"), ("alpha", "ld"), ("beta", "rl")):
+        run = tmp_path / task / method
+        run.mkdir(parents=True)
+        (run / "curve.csv").write_text("iteration,frames,mean_return\n1,100,-3.0\n2,200,-1.0\n")
+        (run / "training.json").write_text(json.dumps({"task": task, "method": method, "seed": 0}))
+    made = draw_figures(tmp_path)
+    names = sorted(p.rsplit("/", 1)[-1] for p in made["figures"] if p.endswith(".png"))
+    assert names == ["alpha_c_training.png", "beta_c_training.png"]
+    page = (tmp_path / "figures" / "results.md").read_text()
+    assert "alpha_c_training.png" in page and "beta_c_training.png" in page

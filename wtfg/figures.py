@@ -109,16 +109,31 @@ def _panel_categorical(meta: dict, sel: list[dict], sweep: dict, out: Path, pane
     return _save(fig, out, f"{meta['task']}_{panel}_{cond}")
 
 
+def _training_record(curve: Path) -> dict:
+    meta = curve.with_name("training.json")
+    try:
+        return json.loads(meta.read_text()) if meta.exists() else {}
+    except json.JSONDecodeError:
+        return {}
+
+
 def panel_training(curves: list[Path], root: Path, out: Path) -> list[Path]:
-    fig = Figure(figsize=(4.6, 3.2))
-    ax = fig.add_subplot()
+    """Panel c, one figure per task (from ``training.json`` beside each curve; ``training`` when unknown)."""
+    by_task: dict[str, list[tuple[str, list[dict]]]] = {}
     for c in curves:
-        rows = _read(c)
-        label = str(c.parent.relative_to(root))
-        ax.plot([_f(r["frames"]) for r in rows], [_f(r["mean_return"]) for r in rows], label=label)
-    ax.set(xlabel="environment steps", ylabel="mean episode return", title="training curves")
-    ax.legend(fontsize=7)
-    return _save(fig, out, "c_training")
+        rec = _training_record(c)
+        label = f"{rec['method']} (seed {rec.get('seed', 0)})" if "method" in rec else str(c.parent.relative_to(root))
+        by_task.setdefault(rec.get("task", "training"), []).append((label, _read(c)))
+    paths = []
+    for task, runs in by_task.items():
+        fig = Figure(figsize=(4.6, 3.2))
+        ax = fig.add_subplot()
+        for label, rows in runs:
+            ax.plot([_f(r["frames"]) for r in rows], [_f(r["mean_return"]) for r in rows], "o-", ms=3, label=label)
+        ax.set(xlabel="environment steps (team)", ylabel="mean episode return", title=f"{task}: training curves")
+        ax.legend(fontsize=7)
+        paths += _save(fig, out, f"{task}_c_training")
+    return paths
 
 
 def _markdown(rows: list[dict], metric: str) -> str:
@@ -151,7 +166,8 @@ def draw_figures(root: str | Path, out: str | Path | None = None) -> dict:
                 page += [f"![{sweep['condition']}]({figures[-2].name})", ""]
         page += [_markdown(rows, meta["metric"]), ""]
     if curves:
-        figures += panel_training(curves, root, out)
-        page += ["## Training curves", "", f"![training]({figures[-2].name})", ""]
+        drawn = panel_training(curves, root, out)
+        figures += drawn
+        page += ["## Training curves", ""] + [f"![training]({p.name})" for p in drawn if p.suffix == ".png"] + [""]
     (out / "results.md").write_text("\n".join(page))
     return {"figures": [str(p) for p in figures], "page": str(out / "results.md")}
