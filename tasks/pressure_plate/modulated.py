@@ -4,10 +4,18 @@ Every ground robot is a modulated robot: per step the modulator chooses which of
 (left plate, right plate, door, goal) it follows and with what gain, ``v = clip(−κ ∇_a g)`` (plus
 the keep-clear commands); the quadrotor keeps following its map goal. Inputs, per robot
 (appendix B.1): a randomly permuted normalised identifier, its position estimate and last
-velocity; shared context: the door-state estimate, the drone's position estimate, the fraction of
-the step budget used; per goal: the first two components of its gradient into the robot's
-velocity (scaled by ``κ_base`` over the speed) and the robot-frame estimate of its target,
-available while the goal is.
+velocity, and what the E.3 rule reads about the robot among its teammates (:data:`TEAM_FEATURES`:
+its room, whether it is the robot of its room nearest that room's plate and by how much, whether
+it or a teammate presses a plate, the fraction of teammates in the left room), all from the
+graph's estimates; shared context: the door-state estimate, the drone's position estimate, the
+fraction of the step budget used; per goal: the first two components of its gradient into the
+robot's velocity (scaled by ``κ_base`` over the speed) and the robot-frame estimate of its
+target, available while the goal is.
+
+Without the team features the rule's "nearest to the plate among the robots of my room" and
+"the door is held open by someone else" are comparisons across robots that the single attention
+layer has to discover from positions alone; with them the oracle's choice is a function of one
+robot's row and the context (see ``tests/test_pressure_plate_learning.py``).
 
 :class:`PressurePlateModulatorEnv` is the task as :class:`wtfg.ppo.ModulatorEnv` (team sizes drawn
 from ``robots`` per episode, the shared team reward for every robot, the E.3 oracle as
@@ -28,8 +36,12 @@ from wtfg.tasks.search.policies import clip_norm
 
 from wtfg.modulator import Decision, ModulatorInput, PathModulator, robot_ids
 
-ROBOT_FEATURES, CONTEXT_FEATURES, PATH_FEATURES = 5, 4, 4
+TEAM_FEATURES = ("left_room", "nearest_left", "nearest_right", "left_margin", "right_margin", "pressing",
+                 "teammate_pressing", "teammates_left")
+"""The per-robot team features (after identifier, position and velocity), see :func:`team_features`."""
+ROBOT_FEATURES, CONTEXT_FEATURES, PATH_FEATURES = 5 + len(TEAM_FEATURES), 4, 4
 WARMUP = 5
+MARGIN = 1.0  # [m] the margins are clipped to ±MARGIN (and are MARGIN where the robot has no rival)
 
 
 def modulator(kappa_base: float = PolicyConfig().ground_gain) -> PathModulator:
@@ -37,12 +49,54 @@ def modulator(kappa_base: float = PolicyConfig().ground_gain) -> PathModulator:
     return PathModulator(ROBOT_FEATURES, CONTEXT_FEATURES, PATH_FEATURES, kappa_base=kappa_base)
 
 
+def team_features(positions, plate_left, plate_right, plate_radius: float) -> np.ndarray:
+    """``(N, len(TEAM_FEATURES))`` per robot, from position estimates ``(N, 2)`` and the plates' ``(2,)``.
+
+    ``left_room`` is 1 left of the wall (``x <= 0``, the E.3 rule's split); ``nearest_left`` is 1
+    for the left-room robot nearest the left plate (``nearest_right``: the right-room robot nearest
+    the right plate); ``left_margin`` is how much farther the robot is from the left plate than
+    the nearest other robot of the left room (``right_margin``: the right plate, the right room),
+    clipped to ``±MARGIN`` and ``MARGIN`` where there is no such teammate or the robot is in the
+    other room; ``pressing`` and ``teammate_pressing``: the robot, resp. some other robot, is
+    within ``plate_radius`` of either plate; ``teammates_left``: the fraction of the other robots
+    in the left room.
+    """
+    p = np.asarray(positions, dtype=float).reshape(-1, 2)
+    n = len(p)
+    right = p[:, 0] > 0.0
+    dl, dr = np.linalg.norm(p - plate_left, axis=1), np.linalg.norm(p - plate_right, axis=1)
+    on = (dl <= plate_radius) | (dr <= plate_radius)
+    rows = np.zeros((n, len(TEAM_FEATURES)))
+    for i in range(n):
+        others = np.arange(n) != i
+        row = [float(not right[i])]
+        margins = []
+        for mine, d in ((~right, dl), (right, dr)):
+            rivals = others & mine
+            if not mine[i]:
+                row.append(0.0)
+                margins.append(MARGIN)
+            elif not rivals.any():
+                row.append(1.0)
+                margins.append(-MARGIN)
+            else:
+                m = d[i] - d[rivals].min()
+                row.append(float(m <= 0.0))
+                margins.append(float(np.clip(m, -MARGIN, MARGIN)))
+        row += margins + [float(on[i]), float(on[others].any()), float((others & ~right).sum()) / max(n - 1, 1)]
+        rows[i] = row
+    return rows
+
+
 def features(result, names, env: PressurePlateConfig, velocities, ids, step: int, kappa_base: float):
     """The modulator's view of one step (a batch of one team)."""
     b = result.beliefs
+    pos = np.array([b[r].mean.numpy() for r in names.robots])
+    pl, pr = (b[p].mean.numpy() for p in names.plates)
+    team = team_features(pos, pl, pr, env.plate_radius)
     robots, paths, mask = [], [], []
-    for i, robot in enumerate(names.robots):
-        robots.append([float(ids[i]), *b[robot].mean.numpy(), *np.asarray(velocities[i]) / env.ground_speed])
+    for i in range(len(names.robots)):
+        robots.append([float(ids[i]), *pos[i], *np.asarray(velocities[i]) / env.ground_speed, *team[i]])
         rows, avail = [], []
         for goal, rel in zip(names.goals[i], names.relatives[i]):
             g = result.paths.goal_total(goal, names.actions[i]).numpy() * kappa_base / env.ground_speed
