@@ -24,6 +24,7 @@ import importlib
 import json
 import math
 import os
+import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -151,6 +152,7 @@ def evaluate(task: TaskEvaluation | str, methods=None, *, seeds: int = 5, episod
     todo = [s for s in specs if tuple(map(str, s.key())) not in done]
     workers = workers or os.cpu_count() or 1
     bar = tqdm(total=len(specs), initial=len(specs) - len(todo), desc=f"eval {task.name}", disable=not progress)
+    t0 = time.perf_counter()
     with _Appender(log) as append:
         for row in _execute(task, todo, backend, workers):
             append(row)
@@ -164,9 +166,12 @@ def evaluate(task: TaskEvaluation | str, methods=None, *, seeds: int = 5, episod
     (out / "summary.json").write_text(json.dumps({"task": task.name, "metric": task.metric, "methods": methods,
                                                   "seeds": seeds, "episodes": episodes, "rows": summary},
                                                  indent=2))
+    timing = {"episodes_run": len(todo), "wall_s": round(time.perf_counter() - t0, 3), "backend": backend,
+              "workers": workers, "seconds_per_episode": round((time.perf_counter() - t0) / len(todo), 3) if todo
+              else None}
     (out / "evaluation.json").write_text(json.dumps(
-        {"task": task.name, "metric": task.metric,
-         "sweeps": [asdict(s) for s in task.sweeps]}, indent=2, default=list))
+        {"task": task.name, "metric": task.metric, "sweeps": [asdict(s) for s in task.sweeps],
+         "last_run": timing}, indent=2, default=list))
     return rows
 
 

@@ -23,7 +23,8 @@ from wtfg.config import option
 class RunConfig:
     """What to run (each one a ``wtfg run search`` option)."""
 
-    policy: str = option("aicon", "aicon, max-grad, tsp-planner, tsp-optimum, seen-oracle, or a learned task factor: rl, ld")
+    policy: str = option("aicon", "aicon, max-grad, tsp-planner, tsp-optimum, seen-oracle, or a learned task "
+                         "factor: rl, ld")
     episodes: int = option(5, "number of episodes")
     seed: int = option(0, "seed of the first episode (episode k uses seed + k)")
     log: bool = option(True, "write one MCAP log per episode")
