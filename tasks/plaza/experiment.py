@@ -15,6 +15,7 @@ from wtfg.tasks.plaza.driver import ACTION, PlazaDriver
 from wtfg.tasks.plaza.graphs import PlazaConfig, build_graph, odometry_model
 
 from wtfg.config import option
+from wtfg.consistency import nees_stats
 
 
 @dataclass(frozen=True)
@@ -41,17 +42,6 @@ def frame_dead_reckoning(driver: PlazaDriver, model) -> np.ndarray:
 
 def _rmse(est: np.ndarray, truth: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.sum((est - truth) ** 2, axis=1))))
-
-
-def nees_stats(err: np.ndarray, covs: np.ndarray) -> dict:
-    """Position NEES ``eᵀ Σ⁻¹ e`` per frame (2 dof) against the two-sided 95 % chi-square bounds."""
-    from scipy.stats import chi2
-
-    nees = np.einsum("fi,fij,fj->f", err, np.linalg.inv(covs), err)
-    lo, hi = chi2.ppf(0.025, 2), chi2.ppf(0.975, 2)
-    return {"mean": float(nees.mean()), "median": float(np.median(nees)), "expected_mean": 2.0,
-            "bounds_95": [float(lo), float(hi)], "fraction_inside_95": float(np.mean((nees >= lo) & (nees <= hi))),
-            "fraction_above_upper": float(np.mean(nees > hi))}
 
 
 def run_plaza(dataset="Plaza1", graph="localisation", *, bias=False, out=None, config: PlazaConfig | None = None,

@@ -1,0 +1,125 @@
+"""Estimator consistency on recorded search runs (the task's part of :mod:`wtfg.consistency`).
+
+What the search task adds to the generic checks: the true state of each position estimator at a
+frame (from the ground truth :class:`wtfg.tasks.search.driver.SearchDriver` logs), the std of the
+Gaussian noise the environment put on each sensor, and loading the logs ``wtfg run search`` writes.
+
+The estimators checked are the positions: the quadrotor ``drone``, the ground robot ``ground``,
+the drone-side world estimate of each target ``target_i`` (fed by the sightings) and the ground
+robot's own-frame estimate ``rel_target_i`` (tied to those and fed by LiDAR fixes). The perturbed
+sensors are the ones with Gaussian noise: ``drone_position``, ``ground_position`` and the
+``target_i_sighting``; the LiDAR fixes (a ray-cast, 30° bins: a deterministic error) and the grid
+sensor are fed as recorded.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+from wtfg.tasks.search.env import SearchConfig
+from wtfg.tasks.search.graph import GraphConfig, SearchNames, build_search_graph
+
+from wtfg.consistency import Setting, TruthFn, consistency_table, settings_grid
+from wtfg.drivers import Frame
+from wtfg.graph import Graph
+
+
+def search_truth(names: SearchNames) -> TruthFn:
+    """The true state of the position estimators at a frame (positions in metres, world frame;
+    ``rel_target_i`` is the target's offset from the ground robot, which does not rotate)."""
+
+    def truth(frame: Frame) -> dict[str, np.ndarray]:
+        g = frame.ground_truth
+        targets, ground = np.asarray(g["targets"], dtype=float), np.asarray(g["ground_robot"], dtype=float)
+        out = {names.drone: np.asarray(g["quadrotor"], dtype=float), names.ground: ground}
+        for i, (t, r) in enumerate(zip(names.targets, names.relatives)):
+            out[t] = targets[i]
+            out[r] = targets[i] - ground
+        return out
+
+    return truth
+
+
+def estimator_groups(names: SearchNames) -> dict[str, str]:
+    """``{estimator: group}``: ``drone``, ``ground``, ``target`` (world) and ``target, ground frame``."""
+    groups = {names.drone: "drone", names.ground: "ground"}
+    groups.update({t: "target" for t in names.targets})
+    groups.update({r: "target, ground frame" for r in names.relatives})
+    return groups
+
+
+def sensor_noise(env: SearchConfig, names: SearchNames) -> dict[str, float]:
+    """``{sensor: std [m]}`` of the Gaussian noise :class:`wtfg.tasks.search.env.SearchEnv` adds."""
+    noise = {"drone_position": env.sensor_noise, "ground_position": env.ground_noise}
+    noise.update({f"{t}_sighting": env.sensor_noise for t in names.targets})
+    return noise
+
+
+def record_runs(out: str | Path, *, episodes: int = 3, seed: int = 0, policy: str = "aicon",
+                env: SearchConfig | None = None, progress: bool = False) -> list[Path]:
+    """Run ``episodes`` seeded episodes (``wtfg run search``) and return their MCAP logs."""
+    from wtfg.tasks.search.experiment import RunConfig, run_search
+
+    s = run_search(RunConfig(policy=policy, episodes=episodes, seed=seed, log=True, plot=False), env,
+                   out=Path(out), progress=progress)
+    return [Path(p) for p in s["outputs"]["logs"]]
+
+
+def load_runs(logs: str | Path | Sequence[str | Path]) -> tuple[Graph, SearchNames, SearchConfig, list[list[Frame]]]:
+    """The graph builder, names, environment and recorded frames of search run logs.
+
+    Args:
+        logs: a folder of ``*.mcap`` logs (as ``wtfg run search --out`` writes) or the log files.
+            All must come from the same environment and graph options.
+    """
+    from wtfg.drivers import ReplayDriver
+    from wtfg.runlog import RunLogReader
+
+    if isinstance(logs, (str, Path)):
+        folder = Path(logs)
+        if not folder.exists():
+            raise FileNotFoundError(f"{folder} does not exist: record runs first (wtfg run search --out {folder})")
+        paths = sorted(folder.glob("*.mcap")) if folder.is_dir() else [folder]
+    else:
+        paths = [Path(p) for p in logs]
+    if not paths:
+        raise ValueError(f"no *.mcap run logs in {logs}: record runs first (wtfg run search --out DIR)")
+    configs = set()
+    for p in paths:
+        meta = RunLogReader(p).metadata
+        if meta.get("task") != "search" or "config" not in meta:
+            raise ValueError(f"{p} is not a search run log (its metadata has task {meta.get('task')!r})")
+        options = json.loads(meta["config"])
+        configs.add(json.dumps({"env": options["env"], "graph": options["graph"]}, sort_keys=True))
+    if len(configs) > 1:
+        raise ValueError(f"the logs {[str(p) for p in paths]} were recorded with different environment or graph "
+                         "options; check them one group at a time")
+    options = json.loads(configs.pop())
+    env = SearchConfig(**options["env"])
+    graph, names = build_search_graph(env, GraphConfig(**options["graph"]))
+    return graph, names, env, [list(ReplayDriver(p).frames()) for p in paths]
+
+
+def search_consistency(logs, *, noise_scales: Sequence[float] = (1.0,), dropouts: Sequence[float] = (0.0,),
+                       assumed_scales: Sequence[float | None] = (None,), settings: Sequence[Setting] | None = None,
+                       seed: int = 0, progress: bool = False) -> list[dict]:
+    """Accuracy, NEES and NIS of the search graph's position estimators on recorded runs.
+
+    Args:
+        logs: see :func:`load_runs`.
+        noise_scales, dropouts, assumed_scales: the settings grid (:func:`wtfg.consistency.settings_grid`),
+            unless ``settings`` is given.
+        seed: seeds the extra noise and the dropout.
+
+    Returns:
+        the rows of :func:`wtfg.consistency.consistency_table`, each with its estimator's ``group``.
+    """
+    graph, names, env, runs = load_runs(logs)
+    settings = settings_grid(noise_scales, dropouts, assumed_scales) if settings is None else list(settings)
+    groups = estimator_groups(names)
+    rows = consistency_table(graph, runs, search_truth(names), sensor_noise(env, names), settings,
+                             estimators=list(groups), seed=seed, progress=progress)
+    return [{"group": groups[r["estimator"]], **r} for r in rows]

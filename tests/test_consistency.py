@@ -1,0 +1,201 @@
+"""NEES and NIS of the GTSAM estimators against a textbook Kalman filter and their chi-square bounds."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from scipy.stats import chi2
+from wtfg.factors import DirectMeasurement, Velocity
+
+from wtfg.components import Action, ProcessModel, RecursiveEstimator, Sensor
+from wtfg.consistency import (
+    Setting,
+    chi_square_check,
+    consistency_table,
+    evaluate_run,
+    nees,
+    nees_stats,
+    perturb_frames,
+    scaled_sensor_noise,
+)
+from wtfg.drivers import Frame
+from wtfg.graph import Graph
+
+DT, SIGMA_Z, SIGMA_A = 0.1, 0.2, 0.5
+F = np.block([[np.eye(2), DT * np.eye(2)], [np.zeros((2, 2)), np.eye(2)]])
+G = np.vstack([0.5 * DT**2 * np.eye(2), DT * np.eye(2)])  # acceleration command
+Q = SIGMA_A**2 * G @ G.T + 1e-6 * np.eye(4)
+H = np.hstack([np.eye(2), np.zeros((2, 2))])
+R = SIGMA_Z**2 * np.eye(2)
+M0, P0 = np.array([0.0, 0.0, 0.5, 0.0]), np.diag([1.0, 1.0, 0.25, 0.25])
+
+
+class ConstantVelocity(ProcessModel):
+    """``x' = F x + G a``: position and velocity driven by an acceleration command."""
+
+    def __init__(self):
+        super().__init__(("accel",))
+
+    def predict(self, x, a):
+        return x @ torch.as_tensor(F).T + a @ torch.as_tensor(G).T
+
+
+def linear_graph() -> Graph:
+    return Graph().add(
+        Action("accel", 2),
+        Sensor("position", 2, SIGMA_Z**2),
+        RecursiveEstimator("x", 4, (M0, P0), ConstantVelocity(), process_noise=Q, lag=3),
+        DirectMeasurement("position_fix", "x", "position", indices=(0, 1)),
+    )
+
+
+def simulate(seed: int, steps: int) -> list[Frame]:
+    """Truth drawn from the model itself; frame 0 carries no action (the graph applies zero)."""
+    rng = np.random.default_rng(seed)
+    x = rng.multivariate_normal(M0, P0)
+    frames = []
+    for t in range(steps):
+        a = np.zeros(2) if t == 0 else np.array([np.sin(0.1 * t), np.cos(0.07 * t)])
+        x = F @ x + G @ a + rng.multivariate_normal(np.zeros(4), Q)
+        z = H @ x + rng.normal(0.0, SIGMA_Z, 2)
+        frames.append(Frame(t, t * DT, {"position": z}, {"accel": a} if t else {}, {"x": x.copy()}))
+    return frames
+
+
+def textbook_kf(frames: list[Frame], r_assumed: np.ndarray = R):
+    """Predict, then update if the position arrived: per-step NEES and per-measurement NIS."""
+    m, P = M0.copy(), P0.copy()
+    nees_out, nis_out = [], []
+    for f in frames:
+        a = np.asarray(f.actions.get("accel", np.zeros(2)))
+        m, P = F @ m + G @ a, F @ P @ F.T + Q
+        if "position" in f.measurements:
+            nu = f.measurements["position"] - H @ m
+            S = H @ P @ H.T + r_assumed
+            K = P @ H.T @ np.linalg.inv(S)
+            nis_out.append((f.step, float(nu @ np.linalg.solve(S, nu))))
+            m, P = m + K @ nu, (np.eye(4) - K @ H) @ P
+        e = m - f.ground_truth["x"]
+        nees_out.append(float(e @ np.linalg.solve(P, e)))
+    return np.array(nees_out), nis_out
+
+
+def truth(frame):
+    return {"x": frame.ground_truth["x"]}
+
+
+@pytest.fixture(scope="module")
+def world():
+    return linear_graph().build()
+
+
+def test_nees_and_nis_equal_the_textbook_kalman_filter(world):
+    frames = simulate(0, 60)
+    trace = evaluate_run(world, frames, truth)
+    ref_nees, ref_nis = textbook_kf(frames)
+    np.testing.assert_allclose(trace.nees["x"], ref_nees, rtol=1e-8, atol=1e-8)
+    assert [i.step for i in trace.innovations] == [s for s, _ in ref_nis]
+    np.testing.assert_allclose([i.nis for i in trace.innovations], [q for _, q in ref_nis], rtol=1e-8, atol=1e-8)
+    assert all(i.sensors == ("position",) and i.dim == 2 for i in trace.innovations)
+
+
+def test_dropout_leaves_no_nis_term_where_the_measurement_is_missing(world):
+    frames = perturb_frames(simulate(1, 80), {"position": SIGMA_Z}, Setting(1.0, 0.5), seed=3)
+    present = [f.step for f in frames if "position" in f.measurements]
+    assert 20 < len(present) < 60  # about half were dropped
+    trace = evaluate_run(world, frames, truth)
+    ref_nees, ref_nis = textbook_kf(frames)
+    assert [i.step for i in trace.innovations] == present == [s for s, _ in ref_nis]
+    np.testing.assert_allclose([i.nis for i in trace.innovations], [q for _, q in ref_nis], rtol=1e-8, atol=1e-8)
+    np.testing.assert_allclose(trace.nees["x"], ref_nees, rtol=1e-8, atol=1e-8)
+    assert len(trace.nees["x"]) == len(frames)  # the NEES is still taken at every step
+
+
+def test_perturbation_scales_the_noise_with_common_random_numbers():
+    frames = simulate(2, 400)
+    clean = np.array([f.measurements["position"] for f in frames])
+    noisy = perturb_frames(frames, {"position": SIGMA_Z}, Setting(3.0), seed=5)
+    extra = np.array([f.measurements["position"] for f in noisy]) - clean
+    assert np.std(extra) == pytest.approx(np.sqrt(8.0) * SIGMA_Z, rel=0.1)  # 3² σ² in all
+    a = {f.step for f in perturb_frames(frames, {"position": SIGMA_Z}, Setting(1.0, 0.3), seed=5)
+         if "position" in f.measurements}
+    b = {f.step for f in perturb_frames(frames, {"position": SIGMA_Z}, Setting(1.0, 0.6), seed=5)
+         if "position" in f.measurements}
+    assert b < a  # a higher dropout drops a superset
+    with pytest.raises(ValueError, match="noise_scale must be >= 1"):
+        Setting(0.5)
+
+
+def test_chi_square_check_interval_is_that_of_the_sum():
+    check = chi_square_check([1.0, 3.0, 2.0, 2.0], 2)
+    assert check.mean == 2.0 and check.expected == 2.0 and check.count == 4
+    assert check.bounds == pytest.approx((chi2.ppf(0.025, 8) / 4, chi2.ppf(0.975, 8) / 4))
+    assert check.fraction_inside_95 == 1.0 and check.inside
+    assert not chi_square_check([], 2).inside
+
+
+def test_nees_stats_are_the_plaza_summary():
+    rng = np.random.default_rng(0)
+    covs = np.array([np.diag(rng.uniform(0.5, 2.0, 2)) for _ in range(500)])
+    err = np.array([rng.multivariate_normal(np.zeros(2), c) for c in covs])
+    s = nees_stats(err, covs)
+    np.testing.assert_allclose(s["mean"], nees(err, covs).mean())
+    assert s["bounds_95"] == pytest.approx([chi2.ppf(0.025, 2), chi2.ppf(0.975, 2)])
+    assert 0.9 < s["fraction_inside_95"] < 0.98 and 1.7 < s["mean"] < 2.3
+
+
+@pytest.fixture(scope="module")
+def table():
+    runs = [simulate(100 + k, 100) for k in range(6)]
+    settings = [Setting(1.0), Setting(1.0, 0.5), Setting(3.0, 0.0, 1.0), Setting(3.0)]
+    rows = consistency_table(linear_graph(), runs, truth, {"position": SIGMA_Z}, settings, seed=0)
+    return {(r["noise_scale"], r["assumed_scale"], r["dropout"]): r for r in rows}
+
+
+def test_true_noise_is_consistent_and_three_times_understated_noise_is_not(table):
+    for key in ((1.0, 1.0, 0.0), (1.0, 1.0, 0.5), (3.0, 3.0, 0.0)):  # correctly specified
+        r = table[key]
+        assert r["nis_inside"], r  # innovations are white: the time-averaged interval holds
+        assert 0.9 < r["nis_fraction_95"] and 0.9 < r["nees_fraction_95"], r
+        assert r["nees_runs_fraction_95"] > 0.85, r  # the run-averaged (Monte-Carlo) NEES
+        assert 3.0 < r["nees_mean"] < 5.0, r  # near 4 = dim; its time-average interval is too narrow here
+    bad = table[(3.0, 1.0, 0.0)]  # the data carry 3σ, the graph assumes σ
+    assert bad["nis_mean"] > bad["nis_high"] and bad["nees_mean"] > bad["nees_high"], bad
+    assert bad["nis_fraction_95"] < 0.6 and bad["nees_runs_fraction_95"] < 0.2, bad
+    assert table[(1.0, 1.0, 0.5)]["measurements"] < table[(1.0, 1.0, 0.0)]["measurements"] == 600
+    assert table[(3.0, 3.0, 0.0)]["rmse"] > table[(1.0, 1.0, 0.0)]["rmse"]
+
+
+def random_walk_graph() -> Graph:
+    """A commanded 2-D random walk measured directly; process variance 11 times the sensor variance, so the gain
+    is 0.92 and successive errors are nearly independent (the time-averaged NEES interval holds)."""
+    return Graph().add(
+        Action("v", 2),
+        Sensor("position", 2, 0.3**2),
+        RecursiveEstimator("p", 2, ([0.0, 0.0], [1.0, 1.0]), Velocity("v", DT), process_noise=1.0),
+        DirectMeasurement("position_fix", "p", "position", 2),
+    )
+
+
+def test_time_averaged_nees_and_nis_inside_their_intervals_with_the_true_noise_and_outside_understated():
+    rng = np.random.default_rng(7)
+    frames, p = [], rng.normal(0.0, 1.0, 2)
+    for t in range(300):
+        v = np.zeros(2) if t == 0 else np.array([np.cos(0.05 * t), 1.0])
+        p = p + DT * v + rng.normal(0.0, 1.0, 2)
+        frames.append(Frame(t, t * DT, {"position": p + rng.normal(0.0, 0.3, 2)}, {"v": v} if t else {}, {"p": p}))
+    rows = consistency_table(random_walk_graph(), [frames], lambda f: {"p": f.ground_truth["p"]},
+                             {"position": 0.3}, [Setting(1.0), Setting(3.0, 0.0, 1.0)], seed=0)
+    good, bad = rows
+    assert good["nees_inside"] and good["nis_inside"], good
+    assert not bad["nees_inside"] and not bad["nis_inside"], bad
+    assert bad["nees_mean"] > bad["nees_high"] and bad["nis_mean"] > bad["nis_high"], bad
+
+
+def test_scaled_sensor_noise_keeps_the_rest_and_names_unknown_sensors():
+    g = scaled_sensor_noise(linear_graph(), {"position": 3.0})
+    np.testing.assert_allclose(g["position"].cov.numpy(), 9 * R)
+    assert g.build().order == ("x",)
+    with pytest.raises(ValueError, match="not sensors of the graph"):
+        scaled_sensor_noise(linear_graph(), {"lidar": 2.0})
