@@ -245,3 +245,30 @@ def test_handover_reader_on_a_recorded_episode(tmp_path):
     scale = norms[ref > 0] / ref[ref > 0]
     assert np.allclose(scale, scale[0])
     assert main(["evidence", "handover", "--data", str(tmp_path), "--out", str(tmp_path / "ev"), "--sizes", "20"]) == 0
+
+
+def test_world_task_law_on_three_dimensional_gradients():
+    """The handover's gradients are 3-D: the admissible law a = -Ξ Σ κ_p ∇^p with a 3×3 Ξ, by hand."""
+    from wtfg.evidence.classes import StructureOnly, WorldTask
+    from wtfg.evidence.dataset import PolicyDataset
+
+    g = torch.Generator().manual_seed(0)
+    grads = torch.randn(5, 4, 3, generator=g, dtype=torch.float64)
+    avail = torch.tensor([[True, True, False, True]] * 5)
+    data = PolicyDataset(context=torch.zeros(5, 1), actions=torch.zeros(5, 3), gradients=grads, available=avail)
+    policy = WorldTask("continuous", "none")
+    layout = policy.layout(data)
+    assert layout.dim == 4 + 6  # κ logits + the upper triangle of a symmetric 3×3 matrix
+    theta = 0.3 * torch.randn(layout.dim, generator=g, dtype=torch.float64)
+    z = theta[:4].masked_fill(~avail[0], float("-inf"))
+    kappa = torch.softmax(z, 0)
+    s = torch.zeros(3, 3, dtype=torch.float64)
+    iu = torch.triu_indices(3, 3)
+    s[iu[0], iu[1]] = theta[4:]
+    s[iu[1], iu[0]] = theta[4:]
+    expected = -(torch.linalg.matrix_exp(s) @ (kappa[:, None] * grads).sum(1).T).T
+    assert torch.allclose(policy.predict(theta, data), expected)
+    steepest = grads.norm(dim=2).masked_fill(~avail, -1).argmax(1)
+    best = grads[torch.arange(5), steepest]
+    assert torch.allclose(StructureOnly().predict(torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64), data),
+                          -torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64) * best)
