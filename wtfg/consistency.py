@@ -299,6 +299,45 @@ def scaled_sensor_noise(graph: Graph, scales: Mapping[str, float]) -> Graph:
     return out
 
 
+def estimation_subgraph(graph: Graph, estimators: Iterable[str]) -> Graph:
+    """The part of the builder ``graph`` that the ``estimators`` depend on, without goals.
+
+    Keeps the estimators, every estimator they read (transitively, through the interconnections
+    that update them), those interconnections and the sensors and actions they use. The kept
+    estimators update exactly as in the whole graph; the others (e.g. a map nobody reads) are not
+    run. Raises ``ValueError`` if the update order of the kept estimators would change.
+    """
+    from wtfg.components import Action, RecursiveEstimator, Sensor
+    from wtfg.interconnection import Interconnection
+    from wtfg.wiring import Wiring
+
+    full = Wiring.resolve(graph)
+    wanted = list(estimators)
+    unknown = [n for n in wanted if n not in full.estimators]
+    if unknown:
+        raise ValueError(f"estimation_subgraph: no estimator named {unknown}; the graph has {list(full.estimators)}")
+    keep, todo = set(), list(wanted)
+    while todo:
+        n = todo.pop()
+        if n in keep:
+            continue
+        keep.add(n)
+        todo += [k for ic, _ in full.feeds[n] for k in ic.inputs if k in full.estimators]
+    ics = {ic.name for n in keep for ic, _ in full.feeds[n]}
+    used = {i for n in ics for i in full.interconnections[n].inputs}
+    used |= {a for n in keep for a in full.estimators[n].process.controls}
+    out = Graph()
+    for kind, names in ((Sensor, used), (RecursiveEstimator, keep), (Interconnection, ics), (Action, used)):
+        for n, c in graph.of_kind(kind).items():
+            if n in names:
+                out.add(c)
+    order = Wiring.resolve(out).order
+    if order != tuple(n for n in full.order if n in keep):
+        raise ValueError(f"estimation_subgraph: the estimators {wanted} would update in another order "
+                         f"({order}) than in the whole graph; evaluate them on the whole graph")
+    return out
+
+
 def perturb_frames(frames: Sequence[Frame], noise: Mapping[str, float], setting: Setting, *,
                    seed: int | Sequence[int] = 0) -> list[Frame]:
     """The frames with the sensors in ``noise`` made noisier and thinned as ``setting`` says.
@@ -351,7 +390,9 @@ def evaluate_run(world: AiconGraph, frames: Sequence[Frame], truth: TruthFn,
 
     Args:
         world: the built graph.
-        frames: the run (each frame's measurements and the actions that led to it).
+        frames: the run (each frame's measurements and the actions that led to it; readings of
+            sensors and actions the graph does not have, e.g. those of a part left out by
+            :func:`estimation_subgraph`, are ignored).
         truth: the true state of (some of) the estimators at a frame.
         estimators: the estimators to evaluate (default: those ``truth`` gives at the first frame).
     """
@@ -364,7 +405,9 @@ def evaluate_run(world: AiconGraph, frames: Sequence[Frame], truth: TruthFn,
     world.reset()
     with UpdateRecorder(world, names) as rec:
         for k, f in enumerate(frames):
-            result = world.step(f.measurements, f.actions, gradients=False)
+            z = {n: v for n, v in f.measurements.items() if n in world.sensors}
+            u = {n: v for n, v in f.actions.items() if n in world.actions}
+            result = world.step(z, u, gradients=False)
             t = truth(f)
             for n in names:
                 if n in t:
@@ -444,7 +487,8 @@ def consistency_table(graph: Graph, runs: Sequence[Sequence[Frame]], truth: Trut
         noise: ``{sensor: std of its recorded noise}``: the sensors whose noise is scaled and
             which are dropped (others are fed as recorded).
         settings: the perturbations (see :class:`Setting`, :func:`settings_grid`).
-        estimators: which estimators to tabulate (default: those ``truth`` gives).
+        estimators: which estimators to tabulate (default: those ``truth`` gives); only they and
+            the estimators they read are run (:func:`estimation_subgraph`).
         seed: run ``k`` is perturbed with the seed ``(seed, k)`` under every setting.
         alpha: the acceptance intervals cover ``1 - alpha``.
 
@@ -466,7 +510,8 @@ def consistency_table(graph: Graph, runs: Sequence[Sequence[Frame]], truth: Trut
     worlds: dict[float, AiconGraph] = {}
     for s in settings:
         if s.assumed not in worlds:
-            worlds[s.assumed] = scaled_sensor_noise(graph, {n: s.assumed for n in noise}).build()
+            scaled = scaled_sensor_noise(graph, {n: s.assumed for n in noise})
+            worlds[s.assumed] = estimation_subgraph(scaled, names).build()
         traces = []
         for k, frames in enumerate(runs):
             traces.append(evaluate_run(worlds[s.assumed], perturb_frames(frames, noise, s, seed=(seed, k)), truth,
