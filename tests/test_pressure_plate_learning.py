@@ -127,6 +127,7 @@ def test_the_direct_env_flattens_every_robot_and_pays_the_team_reward():
         PressurePlateDirectEnv(robots=(7,))
 
 
+@pytest.mark.slow
 def test_dagger_fits_the_oracle_on_its_own_states(tmp_path):
     from wtfg.tasks.pressure_plate.modulated import WARMUP
     from wtfg.tasks.pressure_plate.training import DaggerConfig, train_ld
@@ -140,3 +141,30 @@ def test_dagger_fits_the_oracle_on_its_own_states(tmp_path):
     assert rows[0].startswith("round,frames,episodes,beta,agreement") and len(rows) == 3
     policy = load_policy(modulator, "pressure-plate", "ld", tmp_path / "model.pt")
     assert sum(p.numel() for p in policy.parameters()) > 0
+
+
+SHIPPED = ("ld", "rl")
+SHIPPED_BASELINES = ("mlp", "rnn", "mamba", "transformer")
+
+
+@pytest.mark.parametrize("method", SHIPPED)
+def test_the_shipped_task_factor_loads_and_runs(method):
+    from wtfg.tasks.pressure_plate.experiment import run_episode
+
+    from wtfg.models import shipped_model
+
+    assert shipped_model("pressure-plate", method).is_file()
+    trace = run_episode(method, 3, PressurePlateConfig(robots=3, max_steps=15))
+    assert trace.metrics.steps == 15 and any(c is not None for step in trace.choices for c in step)
+
+
+@pytest.mark.parametrize("method", SHIPPED_BASELINES)
+def test_the_shipped_end_to_end_baseline_loads_and_runs(method):
+    from wtfg.tasks.pressure_plate.training import PressurePlateDirectEnv
+
+    from wtfg.learning import run_direct_episode
+
+    for n in (3, 6):  # the training sizes' neighbour and the largest of the sweep
+        info = run_direct_episode("pressure-plate", method, 1,
+                                  env=PressurePlateDirectEnv(robots=(n,), env=PressurePlateConfig(max_steps=20)))
+        assert info["steps"] == 20 and 0.0 <= info["stage_fraction"] <= 1.0

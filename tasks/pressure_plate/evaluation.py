@@ -2,8 +2,11 @@
 
 Methods: steepest-path AICON, the appendix E.3 expert and the KNN baseline (fitted once per worker
 process on ``knn_episodes`` expert episodes of the same team size, seeds 10⁶ + k, as
-``wtfg run pressure-plate --policy knn`` does). Metrics: ``stage_fraction`` (the main one),
-``success``, ``stage``, ``steps``, ``return``. Sweeps (paper fig. 3d–e): the number of ground robots
+``wtfg run pressure-plate --policy knn`` does), the shipped task factors ``rl`` and ``ld``
+(:data:`~wtfg.tasks.pressure_plate.policies.LEARNED`) and the shipped end-to-end baselines
+(:data:`wtfg.end_to_end.KINDS`, on :class:`~wtfg.tasks.pressure_plate.training.PressurePlateDirectEnv`,
+up to 6 robots). Metrics: ``stage_fraction`` (the main one), ``success``, ``stage``, ``steps``,
+``return``. Sweeps (paper fig. 3d–e): the number of ground robots
 (generalisation; the paper trained on 2–4) and static obstacles never seen in training (OOD).
 """
 
@@ -12,8 +15,9 @@ from __future__ import annotations
 import dataclasses
 from functools import lru_cache
 
-from wtfg.tasks.pressure_plate.policies import POLICIES
+from wtfg.tasks.pressure_plate.policies import LEARNED, POLICIES
 
+from wtfg.end_to_end import KINDS
 from wtfg.evaluation import EpisodeSpec, Sweep, TaskEvaluation
 
 
@@ -39,6 +43,15 @@ def run_episode(spec: EpisodeSpec) -> dict:
         env = dataclasses.replace(env, robots=int(spec.value))
     elif spec.condition == "obstacles":
         env = dataclasses.replace(env, obstacles=int(spec.value))
+    if spec.method in KINDS:
+        from wtfg.tasks.pressure_plate.training import PressurePlateDirectEnv
+
+        from wtfg.learning import run_direct_episode
+
+        info = run_direct_episode("pressure-plate", spec.method, spec.env_seed,
+                                  env=PressurePlateDirectEnv(robots=(env.robots,), env=env))
+        return {"stage_fraction": info["stage_fraction"], "success": float(info["success"]),
+                "stage": float(info["stage"]), "steps": float(info["steps"]), "return": info["return"]}
     classifier = _knn(env) if spec.method == "knn" else None
     m = episode(spec.method, spec.env_seed, env, classifier=classifier).metrics
     return {"stage_fraction": m.stage_fraction, "success": float(m.success), "stage": float(m.stage),
@@ -46,7 +59,7 @@ def run_episode(spec: EpisodeSpec) -> dict:
 
 
 EVALUATION = TaskEvaluation(
-    name="pressure-plate", methods=tuple(POLICIES), run_episode=run_episode, metric="stage_fraction",
+    name="pressure-plate", methods=tuple(POLICIES) + LEARNED + KINDS, run_episode=run_episode, metric="stage_fraction",
     sweeps=(Sweep("robots", (2, 3, 4, 5, 6), "generalisation", training=(2, 4), label="number of ground robots"),
             Sweep("obstacles", (0, 2, 4), "ood", label="number of static obstacles")),
     quick={"seeds": 2, "episodes": 1, "values": 2},

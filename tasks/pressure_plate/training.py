@@ -47,7 +47,7 @@ MAX_ROBOTS = 6
 class DaggerConfig:
     """The pressure plate's LD trainer (:func:`train_ld`)."""
 
-    rounds: int = option(6, "DAgger rounds (round 0 follows the oracle)")
+    rounds: int = option(8, "DAgger rounds (round 0 follows the oracle)")
     episodes: int = option(4, "episodes collected per round")
     beta: float = option(0.5, "share of oracle choices executed in round 1, multiplied by itself each round")
     epochs: int = option(20, "passes over the aggregated labels after each round")
@@ -57,13 +57,21 @@ class DaggerConfig:
 
 
 def selection_loss(policy, inp, labels: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Mean cross-entropy of the selector on ``labels (B, N)`` over ``valid (B, N)``, and its greedy hits."""
+    """The imitation loss on ``labels (B, N)`` over ``valid (B, N)``, and the greedy hits ``(B, N)``.
+
+    Mean cross-entropy of the selector plus the squared mean gain offset ``Δκ / κ_base``: the
+    oracle's robots follow their goal with ``κ_base`` (the policies' ground gain), and the gain
+    head shares the robot embedding that the selection loss moves, so without the term nothing
+    holds its greedy ``Δκ`` near 0 (it stayed within ±1 of ``κ_base = 20`` in a run without it,
+    but nothing guaranteed that).
+    """
     h, e = policy.embed(inp)
-    select, _ = policy.head.distributions(h, e, inp.path_mask)
+    select, gain = policy.head.distributions(h, e, inp.path_mask)
     log_prob = select.log_prob(labels.clamp(min=0))
     m = valid.to(log_prob.dtype)
     hits = (select.probs.argmax(-1) == labels) & valid
-    return -(log_prob * m).sum() / m.sum().clamp(min=1.0), hits
+    n = m.sum().clamp(min=1.0)
+    return (-(log_prob * m).sum() + ((gain.mean / policy.head.kappa_base) ** 2 * m).sum()) / n, hits
 
 
 def _pad_labels(rows: list[torch.Tensor], n: int, fill: int) -> torch.Tensor:
@@ -280,6 +288,6 @@ TRAINING = TaskTraining(
     direct_env=PressurePlateDirectEnv,
     direct_dims=(_DIMS.observation_size, _DIMS.action_size),
     ppo=PPOConfig(frames_per_batch=800, minibatch=200),
-    iterations={"default": 6},
+    iterations={"default": 8},
     ld=_ld,
 )
