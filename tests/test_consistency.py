@@ -153,7 +153,11 @@ def table():
     return {(r["noise_scale"], r["assumed_scale"], r["dropout"]): r for r in rows}
 
 
+@pytest.mark.slow
 def test_true_noise_is_consistent_and_three_times_understated_noise_is_not(table):
+    """Constant-velocity model, 6 runs of 100 steps. These are 95 % tests: on the textbook filter
+    (numpy, same perturbations) a consistent filter passes all of them in 88 of 100 seeds; the 3x
+    under-stated noise fails them in every seed."""
     for key in ((1.0, 1.0, 0.0), (1.0, 1.0, 0.5), (3.0, 3.0, 0.0)):  # correctly specified
         r = table[key]
         assert r["nis_inside"], r  # innovations are white: the time-averaged interval holds
@@ -199,3 +203,47 @@ def test_scaled_sensor_noise_keeps_the_rest_and_names_unknown_sensors():
     assert g.build().order == ("x",)
     with pytest.raises(ValueError, match="not sensors of the graph"):
         scaled_sensor_noise(linear_graph(), {"lidar": 2.0})
+
+
+@pytest.fixture(scope="module")
+def search_logs(tmp_path_factory):
+    from wtfg.tasks.search.consistency import record_runs
+    from wtfg.tasks.search.env import SearchConfig
+
+    torch.set_num_threads(1)
+    return record_runs(tmp_path_factory.mktemp("search"), episodes=1, env=SearchConfig(max_steps=25))
+
+
+def test_search_replay_through_the_subgraph_gives_the_logged_beliefs(search_logs):
+    from wtfg.tasks.search.consistency import estimator_groups, load_runs, search_truth
+
+    from wtfg.consistency import estimation_subgraph
+    from wtfg.runlog import RunLogReader
+
+    graph, names, _, runs = load_runs(search_logs[0].parent)
+    checked = list(estimator_groups(names))
+    sub = estimation_subgraph(graph, checked)
+    assert set(sub.of_kind(RecursiveEstimator)) >= set(checked) and "map_cell" not in sub
+    truth = search_truth(names)
+    trace = evaluate_run(sub.build(), runs[0], truth)
+    messages = RunLogReader(search_logs[0]).messages(prefix="/beliefs/")
+    logged = {(t.removeprefix("/beliefs/"), s): m for t, s, m in messages}
+    for n in checked:
+        assert len(trace.steps[n]) == len(runs[0]) == 26
+        for k, e, c in zip(trace.steps[n], trace.errors[n], trace.covs[n]):
+            frame = runs[0][k]
+            mean, cov = logged[(n, frame.step)]["mean"], logged[(n, frame.step)]["cov"]
+            np.testing.assert_allclose(e + truth(frame)[n], mean, atol=1e-9)
+            np.testing.assert_allclose(c, cov, atol=1e-12)
+
+
+def test_search_consistency_rows(search_logs):
+    from wtfg.tasks.search.consistency import search_consistency
+
+    rows = search_consistency(search_logs, noise_scales=(1.0, 3.0), dropouts=(0.0, 0.5), seed=1)
+    assert len(rows) == 4 * 12
+    by = {(r["estimator"], r["noise_scale"], r["dropout"]): r for r in rows}
+    drone = [by[("drone", s, d)] for s in (1.0, 3.0) for d in (0.0, 0.5)]
+    assert [r["measurements"] for r in drone][0] == 26 > drone[1]["measurements"] > 0
+    assert drone[2]["rmse"] > drone[0]["rmse"]  # three times the noise, matched in the graph
+    assert {r["group"] for r in rows} == {"drone", "ground", "target", "target, ground frame"}
