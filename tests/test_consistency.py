@@ -247,3 +247,17 @@ def test_search_consistency_rows(search_logs):
     assert [r["measurements"] for r in drone][0] == 26 > drone[1]["measurements"] > 0
     assert drone[2]["rmse"] > drone[0]["rmse"]  # three times the noise, matched in the graph
     assert {r["group"] for r in rows} == {"drone", "ground", "target", "target, ground frame"}
+
+
+def test_search_consistency_pools_groups(search_logs):
+    from wtfg.tasks.search.consistency import search_consistency
+
+    single = search_consistency(search_logs)
+    pooled = {r["group"]: r for r in search_consistency(search_logs, by="group")}
+    assert set(pooled) == {"drone", "ground", "target", "target, ground frame"}
+    targets = [r for r in single if r["group"] == "target"]
+    assert pooled["target"]["steps"] == sum(r["steps"] for r in targets) == 5 * 26
+    assert pooled["target"]["measurements"] == sum(r["measurements"] for r in targets)
+    assert pooled["drone"]["nees_mean"] == pytest.approx(next(r for r in single if r["group"] == "drone")["nees_mean"])
+    with pytest.raises(ValueError, match="by must be"):
+        search_consistency(search_logs, by="robot")

@@ -272,8 +272,18 @@ class Setting:
 
 def settings_grid(noise_scales: Iterable[float] = (1.0,), dropouts: Iterable[float] = (0.0,),
                   assumed_scales: Iterable[float | None] = (None,)) -> list[Setting]:
-    """Every combination of the given noise scales, dropouts and assumed scales."""
-    return [Setting(s, d, a) for a in assumed_scales for s in noise_scales for d in dropouts]
+    """Every combination of the given noise scales, dropouts and assumed scales (``None``: matched),
+    each once (an assumed scale equal to the noise scale is the matched setting)."""
+    out, seen = [], set()
+    for a in assumed_scales:
+        for s in noise_scales:
+            for d in dropouts:
+                setting = Setting(s, d, a)
+                key = (setting.noise_scale, setting.dropout, setting.assumed)
+                if key not in seen:
+                    seen.add(key)
+                    out.append(setting)
+    return out
 
 
 def scaled_sensor_noise(graph: Graph, scales: Mapping[str, float]) -> Graph:
@@ -425,10 +435,16 @@ def evaluate_run(world: AiconGraph, frames: Sequence[Frame], truth: TruthFn,
     return trace
 
 
-def run_averaged_nees(traces: Sequence[RunTrace], estimator: str) -> tuple[np.ndarray, np.ndarray, float]:
+def _names(estimators: str | Sequence[str]) -> list[str]:
+    return [estimators] if isinstance(estimators, str) else list(estimators)
+
+
+def run_averaged_nees(traces: Sequence[RunTrace], estimators: str | Sequence[str]
+                      ) -> tuple[np.ndarray, np.ndarray, float]:
     """The Monte-Carlo NEES check: at each step, the NEES averaged over the runs that reach it.
 
     With ``R_t`` independent runs at step ``t``, ``R_t ε̄_t ~ χ²(R_t d)`` for a consistent estimator.
+    Several estimators (of one dimension ``d``) pool as further samples at each step.
 
     Returns:
         ``ε̄_t`` ``(T,)``, ``R_t`` ``(T,)`` and the fraction of steps with ``ε̄_t`` inside its two-sided
@@ -437,22 +453,28 @@ def run_averaged_nees(traces: Sequence[RunTrace], estimator: str) -> tuple[np.nd
     from scipy.stats import chi2
 
     by_step: dict[int, list[float]] = {}
-    dim = 1
-    for t in traces:
-        dim = t.errors[estimator].shape[1] if t.errors[estimator].ndim == 2 else dim
-        for k, v in zip(t.steps[estimator], t.nees[estimator]):
-            by_step.setdefault(int(k), []).append(float(v))
+    dims = set()
+    for n in _names(estimators):
+        for t in traces:
+            dims.add(t.errors[n].shape[1])
+            for k, v in zip(t.steps[n], t.nees[n]):
+                by_step.setdefault(int(k), []).append(float(v))
+    if len(dims) > 1:
+        raise ValueError(f"run_averaged_nees: the estimators {estimators} differ in dimension ({sorted(dims)}); "
+                         "pool only estimators of one dimension")
     if not by_step:
         return np.zeros(0), np.zeros(0, dtype=int), float("nan")
     keys = sorted(by_step)
     mean = np.array([np.mean(by_step[k]) for k in keys])
     runs = np.array([len(by_step[k]) for k in keys])
-    lo, hi = chi2.ppf(0.025, runs * dim) / runs, chi2.ppf(0.975, runs * dim) / runs
+    d = dims.pop()
+    lo, hi = chi2.ppf(0.025, runs * d) / runs, chi2.ppf(0.975, runs * d) / runs
     return mean, runs, float(np.mean((mean >= lo) & (mean <= hi)))
 
 
-def summarise(traces: Sequence[RunTrace], estimator: str, *, alpha: float = 0.05, sensors_only: bool = True) -> dict:
-    """Accuracy and consistency of one estimator, pooled over runs.
+def summarise(traces: Sequence[RunTrace], estimators: str | Sequence[str], *, alpha: float = 0.05,
+              sensors_only: bool = True) -> dict:
+    """Accuracy and consistency of one estimator (or several of one dimension, pooled), over runs.
 
     Returns ``rmse`` (``sqrt`` of the mean squared error norm), the NEES and NIS checks
     (:func:`chi_square_check`) flattened into ``nees_*`` / ``nis_*`` keys, the Monte-Carlo NEES
@@ -460,25 +482,27 @@ def summarise(traces: Sequence[RunTrace], estimator: str, *, alpha: float = 0.05
     ``sensors_only``: count only innovations of factors with a sensor input (a tie to other
     estimators is not a measurement and its innovations are not independent).
     """
-    err = np.concatenate([t.errors[estimator] for t in traces])
-    ne = np.concatenate([t.nees[estimator] for t in traces])
-    inn = [i for t in traces for i in t.innovations if i.estimator == estimator and (i.sensors or not sensors_only)]
+    names = _names(estimators)
+    err = np.concatenate([t.errors[n] for n in names for t in traces])
+    ne = np.concatenate([t.nees[n] for n in names for t in traces])
+    inn = [i for t in traces for i in t.innovations if i.estimator in names and (i.sensors or not sensors_only)]
     row = {"rmse": float(np.sqrt(np.mean(np.sum(err**2, axis=1)))) if len(err) else float("nan"),
            "steps": int(len(ne)), "measurements": len(inn)}
-    for key, check in (("nees", chi_square_check(ne, err.shape[1] if err.ndim == 2 else 1, alpha=alpha)),
+    for key, check in (("nees", chi_square_check(ne, err.shape[1], alpha=alpha)),
                        ("nis", chi_square_check([i.nis for i in inn], [i.dim for i in inn], alpha=alpha))):
         row.update({f"{key}_mean": check.mean, f"{key}_expected": check.expected, f"{key}_low": check.bounds[0],
                     f"{key}_high": check.bounds[1], f"{key}_inside": check.inside,
                     f"{key}_fraction_95": check.fraction_inside_95})
-    row["nees_runs_fraction_95"] = run_averaged_nees(traces, estimator)[2]
+    row["nees_runs_fraction_95"] = run_averaged_nees(traces, names)[2]
     return row
 
 
 def consistency_table(graph: Graph, runs: Sequence[Sequence[Frame]], truth: TruthFn, noise: Mapping[str, float],
-                      settings: Sequence[Setting], *, estimators: Sequence[str] | None = None, seed: int = 0,
-                      alpha: float = 0.05, progress: bool = False) -> list[dict]:
+                      settings: Sequence[Setting], *, estimators: Sequence[str] | None = None,
+                      groups: Mapping[str, Sequence[str]] | None = None, seed: int = 0, alpha: float = 0.05,
+                      progress: bool = False) -> list[dict]:
     """Re-run the estimators of ``graph`` on recorded ``runs`` under each setting; one row per
-    (setting, estimator).
+    (setting, estimator) or (setting, group).
 
     Args:
         graph: the graph builder the runs were recorded with (its sensor noise is the assumed one).
@@ -489,18 +513,23 @@ def consistency_table(graph: Graph, runs: Sequence[Sequence[Frame]], truth: Trut
         settings: the perturbations (see :class:`Setting`, :func:`settings_grid`).
         estimators: which estimators to tabulate (default: those ``truth`` gives); only they and
             the estimators they read are run (:func:`estimation_subgraph`).
+        groups: ``{label: estimators}`` to pool estimators of one dimension into one row each
+            (default: one row per estimator, labelled by its name).
         seed: run ``k`` is perturbed with the seed ``(seed, k)`` under every setting.
         alpha: the acceptance intervals cover ``1 - alpha``.
 
     Returns:
-        rows with ``estimator``, ``noise_scale``, ``assumed_scale``, ``dropout``, ``runs`` and the
-        keys of :func:`summarise`.
+        rows with ``estimator`` (the estimator or the group label), ``noise_scale``,
+        ``assumed_scale``, ``dropout``, ``runs`` and the keys of :func:`summarise`.
     """
     if not runs:
         raise ValueError("consistency_table: no runs given; record some first")
     if not settings:
         raise ValueError("consistency_table: no settings given (e.g. settings_grid((1, 2), (0, 0.5)))")
     names = list(truth(runs[0][0])) if estimators is None else list(estimators)
+    if groups is None:
+        groups = {n: [n] for n in names}
+    names = list(dict.fromkeys([*names, *(n for g in groups.values() for n in g)]))
     rows = []
     bar = None
     if progress:
@@ -518,9 +547,9 @@ def consistency_table(graph: Graph, runs: Sequence[Sequence[Frame]], truth: Trut
                                        names))
             if bar is not None:
                 bar.update(1)
-        for n in names:
-            rows.append({"estimator": n, "noise_scale": s.noise_scale, "assumed_scale": s.assumed,
-                         "dropout": s.dropout, "runs": len(runs), **summarise(traces, n, alpha=alpha)})
+        for label, members in groups.items():
+            rows.append({"estimator": label, "noise_scale": s.noise_scale, "assumed_scale": s.assumed,
+                         "dropout": s.dropout, "runs": len(runs), **summarise(traces, members, alpha=alpha)})
     if bar is not None:
         bar.close()
     return rows

@@ -105,21 +105,28 @@ def load_runs(logs: str | Path | Sequence[str | Path]) -> tuple[Graph, SearchNam
 
 def search_consistency(logs, *, noise_scales: Sequence[float] = (1.0,), dropouts: Sequence[float] = (0.0,),
                        assumed_scales: Sequence[float | None] = (None,), settings: Sequence[Setting] | None = None,
-                       seed: int = 0, progress: bool = False) -> list[dict]:
+                       by: str = "estimator", seed: int = 0, progress: bool = False) -> list[dict]:
     """Accuracy, NEES and NIS of the search graph's position estimators on recorded runs.
 
     Args:
         logs: see :func:`load_runs`.
         noise_scales, dropouts, assumed_scales: the settings grid (:func:`wtfg.consistency.settings_grid`),
             unless ``settings`` is given.
+        by: ``"estimator"``: one row per estimator; ``"group"``: the estimators of each group
+            (:func:`estimator_groups`) pooled into one row.
         seed: seeds the extra noise and the dropout.
 
     Returns:
-        the rows of :func:`wtfg.consistency.consistency_table`, each with its estimator's ``group``.
+        the rows of :func:`wtfg.consistency.consistency_table`, each with its ``group``.
     """
+    if by not in ("estimator", "group"):
+        raise ValueError(f"search_consistency: by must be 'estimator' or 'group', got {by!r}")
     graph, names, env, runs = load_runs(logs)
     settings = settings_grid(noise_scales, dropouts, assumed_scales) if settings is None else list(settings)
     groups = estimator_groups(names)
+    pooled = None
+    if by == "group":
+        pooled = {g: [n for n, k in groups.items() if k == g] for g in dict.fromkeys(groups.values())}
     rows = consistency_table(graph, runs, search_truth(names), sensor_noise(env, names), settings,
-                             estimators=list(groups), seed=seed, progress=progress)
-    return [{"group": groups[r["estimator"]], **r} for r in rows]
+                             estimators=list(groups), groups=pooled, seed=seed, progress=progress)
+    return [{"group": groups.get(r["estimator"], r["estimator"]), **r} for r in rows]
