@@ -404,11 +404,12 @@ def evaluate_run(world: AiconGraph, frames: Sequence[Frame], truth: TruthFn,
             sensors and actions the graph does not have, e.g. those of a part left out by
             :func:`estimation_subgraph`, are ignored).
         truth: the true state of (some of) the estimators at a frame.
-        estimators: the estimators to evaluate (default: those ``truth`` gives at the first frame).
+        estimators: the estimators to evaluate (default: those of ``world`` that ``truth`` gives at
+            the first frame).
     """
     if not frames:
         raise ValueError("evaluate_run: the run has no frames")
-    names = list(truth(frames[0])) if estimators is None else list(estimators)
+    names = [n for n in truth(frames[0]) if n in world.estimators] if estimators is None else list(estimators)
     errs: dict[str, list] = {n: [] for n in names}
     covs: dict[str, list] = {n: [] for n in names}
     steps: dict[str, list] = {n: [] for n in names}
@@ -476,7 +477,8 @@ def summarise(traces: Sequence[RunTrace], estimators: str | Sequence[str], *, al
               sensors_only: bool = True) -> dict:
     """Accuracy and consistency of one estimator (or several of one dimension, pooled), over runs.
 
-    Returns ``rmse`` (``sqrt`` of the mean squared error norm), the NEES and NIS checks
+    Returns ``rmse`` (``sqrt`` of the mean squared error norm; the steps before the first
+    measurement, on the prior, weigh in it), ``median_error`` (of the error norm), the NEES and NIS checks
     (:func:`chi_square_check`) flattened into ``nees_*`` / ``nis_*`` keys, the Monte-Carlo NEES
     check ``nees_runs_fraction_95`` (:func:`run_averaged_nees`), ``steps`` and ``measurements``.
     ``sensors_only``: count only innovations of factors with a sensor input (a tie to other
@@ -486,7 +488,9 @@ def summarise(traces: Sequence[RunTrace], estimators: str | Sequence[str], *, al
     err = np.concatenate([t.errors[n] for n in names for t in traces])
     ne = np.concatenate([t.nees[n] for n in names for t in traces])
     inn = [i for t in traces for i in t.innovations if i.estimator in names and (i.sensors or not sensors_only)]
-    row = {"rmse": float(np.sqrt(np.mean(np.sum(err**2, axis=1)))) if len(err) else float("nan"),
+    norm = np.sqrt(np.sum(err**2, axis=1))
+    row = {"rmse": float(np.sqrt(np.mean(norm**2))) if len(err) else float("nan"),
+           "median_error": float(np.median(norm)) if len(err) else float("nan"),
            "steps": int(len(ne)), "measurements": len(inn)}
     for key, check in (("nees", chi_square_check(ne, err.shape[1], alpha=alpha)),
                        ("nis", chi_square_check([i.nis for i in inn], [i.dim for i in inn], alpha=alpha))):
