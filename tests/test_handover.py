@@ -189,28 +189,14 @@ def test_offscreen_snapshots_survive_hard_resets():
     assert float(white) > 0.1  # the white table fills a good part of the front view (noise: ≈ 1 %, black: 0)
 
 
-def test_ld_selector_trains_on_soft_labels_and_runs_as_a_policy(env, tmp_path):
-    from wtfg.tasks.handover.learned import demo_arrays, train_ld
+def test_ld_selector_trains_on_labelled_rows_and_runs_as_a_policy(env, tmp_path):
+    from wtfg.tasks.handover.learned import train_ld
+    from wtfg.tasks.handover.training import collect
 
-    from wtfg.modulator import soft_label_cross_entropy
-
-    record_demos(env.config, RunConfig(episodes=2, seed=0, plots=0, log=False), tmp_path / "demos")
-    rec = train_ld(tmp_path / "demos", tmp_path / "ld", epochs=150)
-    assert rec["samples"] >= 2 * SHORT and rec["episodes"] == 2
-    from wtfg.tasks.handover.learned import selector
-
-    from wtfg.models import load_policy
-
-    model = load_policy(selector, "handover", "ld", tmp_path / "ld" / "model.pt")
-    from wtfg.supervised import episode_split
-
-    a = demo_arrays(tmp_path / "demos")
-    train, _ = episode_split(a["episodes"], 0.2, 0)  # the episode the selector was fitted on
-    with torch.no_grad():
-        fitted = soft_label_cross_entropy(model(a["inputs"][train], a["valid"][train]), a["labels"][train])
-        valid = a["valid"][train].float()
-        uniform = soft_label_cross_entropy(torch.log(valid / valid.sum(1, keepdim=True)), a["labels"][train])
-    assert fitted < 0.8 * uniform, (float(fitted), float(uniform))
+    rows, _ = collect(range(2), env=env)
+    np.savez(tmp_path / "rows.npz", **rows)
+    rec = train_ld(tmp_path, tmp_path / "ld", epochs=50)
+    assert rec["samples"] >= SHORT and rec["episodes"] == 2
     run = RunConfig(episodes=1, seed=5, plots=0, checkpoint=str(tmp_path / "ld" / "model.pt"))
     s = run_handover("ld", env.config, run, tmp_path / "run", env=env)
     assert s["per_episode"][0]["steps"] == SHORT

@@ -1,7 +1,24 @@
 """The handover for ``wtfg train handover`` (registered in :data:`wtfg.learning.TRAINABLE`).
 
-``ld``: record 10 scripted-expert demonstrations (unless ``out/demos/demos.npz`` exists) and fit
-the per-arm LD selector to their NNLS soft labels (:func:`wtfg.tasks.handover.learned.train_ld`).
+``ld`` (the default learner here, a DAgger variant of the paper's offline LD): the selector of
+:mod:`.learned` is fitted to soft labels that the expert gives, first on its own demonstrations,
+then on the states the selector itself reaches:
+
+1. ``DEMO_EPISODES`` episodes driven by the :class:`StateExpert` (seeds ``1000·seed + i``);
+2. ``DAGGER_ROUNDS`` rounds of ``DAGGER_EPISODES`` episodes driven by the current selector (at
+   each step the expert's command replaces the selector's with probability ``β``, from 0.5 in the
+   first round down to 0 in the last), every visited state labelled by the expert; the selector is
+   refitted on all rows after each round.
+
+The paper's LD trains offline on demonstrations only (``--dagger-rounds 0`` here); offline, the
+selector drifts into states the expert never visited (it lifts the object far too high, carries
+it too fast, approaches the grasp point from the side) and the scripted expert, whose phase is a
+history, cannot say what to do there. :class:`StateExpert` is the scripted expert's state machine
+(:class:`~.expert.ScriptedExpert`, same targets and thresholds) with its phase read from the true
+state at every step, so it labels any state. Its handover point lies on the side of the wall the
+object is on (the scripted expert draws the side at random, which no selector can predict). The
+grippers follow the handover controller in every rollout, as they do when the selector runs.
+
 The paper's RL selector and the end-to-end baselines take 5·10⁶ environment steps (table
 ``tab:handover_rl_settings``); at about 27 closed-loop steps/s on 2 cores that is two days, so they
 are not offered here.
@@ -9,25 +26,272 @@ are not offered here.
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
+
+import numpy as np
+import torch
+from wtfg.tasks.handover.expert import CARRY_Z, ExpertState, ScriptedExpert
+from wtfg.tasks.handover.layout import ARMS, MAX_DISPLACEMENT, TABLE_TOP_Z
 
 from wtfg.learning import TaskTraining
 
 DEMO_EPISODES = 10
+DAGGER_ROUNDS = 2
+DAGGER_EPISODES = 4
+HOLD_STEPS = 4
+"""Steps the giver's fingers must touch the object before it lifts (the gripper closes meanwhile)."""
 _SLOW = ("needs ~5e6 environment steps (paper table tab:handover_rl_settings): about two days at the ~27 "
          "closed-loop steps/s of 2 CPU cores")
 
 
-def _ld(out, seed: int, progress: bool) -> dict:
-    from wtfg.tasks.handover.env import EnvConfig
-    from wtfg.tasks.handover.experiment import RunConfig, record_demos
-    from wtfg.tasks.handover.learned import train_ld
+class StateExpert(ScriptedExpert):
+    """The scripted expert with its phase read from the true state (see the module docstring).
 
-    demos = Path(out) / "demos"
-    if not (demos / "demos.npz").exists():
-        record_demos(EnvConfig(), RunConfig(episodes=DEMO_EPISODES, seed=1000 * seed, log=False, plots=0), demos,
-                     progress=progress)
-    return train_ld(demos, out, seed, progress)
+    Args:
+        seed: seeds the handover point's jitter.
+    """
+
+    def reset(self, scenario, seed: int | None = None) -> None:
+        """Start an episode."""
+        super().reset(scenario, seed)
+        self.held_for = 0
+
+    def infer(self, obs: dict) -> ExpertState:
+        """The expert's phases for ``obs`` (the true state); also sets the handover point's side."""
+        st = self.state
+        wall = self.scenario.obstacles[0]
+        ee_g, ee_r = obs["ee_pos"]
+        gp_g, gp_r = obs["grasp_points"]
+        obj = obs["object_pos"]
+        giving, receiving = bool(obs["grasping"][0]), bool(obs["grasping"][1])
+        self.held_for = self.held_for + 1 if giving else 0
+        st.side = 1.0 if obj[0] >= wall.center[0] else -1.0
+        hp = self.handover_point()
+        off = gp_g - obj
+        carry = CARRY_Z + off[2]
+        if receiving:
+            st.giver = "release" if giving else "retreat"
+        elif giving and (self.held_for >= HOLD_STEPS or obj[2] > TABLE_TOP_Z + 0.05):
+            if np.linalg.norm(obj - hp) < 0.03:
+                st.giver = "transfer"
+            elif abs(ee_g[0] - (hp[0] + off[0])) < 0.02 and abs(ee_g[2] - carry) < 0.03:
+                st.giver = "to_handover"
+            elif abs(ee_g[2] - carry) < 0.02:
+                st.giver = "sideways"
+            else:
+                st.giver = "lift"
+        elif giving:
+            st.giver, st.timer = "close", 0
+        else:
+            st.giver = self._approach(ee_g, gp_g, 0.10)
+        engaged = st.giver == "transfer" or (
+            giving and np.linalg.norm(obj - hp) < 0.06 and np.linalg.norm(ee_r - gp_r) < 0.12)
+        if receiving:
+            st.receiver = "hold"
+        elif engaged:
+            st.receiver = self._approach(ee_r, gp_r, 0.08)
+            st.timer = 0
+        else:
+            st.receiver = "wait"
+        return st
+
+    @staticmethod
+    def _approach(ee, gp, above: float) -> str:
+        """``approach`` (above the grasp point), ``descend`` or ``close`` for an arm going for its grasp point."""
+        if np.linalg.norm(gp + [0, 0, -0.003] - ee) < 0.01:
+            return "close"
+        if np.linalg.norm((ee - gp)[:2]) < 0.02 and ee[2] < gp[2] + above + 0.015:
+            return "descend"
+        return "approach"
+
+    def commands(self, obs: dict) -> tuple[np.ndarray, np.ndarray]:
+        """``(2, 3)`` displacement commands of both arms for ``obs`` (phases from :meth:`infer`)."""
+        self.infer(obs)
+        phases = (self.state.giver, self.state.receiver)
+        tgt_g, tgt_r, _, _ = self.targets(obs)
+        self.state.giver, self.state.receiver = phases  # targets() may advance them; the state decides
+        ee = obs["ee_pos"]
+        d = [np.clip(self.gain * (t - e) / MAX_DISPLACEMENT, -1, 1) for t, e in zip((tgt_g, tgt_r), ee)]
+        return np.stack(d), np.array([0 if p == "wait" else 1 for p in phases])
+
+    def act(self, obs: dict) -> np.ndarray:
+        """The ``(8,)`` environment action (grips closed from ``close`` on, as the scripted expert's)."""
+        d, _ = self.commands(obs)
+        st = self.state
+        grip_g = 1.0 if st.giver in ("close", "lift", "sideways", "to_handover", "transfer") else -1.0
+        grip_r = 1.0 if st.receiver in ("close", "hold") else -1.0
+        return np.concatenate([d[0], [grip_g], d[1], [grip_r]])
+
+
+class Collector:
+    """An action rule that labels every step by the :class:`StateExpert` and acts by a mix of expert and selector.
+
+    Args:
+        driver: the :class:`HandoverDriver` (the expert reads its true state).
+        model: the selector, or ``None`` for pure expert rollouts.
+        beta: probability that the expert's command replaces the selector's at a step (per arm).
+        seed: seeds the mixing and the expert's jitter.
+    """
+
+    def __init__(self, driver, model=None, beta: float = 1.0, seed: int = 0):
+        from wtfg.tasks.handover.controller import HandoverController
+        from wtfg.tasks.handover.learned import SelectorPolicy
+
+        if not 0.0 <= beta <= 1.0:
+            raise ValueError(f"beta must lie in [0, 1], got {beta}")
+        if model is None and beta < 1.0:
+            raise ValueError("without a selector the expert must act at every step: beta=1")
+        self.driver, self.beta = driver, float(beta)
+        self.expert = StateExpert(seed)
+        self.learner = SelectorPolicy(model) if model is not None else None
+        self.controller = self.learner.controller if self.learner else HandoverController()
+        self.rng = np.random.default_rng(seed)
+        self.rows: dict[str, list] = {k: [] for k in ("inputs", "valid", "labels", "episode")}
+        self.records: list = []
+        self.episode = 0
+
+    def reset(self, scenario, seed: int | None = None) -> None:
+        """Start an episode."""
+        self.expert.reset(scenario, seed)
+        self.controller.reset()
+        if self.learner is not None:
+            self.learner.records = []
+        self.records = []
+        self.episode = seed if seed is not None else self.episode + 1
+
+    def __call__(self, graph, result, previous):
+        from wtfg.tasks.handover.graph import name
+        from wtfg.tasks.handover.learned import arm_inputs, stay_label
+        from wtfg.tasks.handover.policies import StepRecord
+
+        d, _ = self.expert.commands(self.driver.obs)
+        rec = StepRecord(result.step)
+        out = {}
+        speed = self.controller.config.speed
+        for i, arm in enumerate(ARMS):
+            from wtfg.tasks.handover.candidates import soft_label
+
+            x, mask, cand = arm_inputs(graph, result, i)
+            grip = self.controller.grip(result, arm)
+            phase = self.expert.state.giver if i == 0 else self.expert.state.receiver
+            if phase == "close" and float(grip[0]) < 0 and bool(cand.valid[0]):
+                # At the grasp point but the controller's gripper is still open: its in-reach estimate
+                # (the graph's grasp point, off by the object's turn in the hand) has not risen. Close in
+                # along the reach path until it does (holding still here waits forever).
+                d[i] = self.controller.config.speed * cand.gains[0].item() * cand.directions[0].numpy()
+            lab = soft_label(cand, d[i])
+            y = stay_label(None if lab is None else lab.label, d[i], cand.gains.numpy(), speed)
+            if y is not None and bool(cand.valid.any()):
+                for k, v in (("inputs", x), ("valid", mask), ("labels", y), ("episode", self.episode)):
+                    self.rows[k].append(v)
+            rec.candidates[arm], rec.labels[arm] = cand, lab
+            if self.learner is not None and self.rng.random() >= self.beta:
+                choice, _ = self.learner.choose(graph, result, i)
+                cmd = self.controller.displacement(cand, choice)
+                rec.choice[arm] = choice
+            else:
+                cmd = torch.as_tensor(d[i], dtype=torch.float64)
+                self.controller._previous[arm] = cmd
+            out[name("disp", arm)] = cmd
+            out[name("grip", arm)] = grip
+            rec.commands[arm] = cmd.numpy()
+        self.records.append(rec)
+        return out
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The rows labelled so far."""
+        return {k: np.asarray(v) for k, v in self.rows.items()}
+
+
+def collect(seeds, model=None, beta: float = 1.0, *, env=None, progress: bool = False) -> tuple[dict, list[dict]]:
+    """Run one episode per seed with a :class:`Collector`; returns ``(rows, per-episode records)``."""
+    import logging
+
+    from wtfg.tasks.handover.driver import HandoverDriver
+    from wtfg.tasks.handover.env import EnvConfig, HandoverEnv
+    from wtfg.tasks.handover.experiment import run_episode
+    from wtfg.tasks.handover.graph import build_graph
+
+    logging.getLogger("robosuite").setLevel(logging.ERROR)
+    own = env is None
+    env = env or HandoverEnv(EnvConfig())
+    driver = HandoverDriver(env)
+    col = Collector(driver, model, beta, seed=int(seeds[0]) if len(seeds) else 0)
+    driver.on_reset = col.reset
+    graph = build_graph().build()
+    records = []
+    try:
+        for s in seeds:
+            _, rec = run_episode(graph, driver, col, int(s))
+            records.append(rec)
+            if progress:
+                print(f"  seed {s}: success {rec['success']}, {rec['steps']} steps, receiver "
+                      f"{rec['final_receiver_grasp_distance']:.3f} m from its grasp point", flush=True)
+    finally:
+        if own:
+            env.close()
+    return col.arrays(), records
+
+
+def _merge(a: dict, b: dict) -> dict:
+    if not len(a.get("labels", [])):
+        return b
+    return {k: np.concatenate([a[k], b[k]]) for k in a}
+
+
+def train_dagger(out, seed: int = 0, progress: bool = False, *, demos: int = DEMO_EPISODES,
+                 rounds: int = DAGGER_ROUNDS, episodes: int = DAGGER_EPISODES, epochs: int = 200,
+                 lr: float = 3e-3) -> dict:
+    """Expert demonstrations then DAgger rounds (module docstring); writes ``out/model.pt`` and ``out/rows.npz``."""
+    from wtfg.tasks.handover.env import EnvConfig, HandoverEnv
+    from wtfg.tasks.handover.learned import fit_ld, save_ld
+
+    if demos < 2:
+        raise ValueError(f"need at least 2 demonstration episodes (the fit holds one out), got {demos}")
+    torch.set_num_threads(1)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    env = HandoverEnv(EnvConfig())
+    history = []
+    try:
+        base = 1000 * seed
+        if progress:
+            print(f"handover ld: {demos} expert demonstrations", flush=True)
+        rows, recs = collect(range(base, base + demos), env=env, progress=progress)
+        history.append({"round": 0, "beta": 1.0, "successes": sum(r["success"] for r in recs), "episodes": len(recs),
+                        "rows": int(len(rows["labels"]))})
+        model, last = fit_ld(_as_tensors(rows), seed, epochs, lr)
+        for k in range(1, rounds + 1):
+            beta = 0.5 * (rounds - k) / max(rounds - 1, 1)
+            start = base + demos + (k - 1) * episodes
+            if progress:
+                print(f"handover ld: DAgger round {k}, beta {beta:.3f}", flush=True)
+            new, recs = collect(range(start, start + episodes), model, beta, env=env, progress=progress)
+            rows = _merge(rows, new)
+            history.append({"round": k, "beta": beta, "successes": sum(r["success"] for r in recs),
+                            "episodes": len(recs), "rows": int(len(rows["labels"]))})
+            model, last = fit_ld(_as_tensors(rows), seed, epochs, lr)
+    finally:
+        env.close()
+    np.savez_compressed(out / "rows.npz", **rows)
+    save_ld(model, out)
+    return {"samples": int(len(rows["labels"])), "episodes": int(len(np.unique(rows["episode"]))),
+            "demos": demos, "dagger_rounds": rounds, "dagger_episodes": episodes, "epochs": epochs, "lr": lr,
+            "val_loss": last["val_loss"], "val_accuracy": last["val_accuracy"], "rounds": history,
+            "collect_and_fit_s": time.perf_counter() - t0}
+
+
+def _as_tensors(rows: dict) -> dict:
+    return {"inputs": torch.as_tensor(rows["inputs"], dtype=torch.float32),
+            "valid": torch.as_tensor(rows["valid"], dtype=torch.bool),
+            "labels": torch.as_tensor(rows["labels"], dtype=torch.float32),
+            "episodes": torch.as_tensor(rows["episode"])}
+
+
+def _ld(out, seed: int, progress: bool) -> dict:
+    return train_dagger(out, seed, progress)
 
 
 TRAINING = TaskTraining(name="handover", ld=_ld,
