@@ -7,10 +7,15 @@
   cross-entropy to the oracle's labels of the states *its own* rollouts visit (the first round
   follows the oracle, later rounds mix in the learner with a decaying share ``β``, the labelled
   states accumulate). This departs from the paper's LD, PPO with a per-step expert bonus
-  (:class:`wtfg.supervised.ExpertBonus`, 0.3 per agreeing robot), which ``rl``'s PPO with
-  ``ExpertBonus`` around the env still gives through :func:`wtfg.learning.train_task`'s generic
-  path when ``TaskTraining.ld`` is unset. The oracle answers at every state, so supervised
-  learning on the learner's states needs no exploration.
+  (:class:`wtfg.supervised.ExpertBonus`, 0.3 per agreeing robot), which is too weak against this
+  task's team reward: the reward pays ``+0.5`` per robot on the left plate for every stage-0
+  step, so three robots parked on the left plate for the whole episode earn 320–380 per robot
+  (seeds 5, 6 at N = 3), the oracle's solution 66–73 (goal and completion rewards included), and
+  even with the bonus (6–14 for the parked team, 31–41 for the oracle) the parked team's return
+  is three times the solver's. The bonus would have to exceed 2.9 (seed 5) and 3.6 (seed 6) per agreeing robot-step
+  before following the oracle paid more. PPO on the reward alone (``rl``) faces the same trap.
+  The oracle answers at every state, so supervised learning on the learner's states needs no
+  exploration and no reward.
 * end-to-end baselines: :class:`PressurePlateDirectEnv`, every robot's flat observation (zero
   slots up to ``max_robots`` so one network serves every team size) and the quadrotor's in, every
   velocity out, the env's own team reward.
