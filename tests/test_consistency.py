@@ -261,3 +261,17 @@ def test_search_consistency_pools_groups(search_logs):
     assert pooled["drone"]["nees_mean"] == pytest.approx(next(r for r in single if r["group"] == "drone")["nees_mean"])
     with pytest.raises(ValueError, match="by must be"):
         search_consistency(search_logs, by="robot")
+
+
+def test_estimate_search_writes_the_table_and_the_figure(search_logs, tmp_path):
+    import json
+
+    from wtfg.tasks.search.consistency import estimate_search
+
+    s = estimate_search(search_logs[0].parent, tmp_path, noise_scales=(1.0, 2.0), dropouts=(0.0,))
+    assert len(s["rows"]) == 3 * 4  # matched at 1 and 2, assumed ×1 at 2; four groups
+    assert json.loads((tmp_path / "consistency.json").read_text())["rows"] == s["rows"]
+    assert len((tmp_path / "consistency.csv").read_text().splitlines()) == 1 + len(s["rows"])
+    assert (tmp_path / "consistency.png").stat().st_size > 10_000
+    with pytest.raises(FileNotFoundError, match="record runs first"):
+        estimate_search(tmp_path / "missing", tmp_path)

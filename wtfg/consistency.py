@@ -557,3 +557,59 @@ def consistency_table(graph: Graph, runs: Sequence[Sequence[Frame]], truth: Trut
     if bar is not None:
         bar.close()
     return rows
+
+
+def plot_sweep(rows: Sequence[Mapping], path=None):
+    """RMSE, median error, mean NEES and mean NIS against the noise scale, one column per estimator
+    (or group) of ``rows`` (from :func:`consistency_table`), with the 95 % interval of the average.
+
+    Solid lines: the graph told the scaled noise (matched); dashed: the graph assumes a fixed noise
+    (``assumed_scale`` differs from ``noise_scale``, labelled by it). The grey band is the interval
+    of the average at dropout 0, matched. Returns the figure (saved to ``path`` when given).
+    """
+    import matplotlib.pyplot as plt
+
+    if not rows:
+        raise ValueError("plot_sweep: no rows to plot")
+    labels = list(dict.fromkeys(r["estimator"] for r in rows))
+    fig, axes = plt.subplots(4, len(labels), figsize=(3.2 * len(labels), 11), squeeze=False)
+    metrics = (("rmse", "RMSE [m]"), ("median_error", "median error [m]"), ("nees_mean", "mean NEES"),
+               ("nis_mean", "mean NIS"))
+    for j, label in enumerate(labels):
+        mine = [r for r in rows if r["estimator"] == label]
+        curves: dict[tuple, list] = {}
+        for r in mine:
+            a = r["assumed_scale"]
+            if a == r["noise_scale"]:
+                curves.setdefault(("matched", r["dropout"]), []).append(r)
+        for r in mine:
+            a = r["assumed_scale"]
+            if a != r["noise_scale"]:  # starts from the matched point where the two agree
+                start = [m for m in mine
+                         if m["noise_scale"] == a == m["assumed_scale"] and m["dropout"] == r["dropout"]]
+                curves.setdefault((f"assumed ×{a:g}", r["dropout"]), start).append(r)
+        for (mode, drop), pts in curves.items():
+            pts = sorted(pts, key=lambda r: r["noise_scale"])
+            style = dict(ls="-" if mode == "matched" else "--", marker="o", label=f"{mode}, dropout {drop:g}")
+            for i, (key, _) in enumerate(metrics):
+                axes[i, j].plot([r["noise_scale"] for r in pts], [r[key] for r in pts], **style)
+        band = sorted((r for r in mine if r["assumed_scale"] == r["noise_scale"] and r["dropout"] == 0.0),
+                      key=lambda r: r["noise_scale"])
+        for i, stat in ((2, "nees"), (3, "nis")):
+            if band:
+                x = [r["noise_scale"] for r in band]
+                axes[i, j].fill_between(x, [r[f"{stat}_low"] for r in band], [r[f"{stat}_high"] for r in band],
+                                        color="0.85", label="95 % interval (matched, dropout 0)")
+                axes[i, j].plot(x, [r[f"{stat}_expected"] for r in band], "k:", lw=1)
+        for i in range(4):
+            axes[i, j].set_yscale("log")
+        axes[0, j].set_title(label)
+        axes[-1, j].set_xlabel("noise scale k")
+    for i, (_, name) in enumerate(metrics):
+        axes[i, 0].set_ylabel(name)
+    axes[0, 0].legend(fontsize=6)
+    axes[2, 0].legend(fontsize=6)
+    fig.tight_layout()
+    if path is not None:
+        fig.savefig(path, dpi=110)
+    return fig

@@ -130,3 +130,38 @@ def search_consistency(logs, *, noise_scales: Sequence[float] = (1.0,), dropouts
     rows = consistency_table(graph, runs, search_truth(names), sensor_noise(env, names), settings,
                              estimators=list(groups), groups=pooled, seed=seed, progress=progress)
     return [{"group": groups.get(r["estimator"], r["estimator"]), **r} for r in rows]
+
+
+def estimate_search(logs, out: str | Path, *, noise_scales: Sequence[float] = (1.0, 2.0, 4.0),
+                    dropouts: Sequence[float] = (0.0, 0.5, 0.8), assumed_scales: Sequence[float | None] = (None, 1.0),
+                    by: str = "group", seed: int = 0, progress: bool = False) -> dict:
+    """The consistency sweep of :func:`search_consistency`, written to ``out``.
+
+    Writes ``consistency.json`` (the options and the rows), ``consistency.csv`` (the rows) and
+    ``consistency.png`` (:func:`wtfg.consistency.plot_sweep`). Returns the JSON content.
+    """
+    import csv
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from wtfg.consistency import plot_sweep
+
+    rows = search_consistency(logs, noise_scales=noise_scales, dropouts=dropouts, assumed_scales=assumed_scales,
+                              by=by, seed=seed, progress=progress)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    summary = {"task": "search", "logs": str(logs) if isinstance(logs, (str, Path)) else [str(p) for p in logs],
+               "options": {"noise_scales": list(noise_scales), "dropouts": list(dropouts),
+                           "assumed_scales": list(assumed_scales), "by": by, "seed": seed},
+               "rows": rows,
+               "outputs": {k: str(out / f"consistency.{k}") for k in ("json", "csv", "png")}}
+    (out / "consistency.json").write_text(json.dumps(summary, indent=2))
+    with open(out / "consistency.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    plt.close(plot_sweep(rows, out / "consistency.png"))
+    return summary
