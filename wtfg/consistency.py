@@ -183,9 +183,18 @@ class UpdateRecorder:
         predictions: ``{(step, estimator): predicted belief}``.
 
     Example:
-        >>> with UpdateRecorder(world, ["x"]) as rec:  # doctest: +SKIP
-        ...     world.step({"pos": z}, {"u": u}, gradients=False)
-        >>> rec.innovations[-1].nis  # doctest: +SKIP
+        >>> from wtfg import Action, Graph, RecursiveEstimator, Sensor
+        >>> from wtfg.factors import DirectMeasurement, Velocity
+        >>> world = Graph().add(
+        ...     Action("v", 2), Sensor("z", 2, 0.01),
+        ...     RecursiveEstimator("x", 2, ([0, 0], [1, 1]), Velocity("v", 0.1)),
+        ...     DirectMeasurement("fix", "x", "z", 2),
+        ... ).build()
+        >>> with UpdateRecorder(world) as rec:
+        ...     _ = world.step({"z": [0.2, 0.1]}, {"v": [1.0, 0.0]}, gradients=False)
+        >>> i = rec.innovations[0]
+        >>> i.interconnection, i.innovation.round(3).tolist(), round(i.nis, 4)
+        ('fix', [0.1, 0.1], 0.0198)
     """
 
     def __init__(self, graph: AiconGraph, estimators: Iterable[str] | None = None):
