@@ -259,6 +259,10 @@ def test_search_consistency_pools_groups(search_logs):
     assert pooled["target"]["steps"] == sum(r["steps"] for r in targets) == 5 * 26
     assert pooled["target"]["measurements"] == sum(r["measurements"] for r in targets)
     assert pooled["drone"]["nees_mean"] == pytest.approx(next(r for r in single if r["group"] == "drone")["nees_mean"])
+    seen = {r["group"]: r for r in search_consistency(search_logs, by="group", discovered_only=True)}
+    assert seen["drone"] == pooled["drone"]
+    assert seen["target"]["steps"] < pooled["target"]["steps"]  # the steps before a sighting are left out
+    assert seen["target"]["measurements"] == pooled["target"]["measurements"]
     with pytest.raises(ValueError, match="by must be"):
         search_consistency(search_logs, by="robot")
 

@@ -27,15 +27,22 @@ from wtfg.drivers import Frame
 from wtfg.graph import Graph
 
 
-def search_truth(names: SearchNames) -> TruthFn:
+def search_truth(names: SearchNames, *, discovered_only: bool = False) -> TruthFn:
     """The true state of the position estimators at a frame (positions in metres, world frame;
-    ``rel_target_i`` is the target's offset from the ground robot, which does not rotate)."""
+    ``rel_target_i`` is the target's offset from the ground robot, which does not rotate).
+
+    ``discovered_only``: give a target's truth (both of its estimators) only from the step the
+    quadrotor first sights it, so the statistics leave out the estimates that rest on the prior.
+    """
 
     def truth(frame: Frame) -> dict[str, np.ndarray]:
         g = frame.ground_truth
         targets, ground = np.asarray(g["targets"], dtype=float), np.asarray(g["ground_robot"], dtype=float)
+        seen = np.asarray(g["discovered"], dtype=float) > 0.5
         out = {names.drone: np.asarray(g["quadrotor"], dtype=float), names.ground: ground}
         for i, (t, r) in enumerate(zip(names.targets, names.relatives)):
+            if discovered_only and not seen[i]:
+                continue
             out[t] = targets[i]
             out[r] = targets[i] - ground
         return out
@@ -105,7 +112,8 @@ def load_runs(logs: str | Path | Sequence[str | Path]) -> tuple[Graph, SearchNam
 
 def search_consistency(logs, *, noise_scales: Sequence[float] = (1.0,), dropouts: Sequence[float] = (0.0,),
                        assumed_scales: Sequence[float | None] = (None,), settings: Sequence[Setting] | None = None,
-                       by: str = "estimator", seed: int = 0, progress: bool = False) -> list[dict]:
+                       by: str = "estimator", discovered_only: bool = False, seed: int = 0,
+                       progress: bool = False) -> list[dict]:
     """Accuracy, NEES and NIS of the search graph's position estimators on recorded runs.
 
     Args:
@@ -114,6 +122,8 @@ def search_consistency(logs, *, noise_scales: Sequence[float] = (1.0,), dropouts
             unless ``settings`` is given.
         by: ``"estimator"``: one row per estimator; ``"group"``: the estimators of each group
             (:func:`estimator_groups`) pooled into one row.
+        discovered_only: judge the target estimates only once the target was sighted
+            (:func:`search_truth`; the NIS still counts every innovation).
         seed: seeds the extra noise and the dropout.
 
     Returns:
@@ -127,14 +137,15 @@ def search_consistency(logs, *, noise_scales: Sequence[float] = (1.0,), dropouts
     pooled = None
     if by == "group":
         pooled = {g: [n for n, k in groups.items() if k == g] for g in dict.fromkeys(groups.values())}
-    rows = consistency_table(graph, runs, search_truth(names), sensor_noise(env, names), settings,
+    rows = consistency_table(graph, runs, search_truth(names, discovered_only=discovered_only),
+                             sensor_noise(env, names), settings,
                              estimators=list(groups), groups=pooled, seed=seed, progress=progress)
     return [{"group": groups.get(r["estimator"], r["estimator"]), **r} for r in rows]
 
 
 def estimate_search(logs, out: str | Path, *, noise_scales: Sequence[float] = (1.0, 2.0, 4.0),
                     dropouts: Sequence[float] = (0.0, 0.5, 0.8), assumed_scales: Sequence[float | None] = (None, 1.0),
-                    by: str = "group", seed: int = 0, progress: bool = False) -> dict:
+                    by: str = "group", discovered_only: bool = False, seed: int = 0, progress: bool = False) -> dict:
     """The consistency sweep of :func:`search_consistency`, written to ``out``.
 
     Writes ``consistency.json`` (the options and the rows), ``consistency.csv`` (the rows) and
@@ -150,12 +161,13 @@ def estimate_search(logs, out: str | Path, *, noise_scales: Sequence[float] = (1
     from wtfg.consistency import plot_sweep
 
     rows = search_consistency(logs, noise_scales=noise_scales, dropouts=dropouts, assumed_scales=assumed_scales,
-                              by=by, seed=seed, progress=progress)
+                              by=by, discovered_only=discovered_only, seed=seed, progress=progress)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     summary = {"task": "search", "logs": str(logs) if isinstance(logs, (str, Path)) else [str(p) for p in logs],
                "options": {"noise_scales": list(noise_scales), "dropouts": list(dropouts),
-                           "assumed_scales": list(assumed_scales), "by": by, "seed": seed},
+                           "assumed_scales": list(assumed_scales), "by": by, "discovered_only": discovered_only,
+                           "seed": seed},
                "rows": rows,
                "outputs": {k: str(out / f"consistency.{k}") for k in ("json", "csv", "png")}}
     (out / "consistency.json").write_text(json.dumps(summary, indent=2))
