@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import csv
 
+import numpy as np
 import pytest
 import torch
 
 from wtfg.checkpoint import load_checkpoint, save_checkpoint
+from wtfg.dagger import DaggerConfig, dagger_episode, train_dagger
 from wtfg.modulator import (
     ArmSelector,
     JointSelector,
@@ -244,3 +246,64 @@ def test_handover_selectors_respect_the_validity_mask_and_fit_soft_labels():
     probs = arm(feats, mask).exp()
     assert torch.allclose(probs[..., 0], torch.full((32, 2), 0.7), atol=0.05)
     assert (probs[..., 4:] < 1e-6).all()
+
+
+# DAgger on the modulator: a toy oracle is learned, the curve is written, same seed same model, bad input
+
+class ToyOracle(ToyPaths):
+    """ToyPaths with its oracle: the path with the largest first feature (none on every fifth step)."""
+
+    def expert(self):
+        best = self.paths[0, :, :, 0].argmax(-1)
+        return torch.where(torch.tensor(self.t % 5 == 4), torch.full_like(best, -1), best)
+
+    def step(self, decision):
+        obs, reward, done, info = super().step(decision)
+        return obs, reward, done, {"hits": float(reward.mean())} if done else {}
+
+
+def _fit(tmp_path, seed=0):
+    torch.manual_seed(seed)
+    policy = PathModulator(3, 2, 2, kappa_base=2.0)
+    record = train_dagger(policy, ToyOracle(), tmp_path, config=DaggerConfig(rounds=3, episodes=10, epochs=10,
+                                                                             batch=64, lr=3e-3), seed=seed)
+    return policy, record
+
+
+def test_dagger_learns_the_oracle_and_writes_its_curve(tmp_path):
+    torch.manual_seed(0)
+    before = _greedy_success(PathModulator(3, 2, 2, kappa_base=2.0))
+    policy, record = _fit(tmp_path)
+    after = _greedy_success(policy)
+    assert before < 0.5 and after > 0.9, (before, after)
+    rows = list(csv.DictReader(open(tmp_path / "curve.csv")))
+    assert [int(r["round"]) for r in rows] == [0, 1, 2]
+    assert float(rows[0]["beta"]) == 1.0 and float(rows[2]["beta"]) == 0.25
+    assert int(rows[-1]["frames"]) == record["frames"] == 30 * 4
+    assert float(rows[-1]["agreement"]) > float(rows[0]["agreement"])  # round 0 is the untrained learner
+    assert "mean_return" in rows[0] and "mean_hits" in rows[0]
+    # the gain head stays at κ_base: the oracle's robots follow their path with it
+    inp = ToyOracle().reset(123)
+    with torch.no_grad():
+        assert float(policy(inp, greedy=True).gain.sub(2.0).abs().max()) < 0.2
+    saved = load_checkpoint(tmp_path / "model.pt")
+    assert saved["method"] == "ld" and saved["spec"] == {"kind": "modulator"}
+
+
+def test_dagger_is_deterministic_and_labels_only_valid_robots(tmp_path):
+    a, _ = _fit(tmp_path / "a")
+    b, _ = _fit(tmp_path / "b")
+    for x, y in zip(a.state_dict().values(), b.state_dict().values()):
+        assert torch.equal(x, y)
+        e = dagger_episode(ToyOracle(), a, seed=5, beta=1.0, rng=np.random.default_rng(0))
+    assert len(e["inputs"]) == e["steps"] == ToyPaths.steps
+    assert all(not bool(v.any()) for lab, v in zip(e["labels"], e["valid"]) if bool((lab < 0).all()))
+
+
+def test_dagger_rejects_bad_settings_and_envs_without_an_oracle(tmp_path):
+    with pytest.raises(ValueError, match="rounds"):
+        train_dagger(PathModulator(3, 2, 2), ToyOracle(), tmp_path, config=DaggerConfig(rounds=0))
+    with pytest.raises(ValueError, match="beta"):
+        train_dagger(PathModulator(3, 2, 2), ToyOracle(), tmp_path, config=DaggerConfig(beta=1.5))
+    with pytest.raises(TypeError, match="expert"):
+        train_dagger(PathModulator(3, 2, 2), ToyPaths(), tmp_path)
