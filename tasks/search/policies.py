@@ -12,8 +12,8 @@ goal's paths, ``PathGradients.goal_total``), ``v = clip(-w ∇_a g)``, clipped i
 * :class:`TspOptimum` — the shortest path through all targets, known from the start (privileged:
   it drives on the true positions, the upper bound of the comparison).
 * :class:`SeenOracle` — the optimum's visiting order on the true positions, restricted to the
-  targets the drone has seen, each followed along its goal's gradient (privileged): the best any
-  selector of the ground robot's target goals can do, since it can choose among seen targets only.
+  targets the drone has seen, each followed along its goal's gradient (privileged): what knowing
+  the best order buys a selector that, like every selector, can choose among seen targets only.
 * :class:`TspExpert` — the oracle for learning from demonstrations: per robot and step, the goal
   (and the path) the TSP planner would follow.
 
@@ -222,8 +222,10 @@ class SeenOracle(SearchPolicy):
     """The optimum's order (true positions, from the start), but only over targets already seen (privileged).
 
     Each step the ground robot follows the goal of the first uncollected target in that order whose
-    goal is available, with the same gain as the others: a selector with perfect hindsight on the
-    order, limited like every selector to what the drone has charted.
+    goal is available, with the same gain as the others: a selector with hindsight on the order,
+    limited like every selector to what the drone has charted. It is not an upper bound for the
+    partially observed problem (the full tour's order can be a poor order over the seen subset);
+    it measures how much of the gap to :class:`TspOptimum` is discovery rather than selection.
     """
 
     name = "seen-oracle"

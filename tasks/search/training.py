@@ -1,7 +1,11 @@
 """The search task for ``wtfg train search`` (registered in :data:`wtfg.learning.TRAINABLE`).
 
-* ``rl`` / ``ld``: :class:`~wtfg.tasks.search.modulated.SearchModulatorEnv` (2–5 targets per
-  episode, the TSP expert as the LD oracle) with the search modulator;
+* ``rl``: PPO on :class:`~wtfg.tasks.search.modulated.SearchModulatorEnv` (2–5 targets per
+  episode) with the search modulator;
+* ``ld``: DAgger (:func:`wtfg.dagger.train_dagger`) on the same env with the TSP expert as the
+  oracle: the modulator imitates the expert's target on its own states. The paper's LD adds the
+  oracle as a bonus to PPO's reward instead (:class:`wtfg.supervised.ExpertBonus`); with this
+  budget the bonus-trained modulator stayed below AICON (0.661 against 0.690 efficiency);
 * end-to-end baselines: :class:`SearchDirectEnv`, both robots' flat observations concatenated
   (the charted and target grids, positions, velocities, LiDAR, sensor noise) in, both
   velocities out (a 4-vector in units of each robot's speed), the env's own rewards.
@@ -13,6 +17,7 @@ import numpy as np
 from wtfg.tasks.search.env import GROUND, QUADROTOR, SearchConfig, SearchEnv
 from wtfg.tasks.search.modulated import CONTEXT_FEATURES, PATH_FEATURES, ROBOT_FEATURES, SearchModulatorEnv, modulator
 
+from wtfg.dagger import DaggerConfig, train_dagger
 from wtfg.learning import TaskTraining
 from wtfg.ppo import CentralCritic, PPOConfig
 
@@ -63,6 +68,15 @@ class SearchDirectEnv:
         return self.last, reward, term, trunc, info
 
 
+LD = DaggerConfig(rounds=8, episodes=4)
+"""The LD budget: 8 DAgger rounds of 4 episodes (about 5k team steps)."""
+
+
+def _ld(out, seed: int, progress: bool) -> dict:
+    return train_dagger(modulator(), SearchModulatorEnv(), out, config=LD, seed=seed, task="search",
+                        progress=progress)
+
+
 TRAINING = TaskTraining(
     name="search",
     modulator_env=SearchModulatorEnv,
@@ -72,4 +86,5 @@ TRAINING = TaskTraining(
     direct_dims=(SearchDirectEnv(targets=(2,)).observation_size, 4),
     ppo=PPOConfig(frames_per_batch=800, minibatch=200),
     iterations={"default": 10},
+    ld=_ld,
 )
