@@ -2,11 +2,12 @@
 
 Methods: steepest-path AICON, the appendix E.3 expert and the KNN baseline (fitted once per worker
 process on ``knn_episodes`` expert episodes of the same team size, seeds 10⁶ + k, as
-``wtfg run pressure-plate --policy knn`` does), the shipped task factors ``rl`` and ``ld``
-(:data:`~wtfg.tasks.pressure_plate.policies.LEARNED`) and the shipped end-to-end baselines
+``wtfg run pressure-plate --policy knn`` does), the task factors ``rl`` and ``ld``
+(:data:`~wtfg.tasks.pressure_plate.policies.LEARNED`) and the end-to-end baselines
 (:data:`wtfg.end_to_end.KINDS`, on :class:`~wtfg.tasks.pressure_plate.training.PressurePlateDirectEnv`,
-up to 6 robots). Metrics: ``stage_fraction`` (the main one), ``success``, ``stage``, ``steps``,
-``return``. Sweeps (paper fig. 3d–e): the number of ground robots
+up to 6 robots) whose model is shipped in ``tasks/pressure_plate/models/`` (:data:`SHIPPED`).
+Metrics: ``stage_fraction`` (the main one), ``success``, ``stage``, ``steps``, ``return``. Sweeps
+(paper fig. 3d–e): the number of ground robots
 (generalisation; the paper trained on 2–4) and static obstacles never seen in training (OOD).
 """
 
@@ -19,6 +20,10 @@ from wtfg.tasks.pressure_plate.policies import LEARNED, POLICIES
 
 from wtfg.end_to_end import KINDS
 from wtfg.evaluation import EpisodeSpec, Sweep, TaskEvaluation
+from wtfg.models import shipped_model
+
+SHIPPED = tuple(m for m in LEARNED + KINDS if shipped_model("pressure-plate", m).is_file())
+"""The learned methods with a shipped model (the others need ``wtfg train pressure-plate`` first)."""
 
 
 @lru_cache(maxsize=8)
@@ -59,7 +64,7 @@ def run_episode(spec: EpisodeSpec) -> dict:
 
 
 EVALUATION = TaskEvaluation(
-    name="pressure-plate", methods=tuple(POLICIES) + LEARNED + KINDS, run_episode=run_episode, metric="stage_fraction",
+    name="pressure-plate", methods=tuple(POLICIES) + SHIPPED, run_episode=run_episode, metric="stage_fraction",
     sweeps=(Sweep("robots", (2, 3, 4, 5, 6), "generalisation", training=(2, 4), label="number of ground robots"),
             Sweep("obstacles", (0, 2, 4), "ood", label="number of static obstacles")),
     quick={"seeds": 2, "episodes": 1, "values": 2},
