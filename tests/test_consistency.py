@@ -279,3 +279,15 @@ def test_estimate_search_writes_the_table_and_the_figure(search_logs, tmp_path):
     assert (tmp_path / "consistency.png").stat().st_size > 10_000
     with pytest.raises(FileNotFoundError, match="record runs first"):
         estimate_search(tmp_path / "missing", tmp_path)
+
+
+def test_cli_estimate_search_prints_the_table_and_names_a_missing_folder(search_logs, tmp_path, capsys):
+    from wtfg.cli import main
+
+    out = tmp_path / "cli"
+    assert main(["estimate", "search", "--data", str(search_logs[0].parent), "--noise-scales", "1",
+                 "--dropouts", "0", "--assumed", "matched", "--out", str(out), "--quiet"]) == 0
+    printed = capsys.readouterr().out
+    assert "4 rows" in printed and "nees_mean" in printed and (out / "consistency.csv").is_file()
+    assert main(["estimate", "search", "--data", str(tmp_path / "missing"), "--out", str(out), "--quiet"]) == 2
+    assert "record runs first" in capsys.readouterr().err

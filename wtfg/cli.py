@@ -60,6 +60,28 @@ def _replay(args) -> int:
     return 0 if ok else 1
 
 
+def _estimate_search(args) -> int:
+    from wtfg.tasks.search.consistency import estimate_search
+
+    assumed = [None if a == "matched" else float(a) for a in args.assumed]
+    try:
+        s = estimate_search(args.data, args.out, noise_scales=args.noise_scales, dropouts=args.dropouts,
+                            assumed_scales=assumed, by=args.by, discovered_only=args.discovered_only, seed=args.seed,
+                            progress=not args.quiet)
+    except (FileNotFoundError, ValueError) as err:
+        print(f"wtfg estimate search: {err}", file=sys.stderr)
+        return 2
+    rows = s["rows"]
+    print(f"wtfg estimate search: {len(rows)} rows from the runs in {args.data}")
+    keys = [k for k in ("group", "estimator", "noise_scale", "dropout", "assumed_scale", "rmse", "nees_mean",
+                        "nis_mean") if k in rows[0]]
+    print("  " + "  ".join(f"{k:>13}" for k in keys))
+    for r in rows:
+        print("  " + "  ".join(f"{r[k]:>13.4g}" if isinstance(r[k], float) else f"{str(r[k]):>13}" for k in keys))
+    print(f"  {args.out}/consistency.json|csv|png")
+    return 0
+
+
 def _estimate_plaza(args) -> int:
     from wtfg.tasks.plaza.experiment import RunConfig, run_plaza
     from wtfg.tasks.plaza.graphs import PlazaConfig
@@ -226,11 +248,33 @@ def build_parser() -> argparse.ArgumentParser:
     from wtfg.tasks.plaza.graphs import GRAPHS, PlazaConfig
 
     estimate = sub.add_parser(
-        "estimate", help="recursive estimation on recorded data (the Plaza range-only datasets)",
-        description="Runs the recursive estimators of an AICON graph over a recorded dataset and compares "
-        "them with ground truth, dead reckoning and GTSAM batch smoothing of the same factors.",
+        "estimate", help="recursive estimation on recorded data (the Plaza range-only datasets, recorded task runs)",
+        description="Runs the recursive estimators of an AICON graph over recorded data and checks them against "
+        "ground truth: on Plaza with dead reckoning and GTSAM batch smoothing of the same factors, on recorded "
+        "search runs with NEES and NIS against their chi-square bounds.",
     )
     family = estimate.add_subparsers(dest="family", metavar="DATASET", required=True)
+    srch = family.add_parser(
+        "search", help="the search graph's position estimators on recorded `wtfg run search` runs: NEES, NIS",
+        description="Re-runs the search graph's estimators on the MCAP logs of `wtfg run search --out DIR` with the "
+        "sensor noise scaled and readings dropped (seeded), and reports RMSE, median error, NEES and NIS against "
+        "their chi-square bounds. 'assumed' is the noise the graph assumes: matched (the scaled one) or a fixed "
+        "scale (1: the graph keeps its nominal noise). Writes consistency.json, .csv and .png to --out.",
+    )
+    srch.add_argument("--data", required=True, help="the --out folder of `wtfg run search` (its MCAP logs)")
+    srch.add_argument("--noise-scales", type=float, nargs="+", default=[1.0, 2.0, 4.0],
+                      help="sensor noise scales (default: %(default)s)")
+    srch.add_argument("--dropouts", type=float, nargs="+", default=[0.0, 0.5, 0.8],
+                      help="probabilities of dropping a reading (default: %(default)s)")
+    srch.add_argument("--assumed", nargs="+", default=["matched", "1"],
+                      help="noise the graph assumes: matched or a scale (default: %(default)s)")
+    srch.add_argument("--by", choices=("estimator", "group"), default="group",
+                      help="one row per estimator or per group of estimators (default: %(default)s)")
+    srch.add_argument("--discovered-only", action="store_true", help="judge targets only once sighted")
+    srch.add_argument("--seed", type=int, default=0, help="seed of the dropout (default: %(default)s)")
+    srch.add_argument("--out", default="runs/search_consistency", help="output folder (default: %(default)s)")
+    srch.add_argument("--quiet", action="store_true", help="no progress bar")
+    srch.set_defaults(func=_estimate_search)
     plaza = family.add_parser(
         "plaza", help="the CMU Plaza range-only datasets shipped in the gtsam wheel",
         description="Odometry and ultra-wideband ranges to four beacons of a real wheeled robot. Writes "
