@@ -168,3 +168,29 @@ def test_the_shipped_end_to_end_baseline_loads_and_runs(method):
         info = run_direct_episode("pressure-plate", method, 1,
                                   env=PressurePlateDirectEnv(robots=(n,), env=PressurePlateConfig(max_steps=20)))
         assert info["steps"] == 20 and 0.0 <= info["stage_fraction"] <= 1.0
+
+
+def test_the_imitation_loss_is_the_selectors_cross_entropy_plus_the_gain_offset():
+    from wtfg.tasks.pressure_plate.modulated import CONTEXT_FEATURES, PATH_FEATURES, ROBOT_FEATURES
+    from wtfg.tasks.pressure_plate.training import selection_loss
+
+    from wtfg.modulator import ModulatorInput
+
+    torch.manual_seed(0)
+    B, N, P = 5, 3, 4
+    inp = ModulatorInput(torch.randn(B, N, ROBOT_FEATURES), torch.randn(B, CONTEXT_FEATURES),
+                         torch.randn(B, N, P, PATH_FEATURES), torch.ones(B, N, dtype=torch.bool),
+                         torch.rand(B, N, P) > 0.2)
+    inp.path_mask[:, :, 2] = True
+    labels = torch.full((B, N), 2)
+    valid = torch.rand(B, N) > 0.3
+    policy = modulator()
+    with torch.no_grad():
+        h, e = policy.embed(inp)
+        select, gain = policy.head.distributions(h, e, inp.path_mask)
+        m = valid.float()
+        ce = -(select.log_prob(labels) * m).sum() / m.sum()
+        offset = ((gain.mean / 20.0) ** 2 * m).sum() / m.sum()
+        loss, hits = selection_loss(policy, inp, labels, valid)
+    assert loss.item() == pytest.approx((ce + offset).item(), rel=1e-5) and offset.item() > 0
+    assert torch.equal(hits, (select.probs.argmax(-1) == 2) & valid)
