@@ -169,6 +169,9 @@ def evaluate(task: TaskEvaluation | str, methods=None, *, seeds: int = 5, episod
     timing = {"episodes_run": len(todo), "wall_s": round(time.perf_counter() - t0, 3), "backend": backend,
               "workers": workers, "seconds_per_episode": round((time.perf_counter() - t0) / len(todo), 3) if todo
               else None}
+    meta_path = out / "evaluation.json"
+    if not todo and meta_path.exists():  # nothing ran: keep the timing of the run that did the work
+        timing = json.loads(meta_path.read_text()).get("last_run", timing)
     (out / "evaluation.json").write_text(json.dumps(
         {"task": task.name, "metric": task.metric, "sweeps": [asdict(s) for s in task.sweeps],
          "last_run": timing}, indent=2, default=list))
