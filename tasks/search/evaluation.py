@@ -5,7 +5,7 @@ Methods: the policies that need no learning (:data:`wtfg.tasks.search.policies.P
 shipped task factors ``rl`` and ``ld`` (:data:`~wtfg.tasks.search.policies.LEARNED`) and the shipped
 end-to-end baselines (:data:`wtfg.end_to_end.KINDS`).
 Metrics: ``efficiency`` (the main one), ``all_found``, ``found_fraction``, ``steps``, ``return``.
-Sweeps (paper fig. 3d-e): the number of targets (generalisation; the paper trained on 2-6) and the
+Sweeps (paper fig. 3d-e): the number of targets (generalisation; the shipped task factors were trained on 2-5, the paper on 2-6) and the
 number of static obstacles (out of distribution).
 """
 
@@ -48,7 +48,7 @@ def run_episode(spec: EpisodeSpec) -> dict:
 
 EVALUATION = TaskEvaluation(
     name="search", methods=tuple(POLICIES) + LEARNED + KINDS, run_episode=run_episode, metric="efficiency",
-    sweeps=(Sweep("targets", (2, 4, 6, 8, 10), "generalisation", training=(2, 6), label="number of targets"),
+    sweeps=(Sweep("targets", (2, 4, 6, 8, 10), "generalisation", training=(2, 5), label="number of targets"),
             Sweep("obstacles", (0, 2, 4, 6), "ood", label="number of static obstacles")),
     quick={"seeds": 2, "episodes": 1, "values": 2},
 )
