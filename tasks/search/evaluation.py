@@ -5,7 +5,8 @@ Methods: the policies that need no learning (:data:`wtfg.tasks.search.policies.P
 shipped task factors ``rl`` and ``ld`` (:data:`~wtfg.tasks.search.policies.LEARNED`) and the shipped
 end-to-end baselines (:data:`wtfg.end_to_end.KINDS`).
 Metrics: ``efficiency`` (the main one), ``all_found``, ``found_fraction``, ``steps``, ``return``.
-Sweeps (paper fig. 3d-e): the number of targets (generalisation; the shipped task factors were trained on 2-5, the paper on 2-6) and the
+Sweeps (paper fig. 3d-e): the number of targets (generalisation; the shipped task factors were
+trained on 2-5, the paper's on 2-6) and the
 number of static obstacles (out of distribution).
 """
 
