@@ -15,7 +15,11 @@
   is three times the solver's. The bonus would have to exceed 2.9 (seed 5) and 3.6 (seed 6) per agreeing robot-step
   before following the oracle paid more. PPO on the reward alone (``rl``) faces the same trap.
   The oracle answers at every state, so supervised learning on the learner's states needs no
-  exploration and no reward.
+  exploration and no reward. The shipped ``models/ld.pt`` (seed 0, the defaults: 8 rounds, 32
+  episodes, 7293 team steps, 24 min on a loaded 2-core machine) reaches a mean stage fraction of
+  0.867 at N = 3 (24 of 30 episodes solved; ``wtfg eval pressure-plate --methods ld --seeds 3
+  --episodes 10 --no-sweeps``); its greedy choice agreed with the oracle on 76 % of the
+  robot-steps of its last round's own rollouts (20 % before training).
 * end-to-end baselines: :class:`PressurePlateDirectEnv`, every robot's flat observation (zero
   slots up to ``max_robots`` so one network serves every team size) and the quadrotor's in, every
   velocity out, the env's own team reward.
