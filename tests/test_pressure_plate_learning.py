@@ -11,6 +11,7 @@ from wtfg.checkpoint import save_checkpoint
 from wtfg.modulator import Decision
 
 
+@pytest.mark.slow
 def test_following_the_oracle_through_the_modulator_env_solves_the_puzzle():
     env = PressurePlateModulatorEnv(robots=(2,))
     inp = env.reset(4)
