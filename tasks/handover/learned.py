@@ -22,8 +22,10 @@ Two departures from the paper's selector, both found necessary here:
   grasp points, and the reference obstacle's box (the obstacle AABB sensor's first box) with the
   object's position relative to it — where the handover point lies.
 
-As a policy (:class:`SelectorPolicy`) it picks the most likely choice per arm; the handover
-controller executes it, with the same gripper logic as AICON's policy.
+As a policy (:class:`SelectorPolicy`) it stays where "stay" has more than half the probability
+and otherwise takes the most likely candidate (the moving share of a label is often split over
+two or three candidates, each less likely than "stay" though moving is the more likely); the
+handover controller executes it, with the same gripper logic as AICON's policy.
 """
 
 from __future__ import annotations
@@ -124,8 +126,10 @@ class SelectorPolicy:
         if not bool(cand.valid.any()):
             return None, cand
         with torch.no_grad():
-            k = int(self.model(torch.as_tensor(x, dtype=torch.float32), torch.as_tensor(mask)).argmax())
-        return (None if k == STAY else k), cand
+            p = self.model(torch.as_tensor(x, dtype=torch.float32), torch.as_tensor(mask)).exp()
+        if float(p[STAY]) > 0.5:  # the label's "stay" share: hold still when moving is the less likely
+            return None, cand
+        return int(p[:STAY].argmax()), cand
 
     def __call__(self, graph, result, previous):
         rec = StepRecord(result.step)

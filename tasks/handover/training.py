@@ -6,18 +6,21 @@ then on the states the selector itself reaches:
 
 1. ``DEMO_EPISODES`` episodes driven by the :class:`StateExpert` (seeds ``1000·seed + i``);
 2. ``DAGGER_ROUNDS`` rounds of ``DAGGER_EPISODES`` episodes driven by the current selector (at
-   each step the expert's command replaces the selector's with probability ``β``, from 0.5 in the
-   first round down to 0 in the last), every visited state labelled by the expert; the selector is
-   refitted on all rows after each round.
+   each step the expert's command replaces the selector's with probability ``β``: 0.5 in the
+   first round, 0 after), every visited state labelled by the expert; the selector is refitted on
+   all rows after each round.
 
-The paper's LD trains offline on demonstrations only (``--dagger-rounds 0`` here); offline, the
-selector drifts into states the expert never visited (it lifts the object far too high, carries
+The paper's LD trains offline on demonstrations only (:func:`train_dagger` with ``rounds=0``);
+offline, the selector drifts into states the expert never visited (it lifts the object far too high, carries
 it too fast, approaches the grasp point from the side) and the scripted expert, whose phase is a
 history, cannot say what to do there. :class:`StateExpert` is the scripted expert's state machine
 (:class:`~.expert.ScriptedExpert`, same targets and thresholds) with its phase read from the true
 state at every step, so it labels any state. Its handover point lies on the side of the wall the
 object is on (the scripted expert draws the side at random, which no selector can predict). The
-grippers follow the handover controller in every rollout, as they do when the selector runs.
+grippers follow the handover controller in every rollout, as they do when the selector runs;
+where the expert would hold still at a grasp point while the controller's gripper is still open
+(the graph's in-reach estimate, from fixed grasp offsets, lags an object turned in the hand), the
+label closes in along the reach path instead, which would otherwise wait there forever.
 
 The paper's RL selector and the end-to-end baselines take 5·10⁶ environment steps (table
 ``tab:handover_rl_settings``); at about 27 closed-loop steps/s on 2 cores that is two days, so they
@@ -37,10 +40,12 @@ from wtfg.tasks.handover.layout import ARMS, MAX_DISPLACEMENT, TABLE_TOP_Z
 from wtfg.learning import TaskTraining
 
 DEMO_EPISODES = 10
-DAGGER_ROUNDS = 2
+DAGGER_ROUNDS = 4
 DAGGER_EPISODES = 4
-HOLD_STEPS = 4
-"""Steps the giver's fingers must touch the object before it lifts (the gripper closes meanwhile)."""
+FIRST_BETA = 0.5
+"""Share of the expert's commands in the first DAgger round's rollouts (the later rounds: none)."""
+HOLD_FORCE = 20.0
+"""Finger–object contact force [N] from which the giver's grasp is firm enough to lift (≈36 N when held)."""
 _SLOW = ("needs ~5e6 environment steps (paper table tab:handover_rl_settings): about two days at the ~27 "
          "closed-loop steps/s of 2 CPU cores")
 
@@ -52,11 +57,6 @@ class StateExpert(ScriptedExpert):
         seed: seeds the handover point's jitter.
     """
 
-    def reset(self, scenario, seed: int | None = None) -> None:
-        """Start an episode."""
-        super().reset(scenario, seed)
-        self.held_for = 0
-
     def infer(self, obs: dict) -> ExpertState:
         """The expert's phases for ``obs`` (the true state); also sets the handover point's side."""
         st = self.state
@@ -65,14 +65,15 @@ class StateExpert(ScriptedExpert):
         gp_g, gp_r = obs["grasp_points"]
         obj = obs["object_pos"]
         giving, receiving = bool(obs["grasping"][0]), bool(obs["grasping"][1])
-        self.held_for = self.held_for + 1 if giving else 0
+        firm = giving and float(obs["grip_force"][0]) >= HOLD_FORCE
         st.side = 1.0 if obj[0] >= wall.center[0] else -1.0
         hp = self.handover_point()
         off = gp_g - obj
         carry = CARRY_Z + off[2]
-        if receiving:
+        handing = np.linalg.norm(obj - hp) < 0.06 and obj[2] > TABLE_TOP_Z + 0.1  # up at the handover point
+        if receiving or (handing and not giving):  # the receiver has it (or is taking it): let go, move off
             st.giver = "release" if giving else "retreat"
-        elif giving and (self.held_for >= HOLD_STEPS or obj[2] > TABLE_TOP_Z + 0.05):
+        elif firm or (giving and obj[2] > TABLE_TOP_Z + 0.05):
             if np.linalg.norm(obj - hp) < 0.03:
                 st.giver = "transfer"
             elif abs(ee_g[0] - (hp[0] + off[0])) < 0.02 and abs(ee_g[2] - carry) < 0.03:
@@ -85,8 +86,7 @@ class StateExpert(ScriptedExpert):
             st.giver, st.timer = "close", 0
         else:
             st.giver = self._approach(ee_g, gp_g, 0.10)
-        engaged = st.giver == "transfer" or (
-            giving and np.linalg.norm(obj - hp) < 0.06 and np.linalg.norm(ee_r - gp_r) < 0.12)
+        engaged = st.giver == "transfer" or (handing and np.linalg.norm(ee_r - gp_r) < 0.12)
         if receiving:
             st.receiver = "hold"
         elif engaged:
@@ -227,7 +227,8 @@ def collect(seeds, model=None, beta: float = 1.0, *, env=None, progress: bool = 
             records.append(rec)
             if progress:
                 print(f"  seed {s}: success {rec['success']}, {rec['steps']} steps, receiver "
-                      f"{rec['final_receiver_grasp_distance']:.3f} m from its grasp point", flush=True)
+                      f"{rec['final_receiver_grasp_distance']:.3f} m from its grasp point, last expert phases "
+                      f"{col.expert.state.giver}/{col.expert.state.receiver}", flush=True)
     finally:
         if own:
             env.close()
@@ -264,7 +265,7 @@ def train_dagger(out, seed: int = 0, progress: bool = False, *, demos: int = DEM
                         "rows": int(len(rows["labels"]))})
         model, last = fit_ld(_as_tensors(rows), seed, epochs, lr)
         for k in range(1, rounds + 1):
-            beta = 0.5 * (rounds - k) / max(rounds - 1, 1)
+            beta = FIRST_BETA if k == 1 else 0.0
             start = base + demos + (k - 1) * episodes
             if progress:
                 print(f"handover ld: DAgger round {k}, beta {beta:.3f}", flush=True)
@@ -273,6 +274,7 @@ def train_dagger(out, seed: int = 0, progress: bool = False, *, demos: int = DEM
             history.append({"round": k, "beta": beta, "successes": sum(r["success"] for r in recs),
                             "episodes": len(recs), "rows": int(len(rows["labels"]))})
             model, last = fit_ld(_as_tensors(rows), seed, epochs, lr)
+            _save_round(out, k, rows, model)
     finally:
         env.close()
     np.savez_compressed(out / "rows.npz", **rows)
@@ -281,6 +283,16 @@ def train_dagger(out, seed: int = 0, progress: bool = False, *, demos: int = DEM
             "demos": demos, "dagger_rounds": rounds, "dagger_episodes": episodes, "epochs": epochs, "lr": lr,
             "val_loss": last["val_loss"], "val_accuracy": last["val_accuracy"], "rounds": history,
             "collect_and_fit_s": time.perf_counter() - t0}
+
+
+def _save_round(out: Path, k: int, rows: dict, model) -> None:
+    """Each round's rows and selector under ``out/round_k/`` (to compare rounds or stop early)."""
+    from wtfg.tasks.handover.learned import save_ld
+
+    d = out / f"round_{k}"
+    d.mkdir(exist_ok=True)
+    np.savez_compressed(d / "rows.npz", **rows)
+    save_ld(model, d)
 
 
 def _as_tensors(rows: dict) -> dict:
