@@ -144,7 +144,7 @@ def test_dagger_fits_the_oracle_on_its_own_states(tmp_path):
     assert sum(p.numel() for p in policy.parameters()) > 0
 
 
-SHIPPED = ("ld",)
+SHIPPED = ("ld", "rl")
 SHIPPED_BASELINES = ("mlp", "rnn", "mamba", "transformer")
 
 
