@@ -1,7 +1,7 @@
 """The handover's learned task factor: "stay" labels, the state-read expert, the context, the shipped selector.
 
-The fast tests need no simulator (hand-made graph steps and observations); the ones that run
-robosuite episodes are marked slow.
+Most fast tests need no simulator (hand-made graph steps and observations); the shipped selector
+runs one 30-step episode; the tests that collect rows or run full episodes are marked slow.
 """
 
 from __future__ import annotations
@@ -165,7 +165,6 @@ def env():
     e.close()
 
 
-@pytest.mark.slow
 def test_shipped_selector_loads_and_runs_a_short_episode(env, tmp_path):
     from wtfg.tasks.handover.experiment import RunConfig, run_handover
 
