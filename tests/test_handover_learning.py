@@ -122,7 +122,7 @@ def test_state_expert_labels_states_the_scripted_expert_never_visits():
     # above the grasp point; the state-read expert brings the object down to the carry height.
     high = _obs([0.15, -0.35, 1.40], [0.0, 0.3, 1.0], [0.15, -0.30, 1.40], grasping=(1, 0))
     for _ in range(5):
-        d, _ = st.commands(high)
+        d = st.commands(high)
     assert st.state.giver == "lift" and d[0][2] == -1.0
     scripted = ScriptedExpert(0)
     scripted.reset(scenario, 0)
@@ -130,26 +130,26 @@ def test_state_expert_labels_states_the_scripted_expert_never_visits():
     assert scripted.state.giver == "approach"
     # At carry height beside the wall, on the +x side: move sideways to the +x handover point.
     side = _obs([0.1, -0.35, CARRY_Z], [0.0, 0.3, 1.0], [0.1, -0.30, CARRY_Z], grasping=(1, 0))
-    d, _ = st.commands(side)
+    d = st.commands(side)
     assert st.state.giver == "sideways" and st.state.side == 1.0 and d[0][0] > 0.9
     mirrored = _obs([-0.1, -0.35, CARRY_Z], [0.0, 0.3, 1.0], [-0.1, -0.30, CARRY_Z], grasping=(1, 0))
-    d, _ = st.commands(mirrored)
+    d = st.commands(mirrored)
     assert st.state.side == -1.0 and d[0][0] < -0.9
     # Object at the handover point: the giver holds it, the receiver goes above its grasp point.
     hp = st.handover_point()
     at = _obs(hp + [0, -0.05, 0], [hp[0], 0.3, 1.0], hp, grasping=(1, 0))
-    d, _ = st.commands(at)
+    d = st.commands(at)
     assert st.state.giver == "transfer" and st.state.receiver == "approach"
     assert np.linalg.norm(d[0]) < 0.2 and d[1][1] < -0.9
     # The giver's fingers are off before the receiver's have closed on the handle: the giver moves off
     # (it does not go back for its grasp point) and the receiver keeps going for the handle.
     taking = _obs(hp + [0, -0.05, 0], hp + [0, 0.07, 0.02], hp, grasping=(0, 0))
-    d, _ = st.commands(taking)
+    d = st.commands(taking)
     assert st.state.giver == "retreat" and st.state.receiver in ("descend", "close")
     assert d[0][1] < 0 and np.linalg.norm(d[1]) < 0.5
     # The receiver holds it: the giver stays until its fingers are off, and the receiver holds still.
     held = _obs(hp + [0, -0.05, 0], hp + [0, 0.07, 0], hp, grasping=(1, 1))
-    d, _ = st.commands(held)
+    d = st.commands(held)
     assert (st.state.giver, st.state.receiver) == ("release", "hold") and np.allclose(d, 0)
 
 

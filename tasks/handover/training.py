@@ -105,7 +105,7 @@ class StateExpert(ScriptedExpert):
             return "descend"
         return "approach"
 
-    def commands(self, obs: dict) -> tuple[np.ndarray, np.ndarray]:
+    def commands(self, obs: dict) -> np.ndarray:
         """``(2, 3)`` displacement commands of both arms for ``obs`` (phases from :meth:`infer`)."""
         self.infer(obs)
         phases = (self.state.giver, self.state.receiver)
@@ -113,11 +113,11 @@ class StateExpert(ScriptedExpert):
         self.state.giver, self.state.receiver = phases  # targets() may advance them; the state decides
         ee = obs["ee_pos"]
         d = [np.clip(self.gain * (t - e) / MAX_DISPLACEMENT, -1, 1) for t, e in zip((tgt_g, tgt_r), ee)]
-        return np.stack(d), np.array([0 if p == "wait" else 1 for p in phases])
+        return np.stack(d)
 
     def act(self, obs: dict) -> np.ndarray:
         """The ``(8,)`` environment action (grips closed from ``close`` on, as the scripted expert's)."""
-        d, _ = self.commands(obs)
+        d = self.commands(obs)
         st = self.state
         grip_g = 1.0 if st.giver in ("close", "lift", "sideways", "to_handover", "transfer") else -1.0
         grip_r = 1.0 if st.receiver in ("close", "hold") else -1.0
@@ -165,7 +165,7 @@ class Collector:
         from wtfg.tasks.handover.learned import arm_inputs, stay_label
         from wtfg.tasks.handover.policies import StepRecord
 
-        d, _ = self.expert.commands(self.driver.obs)
+        d = self.expert.commands(self.driver.obs)
         rec = StepRecord(result.step)
         out = {}
         speed = self.controller.config.speed
