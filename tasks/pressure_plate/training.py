@@ -2,7 +2,9 @@
 
 * ``rl``: PPO with per-robot GAE against the central critic on
   :class:`~wtfg.tasks.pressure_plate.modulated.PressurePlateModulatorEnv` (N ∈ {2, 3, 4} robots
-  per episode, the team reward).
+  per episode, the team reward). The shipped ``models/rl.pt`` (seed 0, 8 iterations, 7080 team
+  steps, 17 min) solves none of 30 episodes at N = 3 (stage fraction 0); 12 of them end with a
+  return above 100, robots parked on the left plate (the trap described under ``ld``).
 * ``ld``: :func:`train_ld`, DAgger on the E.3 oracle: the modulator's selector is fitted by
   cross-entropy to the oracle's labels of the states *its own* rollouts visit (the first round
   follows the oracle, later rounds mix in the learner with a decaying share ``β``, the labelled
