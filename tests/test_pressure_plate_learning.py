@@ -131,15 +131,17 @@ def test_the_direct_env_flattens_every_robot_and_pays_the_team_reward():
 @pytest.mark.slow
 def test_dagger_fits_the_oracle_on_its_own_states(tmp_path):
     from wtfg.tasks.pressure_plate.modulated import WARMUP
-    from wtfg.tasks.pressure_plate.training import DaggerConfig, train_ld
+    from wtfg.tasks.pressure_plate.training import train_ld
 
+    from wtfg.dagger import DaggerConfig
     from wtfg.models import load_policy
 
-    record = train_ld(tmp_path, 0, config=DaggerConfig(rounds=2, episodes=1, epochs=5, robots=(2,)),
-                      env=PressurePlateConfig(max_steps=40))
+    record = train_ld(tmp_path, 0, config=DaggerConfig(rounds=2, episodes=1, epochs=5),
+                      env=PressurePlateConfig(max_steps=40), robots=(2,))
     assert record["frames"] == 2 * (40 - WARMUP) and record["episodes"] == 2 and record["labelled_robot_steps"] > 0
     rows = (tmp_path / "curve.csv").read_text().splitlines()
     assert rows[0].startswith("round,frames,episodes,beta,agreement") and len(rows) == 3
+    assert "mean_stage_fraction" in rows[0] and "mean_success" in rows[0]
     policy = load_policy(modulator, "pressure-plate", "ld", tmp_path / "model.pt")
     assert sum(p.numel() for p in policy.parameters()) > 0
 
@@ -173,8 +175,8 @@ def test_the_shipped_end_to_end_baseline_loads_and_runs(method):
 
 def test_the_imitation_loss_is_the_selectors_cross_entropy_plus_the_gain_offset():
     from wtfg.tasks.pressure_plate.modulated import CONTEXT_FEATURES, PATH_FEATURES, ROBOT_FEATURES
-    from wtfg.tasks.pressure_plate.training import selection_loss
 
+    from wtfg.dagger import imitation_loss as selection_loss
     from wtfg.modulator import ModulatorInput
 
     torch.manual_seed(0)

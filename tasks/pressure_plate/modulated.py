@@ -155,6 +155,11 @@ class Modulated(PressurePlatePolicy):
         return out
 
 
+def at_goal(env: PressurePlateEnv) -> bool:
+    """Every robot within ``goal_reach`` of the goal (the episode's success, as the evaluation reads it)."""
+    return bool(np.linalg.norm(env.robot_positions() - env.layout.goal, axis=1).max() <= env.config.goal_reach)
+
+
 class PressurePlateModulatorEnv:
     """The pressure plate seen by the task factor (:class:`wtfg.ppo.ModulatorEnv`)."""
 
@@ -212,7 +217,12 @@ class PressurePlateModulatorEnv:
         done = bool(self.driver.done)
         info = {}
         if done:
+            from wtfg.tasks.pressure_plate.metrics import episode_metrics
+
             e = self.driver.env
-            info = {"stage": int(e.stages.stage), "steps": int(e.steps)}
+            m = episode_metrics(e.config.robots, e.stages.stage, e.stages.entered_at, at_goal(e), e.steps,
+                                self.driver.episode_return)
+            info = {"stage": int(e.stages.stage), "steps": int(e.steps), "stage_fraction": m.stage_fraction,
+                    "success": float(m.success)}
         n = len(self.names.robots)
         return self._observe(frame), torch.full((n,), float(reward)), done, info

@@ -29,11 +29,6 @@
 
 from __future__ import annotations
 
-import csv
-import time
-from dataclasses import dataclass
-from pathlib import Path
-
 import numpy as np
 import torch
 from wtfg.tasks.pressure_plate.env import QUADROTOR, PressurePlateConfig, PressurePlateEnv
@@ -42,162 +37,35 @@ from wtfg.tasks.pressure_plate.modulated import (
     PATH_FEATURES,
     ROBOT_FEATURES,
     PressurePlateModulatorEnv,
+    at_goal,
     modulator,
 )
 
-from wtfg.config import option
+from wtfg.dagger import DaggerConfig, train_dagger
 from wtfg.learning import TaskTraining
-from wtfg.modulator import Decision
-from wtfg.ppo import CentralCritic, PPOConfig, pad_inputs
+from wtfg.ppo import CentralCritic, PPOConfig
 
 MAX_ROBOTS = 6
 """Robot slots of :class:`PressurePlateDirectEnv` (the largest team of the evaluation's sweep)."""
 
 
-@dataclass(frozen=True)
-class DaggerConfig:
-    """The pressure plate's LD trainer (:func:`train_ld`)."""
-
-    rounds: int = option(8, "DAgger rounds (round 0 follows the oracle)")
-    episodes: int = option(4, "episodes collected per round")
-    beta: float = option(0.5, "share of oracle choices executed in round 1, multiplied by itself each round")
-    epochs: int = option(20, "passes over the aggregated labels after each round")
-    batch: int = option(256, "team steps per minibatch")
-    lr: float = option(1e-3, "Adam learning rate")
-    robots: tuple = option((2, 3, 4), "team sizes drawn per episode")
-
-
-def selection_loss(policy, inp, labels: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """The imitation loss on ``labels (B, N)`` over ``valid (B, N)``, and the greedy hits ``(B, N)``.
-
-    Mean cross-entropy of the selector plus the squared mean gain offset ``Δκ / κ_base``: the
-    oracle's robots follow their goal with ``κ_base`` (the policies' ground gain), and the gain
-    head shares the robot embedding that the selection loss moves, so without the term nothing
-    holds its greedy ``Δκ`` near 0 (it stayed within ±1 of ``κ_base = 20`` in a run without it,
-    but nothing guaranteed that).
-    """
-    h, e = policy.embed(inp)
-    select, gain = policy.head.distributions(h, e, inp.path_mask)
-    log_prob = select.log_prob(labels.clamp(min=0))
-    m = valid.to(log_prob.dtype)
-    hits = (select.probs.argmax(-1) == labels) & valid
-    n = m.sum().clamp(min=1.0)
-    return (-(log_prob * m).sum() + ((gain.mean / policy.head.kappa_base) ** 2 * m).sum()) / n, hits
-
-
-def _pad_labels(rows: list[torch.Tensor], n: int, fill: int) -> torch.Tensor:
-    out = torch.full((len(rows), n), fill, dtype=torch.long)
-    for k, r in enumerate(rows):
-        out[k, : len(r)] = r
-    return out
-
-
-def _at_goal(e: PressurePlateEnv) -> bool:
-    """Every robot within ``goal_reach`` of the goal (the episode's success, as the evaluation reads it)."""
-    return bool(np.linalg.norm(e.robot_positions() - e.layout.goal, axis=1).max() <= e.config.goal_reach)
-
-
-def dagger_episode(env: PressurePlateModulatorEnv, policy, seed: int, beta: float, rng: np.random.Generator):
-    """One episode executing, per robot and step, the oracle's choice with probability ``beta`` (where
-    it is available) and else the learner's greedy one; returns ``(inputs, labels, valid, stats)``.
-
-    ``valid`` marks robots that act and whose label is an available goal (a plate goal is not until
-    the drone has charted the plate: the oracle then asks for a goal no policy can follow).
-    """
-    inp, done = env.reset(seed), False
-    inputs, labels, valid, hits, info = [], [], [], 0, {}
-    while not done:
-        label = env.expert()
-        with torch.no_grad():
-            d = policy(inp, greedy=True)
-        n = len(label)
-        ok = inp.acting[0] & inp.path_mask[0, torch.arange(n), label]
-        own = d.selection[0]
-        take = ok & torch.as_tensor(rng.random(n) < beta)
-        sel = torch.where(take, label, own)
-        hits += int(((own == label) & ok).sum())
-        inputs.append(inp)
-        labels.append(label)
-        valid.append(ok)
-        step = Decision(action=d.action, log_prob=d.log_prob, entropy=d.entropy, selection=sel.view(1, n),
-                        gain=d.gain)
-        inp, _, done, info = env.step(step)
-    counted = int(sum(int(v.sum()) for v in valid))
-    stats = {"steps": len(inputs), "agreement": hits / max(counted, 1), "stage": info.get("stage", 0),
-             "return": env.driver.episode_return, "robots": len(env.names.robots),
-             "success": _at_goal(env.driver.env)}
-    return inputs, labels, valid, stats
+LD = DaggerConfig(rounds=8, episodes=4, beta=0.5, epochs=20, batch=256, lr=1e-3)
+"""The LD budget of the shipped model: 8 DAgger rounds of 4 episodes (about 7.3k team steps)."""
 
 
 def train_ld(out, seed: int = 0, progress: bool = False, config: DaggerConfig | None = None,
-             env: PressurePlateConfig | None = None) -> dict:
-    """DAgger on the E.3 oracle into ``out`` (``model.pt``, ``curve.csv``); returns the training record.
+             env: PressurePlateConfig | None = None, robots: tuple = (2, 3, 4)) -> dict:
+    """DAgger on the E.3 oracle (:func:`wtfg.dagger.train_dagger`) into ``out``; returns the training record.
 
-    ``curve.csv`` has one row per round: team steps so far, the share of oracle choices executed,
-    the learner's greedy agreement with the oracle on that round's states (before it is refitted
-    on them), the round's mean stage fraction and successes, the fit's loss and training accuracy.
+    ``robots``: the team sizes drawn per episode. ``curve.csv`` has one row per round (team steps,
+    the oracle's share ``beta``, the learner's greedy agreement with the oracle on its own states,
+    the round's mean return, stage, stage fraction and successes, the fit's loss and accuracy).
     """
-    from tqdm import tqdm
-
-    from wtfg.checkpoint import save_checkpoint
-
-    config = config or DaggerConfig()
-    if config.rounds < 1 or config.episodes < 1 or config.epochs < 1:
-        raise ValueError(f"DAgger needs rounds, episodes and epochs >= 1, got {config.rounds}, {config.episodes}, "
-                         f"{config.epochs}")
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(seed)
-    policy, env = modulator(), PressurePlateModulatorEnv(robots=config.robots, env=env)
-    opt = torch.optim.Adam(policy.parameters(), lr=config.lr)
-    rng, g = np.random.default_rng(seed), torch.Generator().manual_seed(seed)
-    data_in, data_lab, data_ok, curve = [], [], [], []
-    frames = episodes = 0
-    t0 = time.perf_counter()
-    for r in tqdm(range(config.rounds), desc="DAgger", disable=not progress):
-        beta = 1.0 if r == 0 else config.beta ** r
-        stats = []
-        for _ in range(config.episodes):
-            i, lab, ok, s = dagger_episode(env, policy.eval(), seed * 1_000_003 + episodes, beta, rng)
-            data_in += i
-            data_lab += lab
-            data_ok += ok
-            stats.append(s)
-            frames += s["steps"]
-            episodes += 1
-        batch = pad_inputs(data_in)
-        N = batch.robots.shape[1]
-        labels, valid = _pad_labels(data_lab, N, 0), torch.stack([torch.nn.functional.pad(v, (0, N - len(v)))
-                                                                  for v in data_ok])
-        policy.train()
-        for _ in range(config.epochs):
-            total = hits = count = 0.0
-            for idx in torch.randperm(len(data_in), generator=g).split(config.batch):
-                loss, h = selection_loss(policy, batch.index(idx), labels[idx], valid[idx])
-                opt.zero_grad()
-                loss.backward()
-                torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
-                opt.step()
-                total += loss.item() * len(idx)
-                hits += int(h.sum())
-                count += int(valid[idx].sum())
-        weighted = sum(s["steps"] * s["agreement"] for s in stats) / max(sum(s["steps"] for s in stats), 1)
-        fractions = [1.0 if s["success"] else s["stage"] / 3 for s in stats]
-        curve.append({"round": r, "frames": frames, "episodes": episodes, "beta": beta, "agreement": weighted,
-                      "stage_fraction": float(np.mean(fractions)), "successes": sum(s["success"] for s in stats),
-                      "loss": total / len(data_in), "train_accuracy": hits / max(count, 1),
-                      "wall_s": time.perf_counter() - t0})
-        with open(out / "curve.csv", "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=list(curve[0]))
-            w.writeheader()
-            w.writerows(curve)
-    policy.eval()
-    save_checkpoint(out / "model.pt", {"task": "pressure-plate", "method": "ld", "spec": {"kind": "modulator"},
-                                       "state_dict": policy.state_dict()})
-    return {"trainer": "dagger", "rounds": config.rounds, "frames": frames, "episodes": episodes,
-            "labelled_robot_steps": int(sum(int(v.sum()) for v in data_ok)), "dagger": {
-                k: list(v) if isinstance(v, tuple) else v for k, v in config.__dict__.items()},
-            "final_agreement": curve[-1]["agreement"], "final_train_accuracy": curve[-1]["train_accuracy"]}
+    policy = modulator()
+    record = train_dagger(policy, PressurePlateModulatorEnv(robots=robots, env=env), out, config=config or LD,
+                          seed=seed, task="pressure-plate", progress=progress)
+    return {**record, "robots": list(robots)}
 
 
 def _ld(out, seed: int, progress: bool) -> dict:
@@ -282,7 +150,7 @@ class PressurePlateDirectEnv:
         term, trunc = bool(terms[QUADROTOR]), bool(truncs[QUADROTOR])
         info = {}
         if term or trunc:
-            success = _at_goal(e)
+            success = at_goal(e)
             m = episode_metrics(c.robots, e.stages.stage, e.stages.entered_at, success, e.steps, self.episode_return)
             info = {"stage_fraction": m.stage_fraction, "success": m.success, "stage": m.stage, "steps": m.steps,
                     "return": m.episode_return}
