@@ -36,6 +36,18 @@ def test_valid_base_graph_builds_and_steps():
     assert res.step == 1 and set(res.beliefs) == {"x"}
 
 
+def test_last_measurements_are_the_validated_readings_of_the_last_step():
+    world = build()
+    assert world.last_measurements is None
+    world.step({"pos_sensor": [0.1, 0.2]}, {"v": [1.0, 0.0]})
+    z = world.last_measurements
+    assert set(z) == {"pos_sensor"} and z["pos_sensor"].reshape(-1).tolist() == [0.1, 0.2]
+    world.step({"pos_sensor": None})
+    assert world.last_measurements == {}  # a missing reading is absent
+    world.reset()
+    assert world.last_measurements is None
+
+
 # ---------------------------------------------------------------------------------------------
 # unknown names
 

@@ -136,6 +136,12 @@ class AiconGraph:
     def beliefs(self) -> dict[str, Belief]:
         return {n: e.belief for n, e in self.estimators.items()}
 
+    @property
+    def last_measurements(self) -> dict[str, torch.Tensor] | None:
+        """The validated measurements of the last step (sensor name → tensor; missing ones absent), or
+        ``None`` before the first step after a reset."""
+        return None if getattr(self, "_last", None) is None else dict(self._last[1])
+
     def step(
         self,
         measurements: Mapping[str, object],

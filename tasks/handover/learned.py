@@ -52,10 +52,10 @@ FEATURES = 31 + CONTEXT  # Candidates.features() + arm_context()
 
 def reference_box(graph) -> np.ndarray:
     """``(6,)`` centre and half-size of the reference obstacle as the graph's AABB sensor last read it."""
-    last = getattr(graph, "_last", None)
-    if last is None or "obstacles" not in last[1]:
+    z = graph.last_measurements
+    if z is None or z.get("obstacles") is None:
         raise ValueError("the handover selector needs the obstacle AABB measurement: step the graph first")
-    return last[1]["obstacles"].reshape(-1)[:6].numpy()
+    return z["obstacles"].reshape(-1)[:6].numpy()
 
 
 def arm_context(beliefs, arm_index: int, box: np.ndarray) -> np.ndarray:
