@@ -218,7 +218,7 @@ class TspOptimum(SearchPolicy):
         return None
 
 
-class SeenOracle(SearchPolicy):
+class SeenOracle(TspOptimum):
     """The optimum's order (true positions, from the start), but only over targets already seen (privileged).
 
     Each step the ground robot follows the goal of the first uncollected target in that order whose
@@ -229,11 +229,7 @@ class SeenOracle(SearchPolicy):
     """
 
     name = "seen-oracle"
-
-    def reset(self, frame):
-        super().reset(frame)
-        t = frame.ground_truth
-        self.order, _ = shortest_open_path(t["ground_robot"], t["targets"])
+    __call__ = SearchPolicy.__call__  # follow the chosen goal's gradient, as every selector does
 
     def choose(self, frame, result):
         collected = frame.ground_truth["collected"]
