@@ -1,0 +1,34 @@
+#!/usr/bin/env bash
+# Regenerates results/: the evaluation tables, panels b–e and the training curves of panel c.
+#
+#   bash results/reproduce.sh            # the grid of results/README.md (about 3 h on a loaded 2-core machine)
+#   FULL=1 bash results/reproduce.sh     # the paper's protocol: 5 seeds × 100 episodes, every method
+#
+# Every command resumes where it stopped when run again. Output goes to runs/results (tables,
+# training runs) and results/ (figures, results.md).
+set -euo pipefail
+OUT=${OUT:-runs/results}
+if [[ "${FULL:-0}" == 1 ]]; then
+  SEARCH=(--seeds 5 --episodes 100); PLATE=("${SEARCH[@]}"); HANDOVER=("${SEARCH[@]}")
+else
+  SEARCH=(--seeds 5 --episodes 4 --sweep-episodes 1 --sweep-methods aicon,tsp-optimum,rl)
+  PLATE=(--seeds 5 --episodes 2 --sweep-episodes 1 --sweep-methods ld,expert)
+  HANDOVER=(--seeds 5 --episodes 2 --sweep-episodes 1 --sweep-methods ld)
+fi
+
+# panel c: training curves (the shipped models in tasks/*/models were trained with these commands)
+wtfg train search --method rl --seed 0 --out "$OUT/train/search/rl"
+wtfg train search --method ld --seed 0 --out "$OUT/train/search/ld"
+wtfg train pressure-plate --method ld --seed 0 --out "$OUT/train/pressure-plate/ld"
+wtfg train pressure-plate --method rl --seed 0 --out "$OUT/train/pressure-plate/rl"
+for m in mlp rnn mamba transformer; do
+  wtfg train pressure-plate --method "$m" --seed 0 --out "$OUT/train/pressure-plate/$m"
+done
+wtfg train handover --method ld --seed 0 --out "$OUT/train/handover/ld"
+
+# panels b, d, e
+wtfg eval search "${SEARCH[@]}" --out "$OUT/search"
+wtfg eval pressure-plate "${PLATE[@]}" --out "$OUT/pressure-plate"
+wtfg eval handover "${HANDOVER[@]}" --out "$OUT/handover"
+
+wtfg figures "$OUT" --out results
