@@ -6,8 +6,7 @@ shipped task factors ``rl`` and ``ld`` (:data:`~wtfg.tasks.search.policies.LEARN
 end-to-end baselines (:data:`wtfg.end_to_end.KINDS`).
 Metrics: ``efficiency`` (the main one), ``all_found``, ``found_fraction``, ``steps``, ``return``.
 Sweeps (paper fig. 3d-e): the number of targets (generalisation; the shipped task factors were
-trained on 2-5, the paper's on 2-6) and the
-number of static obstacles (out of distribution).
+trained on 2-5, the paper's on 2-6) and the number of static obstacles (out of distribution).
 """
 
 from __future__ import annotations
