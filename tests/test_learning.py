@@ -29,6 +29,8 @@ def test_train_rl_writes_model_curve_and_record_and_resumes(tmp_path):
     assert [int(r["iteration"]) for r in rows] == [1, 2]
     record = json.loads((out / "training.json").read_text())
     assert record["method"] == "rl" and record["frames"] == int(rows[-1]["frames"]) >= 120
+    # the record's wall time covers both segments (the curve's), not only the resumed one
+    assert record["wall_s"] == pytest.approx(float(rows[-1]["wall_s"])) and record["wall_s"] > float(rows[0]["wall_s"])
     model = load_checkpoint(out / "model.pt")
     policy = task_training("demo").modulator()
     policy.load_state_dict(model["state_dict"])  # the shipped state rebuilds the policy

@@ -91,6 +91,7 @@ def train_task(task: TaskTraining | str, method: str, *, seed: int = 0, out, ite
     iterations = iterations or task.iterations.get(method, task.iterations["default"])
     config = task.ppo if frames_per_batch is None else replace(task.ppo, frames_per_batch=frames_per_batch)
     t0 = time.perf_counter()
+    curve: list[dict] = []
     if method == "ld" and task.ld is not None:
         record = task.ld(out, seed, progress)
     else:
@@ -113,7 +114,10 @@ def train_task(task: TaskTraining | str, method: str, *, seed: int = 0, out, ite
         record = {"iterations": len(curve), "frames": int(curve[-1]["frames"]) if curve else 0,
                   "episodes": int(curve[-1]["episodes"]) if curve else 0,
                   "final_mean_return": float(curve[-1]["mean_return"]) if curve else float("nan")}
-    record = {"task": task.name, "method": method, "seed": seed, "wall_s": time.perf_counter() - t0, **record}
+    wall = time.perf_counter() - t0
+    if curve and "wall_s" in curve[-1]:  # a resumed PPO run: its curve carries the earlier segments' time
+        wall = float(curve[-1]["wall_s"])
+    record = {"task": task.name, "method": method, "seed": seed, "wall_s": wall, **record}
     if "iterations" in record:
         record["ppo"] = asdict(config)
     (out / "training.json").write_text(json.dumps(record, indent=2))
