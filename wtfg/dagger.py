@@ -18,7 +18,6 @@ follow) can be trained: :func:`train_dagger` writes ``curve.csv`` (one row per r
 
 from __future__ import annotations
 
-import csv
 import math
 import time
 from dataclasses import asdict, dataclass
@@ -28,6 +27,7 @@ import numpy as np
 import torch
 
 from wtfg.config import option
+from wtfg.evaluation import write_table
 from wtfg.modulator import Decision, ModulatorInput, PathModulator
 from wtfg.ppo import pad_inputs
 
@@ -109,15 +109,6 @@ def _pad(rows: list[torch.Tensor], n: int, fill) -> torch.Tensor:
     return out
 
 
-def _write_curve(path: Path, curve: list[dict]) -> None:
-    tmp = path.with_suffix(".tmp")
-    with open(tmp, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(curve[0]))
-        w.writeheader()
-        w.writerows(curve)
-    tmp.replace(path)
-
-
 def _episode_metrics(episodes: list[dict]) -> dict:
     """Means of the numeric final-``info`` entries the round's episodes share (e.g. efficiency, stage)."""
     keys = set.intersection(*(set(e["info"]) for e in episodes)) if episodes else set()
@@ -188,7 +179,7 @@ def train_dagger(policy: PathModulator, env, out, *, config: DaggerConfig | None
                       "mean_return": float(np.mean([e["return"] for e in played])), **_episode_metrics(played),
                       "loss": total / len(data_in), "train_accuracy": hits / max(count, 1),
                       "wall_s": time.perf_counter() - t0})
-        _write_curve(out / "curve.csv", curve)
+        write_table(out / "curve.csv", curve)
     policy.eval()
     save_checkpoint(out / "model.pt", {"task": task, "method": "ld", "spec": {"kind": "modulator"},
                                        "state_dict": policy.state_dict()})

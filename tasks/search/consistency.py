@@ -151,14 +151,13 @@ def estimate_search(logs, out: str | Path, *, noise_scales: Sequence[float] = (1
     Writes ``consistency.json`` (the options and the rows), ``consistency.csv`` (the rows) and
     ``consistency.png`` (:func:`wtfg.consistency.plot_sweep`). Returns the JSON content.
     """
-    import csv
-
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     from wtfg.consistency import plot_sweep
+    from wtfg.evaluation import write_table
 
     rows = search_consistency(logs, noise_scales=noise_scales, dropouts=dropouts, assumed_scales=assumed_scales,
                               by=by, discovered_only=discovered_only, seed=seed, progress=progress)
@@ -171,9 +170,6 @@ def estimate_search(logs, out: str | Path, *, noise_scales: Sequence[float] = (1
                "rows": rows,
                "outputs": {k: str(out / f"consistency.{k}") for k in ("json", "csv", "png")}}
     (out / "consistency.json").write_text(json.dumps(summary, indent=2))
-    with open(out / "consistency.csv", "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
+    write_table(out / "consistency.csv", rows)
     plt.close(plot_sweep(rows, out / "consistency.png"))
     return summary
