@@ -43,6 +43,39 @@ def test_other_methods_train_on_the_demo(method, tmp_path):
     assert (tmp_path / "model.pt").is_file()
 
 
+def test_init_starts_ppo_from_the_given_model_and_checks_it(tmp_path):
+    first = train_task("demo", "rl", seed=1, out=tmp_path / "a", iterations=1, frames_per_batch=40)
+    assert "init" not in first
+    start = load_checkpoint(tmp_path / "a" / "model.pt")["state_dict"]
+    fresh = task_training("demo").modulator().state_dict()
+    assert any(not torch.equal(start[k], fresh[k]) for k in start)  # trained weights differ from a fresh net
+
+    seen = {}
+
+    class Spy(torch.optim.Adam):  # the optimiser is built on the policy's parameters before any update
+        def __init__(self, params, **kw):
+            params = list(params)
+            seen.setdefault("first", [p.detach().clone() for p in params])
+            super().__init__(params, **kw)
+
+    import wtfg.ppo
+
+    original = wtfg.ppo.torch.optim.Adam
+    wtfg.ppo.torch.optim.Adam = Spy
+    try:
+        r = train_task("demo", "rl", seed=2, out=tmp_path / "b", iterations=1, frames_per_batch=40,
+                       init=tmp_path / "a" / "model.pt")
+    finally:
+        wtfg.ppo.torch.optim.Adam = original
+    assert r["init"].endswith("model.pt")
+    assert all(torch.equal(a, b) for a, b in zip(seen["first"], start.values()))
+    with pytest.raises(ValueError, match="--init"):
+        train_task("demo", "mlp", out=tmp_path / "c", init=tmp_path / "a" / "model.pt")
+    train_task("demo", "mlp", out=tmp_path / "d", iterations=1, frames_per_batch=40)
+    with pytest.raises(ValueError, match="not a demo task-factor model"):
+        train_task("demo", "rl", out=tmp_path / "e", init=tmp_path / "d" / "model.pt")
+
+
 def test_unknown_task_and_method_give_clear_errors(tmp_path, capsys):
     with pytest.raises(ValueError, match="choose one of rl, ld, mlp"):
         train_task("demo", "svm", out=tmp_path)

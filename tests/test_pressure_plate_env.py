@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from wtfg.tasks.pressure_plate.env import QUADROTOR, PressurePlateConfig, PressurePlateEnv
 from wtfg.tasks.pressure_plate.layout import on_right
-from wtfg.tasks.pressure_plate.stage import HOLD_REWARD, TIME_PENALTY
+from wtfg.tasks.pressure_plate.stage import HOLD_REWARD, TIME_PENALTY, UNLIMITED
 
 
 def _towards(p, target, speed=0.5, dt=0.1):
@@ -187,3 +187,26 @@ def test_stepping_a_finished_episode_or_a_bad_action_is_an_error():
     env.step({})
     with pytest.raises(RuntimeError, match="reset"):
         env.step({})
+
+
+@pytest.mark.parametrize("hold_steps", [UNLIMITED, 5])
+def test_a_robot_parked_on_the_left_plate_earns_what_the_hold_budget_allows(hold_steps):
+    env = PressurePlateEnv(PressurePlateConfig(robots=2, max_steps=400, hold_steps=hold_steps))
+    env.reset(seed=2)
+    lay, total, parked = env.layout, 0.0, 0
+    for _ in range(400):
+        on = np.linalg.norm(env.world.position("robot_0") - lay.plate_left) <= env.config.plate_radius
+        _, rew, term, trunc, _ = env.step({"robot_0": _towards(env.world.position("robot_0"), lay.plate_left)})
+        if on:
+            parked += 1
+            total += rew[QUADROTOR] - TIME_PENALTY
+        if term[QUADROTOR] or trunc[QUADROTOR]:
+            break
+    assert env.stages.stage == 0 and parked > 100  # robot_1 never crosses: the puzzle stays at stage 0
+    expected = HOLD_REWARD * (parked if hold_steps == UNLIMITED else hold_steps)
+    assert total == pytest.approx(expected, abs=HOLD_REWARD + 1e-9)
+
+
+def test_a_negative_hold_budget_is_rejected():
+    with pytest.raises(ValueError, match="--hold-steps"):
+        PressurePlateEnv(PressurePlateConfig(hold_steps=-3))

@@ -85,6 +85,18 @@ def test_team_reward_terms():
     assert team_reward(2, facts(at_goal=(1, 1, 1)), 1) == pytest.approx(TIME_PENALTY + GOAL_REWARD + COMPLETION_BONUS)
 
 
+def test_the_paper_pays_every_pressing_robot_the_budget_one_robot_for_a_few_steps():
+    two = facts(on_left=(1, 1, 0))
+    assert team_reward(0, two, 0) == pytest.approx(TIME_PENALTY + 2 * HOLD_REWARD)  # the paper: per robot
+    assert team_reward(0, two, 0, hold_steps=20, held=0) == pytest.approx(TIME_PENALTY + HOLD_REWARD)
+    assert team_reward(0, two, 0, hold_steps=20, held=19) == pytest.approx(TIME_PENALTY + HOLD_REWARD)
+    assert team_reward(0, two, 0, hold_steps=20, held=20) == pytest.approx(TIME_PENALTY)  # budget spent
+    assert team_reward(0, two, 0, hold_steps=0) == pytest.approx(TIME_PENALTY)
+    assert team_reward(1, two, 0, hold_steps=20) == pytest.approx(TIME_PENALTY)  # stage 1 asks for the right plate
+    with pytest.raises(ValueError, match="hold_steps"):
+        team_reward(0, two, 0, hold_steps=-2)
+
+
 # -- the expert (appendix E.3) on constructed states -----------------------------------------
 
 PL, PR = np.array([-1.0, 1.0]), np.array([1.0, -1.0])

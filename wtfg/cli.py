@@ -160,7 +160,7 @@ def _train(args) -> int:
     out = Path(args.out or f"runs/train/{args.task}/{args.method}/seed{args.seed}")
     try:
         r = train_task(args.task, args.method, seed=args.seed, out=out, iterations=args.iterations,
-                       frames_per_batch=args.frames_per_batch, progress=not args.quiet)
+                       frames_per_batch=args.frames_per_batch, progress=not args.quiet, init=args.init)
     except (ValueError, FileNotFoundError) as err:
         print(f"wtfg train: {err}", file=sys.stderr)
         return 2
@@ -343,6 +343,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--threads", type=int, default=1, help="torch threads (default: %(default)s; small models "
                     "run fastest on one)")
     tr.add_argument("--out", default=None, help="output folder (default: runs/train/TASK/METHOD/seedS)")
+    tr.add_argument("--init", default=None, metavar="MODEL",
+                    help="start rl from this trained task-factor model.pt instead of fresh weights (e.g. the "
+                    "task's LD model: RL fine-tuning from demonstrations; the paper's RL starts fresh)")
     tr.add_argument("--quiet", action="store_true", help="no progress bar")
     tr.set_defaults(func=_train)
 

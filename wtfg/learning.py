@@ -10,6 +10,10 @@ its default budgets. Methods:
   task's own demonstration learner where it has one (the handover's soft-label selector);
 * ``mlp``, ``rnn``, ``mamba``, ``transformer`` — direct-action PPO (:mod:`wtfg.end_to_end`).
 
+``init`` (``--init PATH``) starts ``rl``/``ld`` PPO from a trained modulator's weights instead of
+a fresh one (for instance the task's LD model: RL fine-tuning from demonstrations); the paper's
+RL starts fresh. The record names the file it started from.
+
 Everything goes to ``out``: ``curve.csv``/``curve.png``, ``checkpoint.pt`` (resumable) and
 ``model.pt`` (the trained policy with what is needed to rebuild it), plus ``training.json``
 (method, seed, budget, frames, wall time).
@@ -78,9 +82,16 @@ def task_training(name: str) -> TaskTraining:
 
 
 def train_task(task: TaskTraining | str, method: str, *, seed: int = 0, out, iterations: int | None = None,
-               frames_per_batch: int | None = None, progress: bool = False) -> dict:
-    """Train ``method`` on ``task`` into ``out`` (resuming a run found there); returns the training record."""
+               frames_per_batch: int | None = None, progress: bool = False, init=None) -> dict:
+    """Train ``method`` on ``task`` into ``out`` (resuming a run found there); returns the training record.
+
+    ``init``: a task-factor ``model.pt`` of this task whose weights PPO starts from (``rl``, or
+    ``ld`` trained by PPO with the bonus); a resumed run takes its weights from its checkpoint.
+    """
     task = task_training(task) if isinstance(task, str) else task
+    if init is not None and (method not in ("rl", "ld") or (method == "ld" and task.ld is not None)):
+        raise ValueError(f"--init starts PPO on the task factor from a trained modulator: it applies to "
+                         f"--method rl{'' if task.ld is not None else ' or ld'}, not {method!r}")
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
     if method in task.unavailable:
@@ -96,7 +107,12 @@ def train_task(task: TaskTraining | str, method: str, *, seed: int = 0, out, ite
         record = task.ld(out, seed, progress)
     else:
         if method in ("rl", "ld"):
-            policy = task.modulator()
+            if init is not None:
+                from wtfg.models import load_policy
+
+                policy = load_policy(task.modulator, task.name, method, init).train()
+            else:
+                policy = task.modulator()
             trainer = PPO(policy, task.critic(), config)
             env = task.modulator_env()
             if method == "ld":
@@ -118,6 +134,8 @@ def train_task(task: TaskTraining | str, method: str, *, seed: int = 0, out, ite
     if curve and "wall_s" in curve[-1]:  # a resumed PPO run: its curve carries the earlier segments' time
         wall = float(curve[-1]["wall_s"])
     record = {"task": task.name, "method": method, "seed": seed, "wall_s": wall, **record}
+    if init is not None:
+        record["init"] = str(init)
     if "iterations" in record:
         record["ppo"] = asdict(config)
     (out / "training.json").write_text(json.dumps(record, indent=2))

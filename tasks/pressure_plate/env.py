@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 from pettingzoo import ParallelEnv
 from wtfg.tasks.pressure_plate.layout import HIGH, LOW, Layout, on_right, sample_layout
-from wtfg.tasks.pressure_plate.stage import StageMachine, StepFacts, team_reward
+from wtfg.tasks.pressure_plate.stage import UNLIMITED, StageMachine, StepFacts, pressing, team_reward
 from wtfg.tasks.search.grid import GridSpec, grid_reading, occupancy_of
 from wtfg.tasks.search.lidar import Lidar
 from wtfg.tasks.search.world import Arena, PlanarWorld
@@ -59,6 +59,9 @@ class PressurePlateConfig:
     obstacle_radius: float = option(0.15, "obstacle radius [m]")
     sensor_noise: float = option(0.01, "std of the quadrotor's position, sightings and door/goal readings [m]")
     ground_noise: float = option(0.01, "std of a ground robot's position sensor [m]")
+    hold_steps: int = option(20, "plate-holding reward: paid to one pressing robot for at most this many steps "
+                             "per stage (-1: every step, every pressing robot, the paper's D.3 reward, which "
+                             "parked robots exploit; see wtfg.tasks.pressure_plate.stage)")
 
     def check(self) -> None:
         """Raise ``ValueError`` naming any impossible option."""
@@ -79,6 +82,9 @@ class PressurePlateConfig:
         if abs(self.door_y) + self.door_width / 2 > HIGH - 0.3:
             problems.append(f"--door-y {self.door_y} puts the door gap outside the wall: keep "
                             f"|door_y| + door_width/2 below {HIGH - 0.3} m")
+        if self.hold_steps < UNLIMITED:
+            problems.append(f"--hold-steps must be >= 0, or {UNLIMITED} for the paper's unlimited holding reward, "
+                            f"got {self.hold_steps}")
         if self.robots > 12:
             problems.append(f"--robots {self.robots} do not fit in the left room: at most 12")
         if self.obstacles > 6:
@@ -155,6 +161,7 @@ class PressurePlateEnv(ParallelEnv):
         w.add_flyer(QUADROTOR, self.layout.quadrotor)
         self.steps = 0
         self.stages.reset()
+        self.held = [0] * 3  # steps of each stage that paid the holding reward
         self.reached = np.zeros(c.robots, dtype=bool)
         self.charted = np.full(self.spec.cells, 0.5)
         self._static_occupancy = occupancy_of(
@@ -185,7 +192,10 @@ class PressurePlateEnv(ParallelEnv):
         newly = facts.at_goal & ~self.reached
         self.reached |= facts.at_goal
         self.stages.update(facts, self.steps)
-        reward = team_reward(stage, facts, int(newly.sum()))
+        held = self.held[stage] if stage < 3 else 0
+        reward = team_reward(stage, facts, int(newly.sum()), c.hold_steps, held)
+        if stage < 3 and pressing(stage, facts.on_left, facts.on_right_plate):
+            self.held[stage] += 1
         self._sense()
         done = bool(facts.at_goal.all())
         truncated = not done and self.steps >= c.max_steps

@@ -16,6 +16,14 @@ The reward (shared by the team) per step:
 * completion bonus ``+20`` when all robots are in the goal zone at once;
 * plate holding ``+0.5`` per robot pressing the plate the stage asks for (stage 0: the left
   plate, stage 1: the right plate; stage 2: none), judged on the stage at the start of the step.
+
+**Departure (the hold budget).** Paid as D.3 says, on every step and for every pressing robot,
+the holding reward is a trap: a team that parks on the left plate for a 300-step episode earns
+320–380 per robot, one that solves the puzzle 66–73, so PPO learns to park. By default
+(:attr:`~wtfg.tasks.pressure_plate.env.PressurePlateConfig.hold_steps` = 20) the reward is paid
+to one pressing robot per step (``+0.5``, not ``+0.5`` per robot) and for at most 20 steps per
+stage: holding is worth at most 10 per stage, one robot's goal reward. ``hold_steps = -1``
+restores the paper's reward.
 """
 
 from __future__ import annotations
@@ -25,6 +33,8 @@ from dataclasses import dataclass
 import numpy as np
 
 TIME_PENALTY, GOAL_REWARD, COMPLETION_BONUS, HOLD_REWARD = -0.01, 10.0, 20.0, 0.5
+UNLIMITED = -1
+"""``hold_steps`` value for the paper's unbounded holding reward."""
 STAGES = 3
 """Stages to complete: ``0 → 1``, ``1 → 2`` and ``2 → done``; the metric divides by it."""
 
@@ -96,18 +106,39 @@ class StageMachine:
         return self.stage / STAGES
 
 
-def holding_reward(stage: int, on_left, on_right_plate) -> float:
-    """``+0.5`` per robot pressing the plate that ``stage`` asks for (0: left, 1: right, else none)."""
+def pressing(stage: int, on_left, on_right_plate) -> int:
+    """How many robots press the plate that ``stage`` asks for (0: left, 1: right, else none)."""
     if stage == 0:
-        return HOLD_REWARD * float(np.sum(on_left))
+        return int(np.sum(on_left))
     if stage == 1:
-        return HOLD_REWARD * float(np.sum(on_right_plate))
-    return 0.0
+        return int(np.sum(on_right_plate))
+    return 0
 
 
-def team_reward(stage: int, facts: StepFacts, newly_at_goal: int) -> float:
-    """The shared reward of one step; ``stage`` is the stage at the start of the step."""
-    r = TIME_PENALTY + GOAL_REWARD * newly_at_goal + holding_reward(stage, facts.on_left, facts.on_right_plate)
+def holding_reward(stage: int, on_left, on_right_plate, hold_steps: int = UNLIMITED, held: int = 0) -> float:
+    """The plate-holding term of one step.
+
+    ``hold_steps = -1`` (:data:`UNLIMITED`): ``+0.5`` per robot pressing the stage's plate (the
+    paper). Otherwise ``+0.5`` if any robot presses it and fewer than ``hold_steps`` steps of this
+    stage have paid already (``held``), else 0.
+    """
+    n = pressing(stage, on_left, on_right_plate)
+    if hold_steps == UNLIMITED:
+        return HOLD_REWARD * n
+    if hold_steps < 0:
+        raise ValueError(f"holding_reward: hold_steps must be >= 0 or {UNLIMITED} (unlimited), got {hold_steps}")
+    return HOLD_REWARD if n and held < hold_steps else 0.0
+
+
+def team_reward(stage: int, facts: StepFacts, newly_at_goal: int, hold_steps: int = UNLIMITED,
+                held: int = 0) -> float:
+    """The shared reward of one step; ``stage`` is the stage at the start of the step.
+
+    ``hold_steps`` and ``held`` (steps of ``stage`` that paid the holding reward so far): see
+    :func:`holding_reward`.
+    """
+    r = TIME_PENALTY + GOAL_REWARD * newly_at_goal + holding_reward(stage, facts.on_left, facts.on_right_plate,
+                                                                    hold_steps, held)
     if np.all(facts.at_goal):
         r += COMPLETION_BONUS
     return r
