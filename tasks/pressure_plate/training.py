@@ -2,20 +2,22 @@
 
 * ``rl``: PPO with per-robot GAE against the central critic on
   :class:`~wtfg.tasks.pressure_plate.modulated.PressurePlateModulatorEnv` (N ∈ {2, 3, 4} robots
-  per episode, the team reward). The shipped ``models/rl.pt`` (seed 0, 8 iterations, 7080 team
-  steps, 17 min) solves none of 30 episodes at N = 3 (stage fraction 0); 12 of them end with a
-  return above 100, robots parked on the left plate (the trap described under ``ld``).
+  per episode, the team reward with the hold budget of :mod:`wtfg.tasks.pressure_plate.stage`).
+  From fresh weights PPO learned nothing here: 13 iterations (11.5k team steps) of the bounded
+  reward left the mean return between −11 and +15, no episode solved (with the paper's unbounded
+  reward, 8 iterations ended parked on the left plate). The shipped ``models/rl.pt`` is PPO
+  *started from the LD modulator* (``wtfg train pressure-plate --method rl --init
+  tasks/pressure_plate/models/ld.pt --iterations 16``: 14.7k team steps, 12 min): RL fine-tuning
+  from demonstrations, not the paper's RL from scratch.
 * ``ld``: :func:`train_ld`, DAgger on the E.3 oracle: the modulator's selector is fitted by
   cross-entropy to the oracle's labels of the states *its own* rollouts visit (the first round
   follows the oracle, later rounds mix in the learner with a decaying share ``β``, the labelled
   states accumulate). This departs from the paper's LD, PPO with a per-step expert bonus
-  (:class:`wtfg.supervised.ExpertBonus`, 0.3 per agreeing robot), which is too weak against this
-  task's team reward: the reward pays ``+0.5`` per robot on the left plate for every stage-0
-  step, so three robots parked on the left plate for the whole episode earn 320–380 per robot
-  (seeds 5, 6 at N = 3), the oracle's solution 66–73 (goal and completion rewards included), and
-  even with the bonus (6–14 for the parked team, 31–41 for the oracle) the parked team's return
-  is three times the solver's. The bonus would have to exceed 2.9 (seed 5) and 3.6 (seed 6) per agreeing robot-step
-  before following the oracle paid more. PPO on the reward alone (``rl``) faces the same trap.
+  (:class:`wtfg.supervised.ExpertBonus`, 0.3 per agreeing robot), which was too weak against the
+  paper's unbounded plate-holding reward: three robots parked on the left plate for the whole
+  episode earn 320–380 per robot (seeds 5, 6 at N = 3), the oracle's solution 66–73, and even
+  with the bonus the parked team's return is three times the solver's (the hold budget, now the
+  default, removes that trap).
   The oracle answers at every state, so supervised learning on the learner's states needs no
   exploration and no reward. The shipped ``models/ld.pt`` (seed 0, the defaults: 8 rounds, 32
   episodes, 7293 team steps, 24 min on a loaded 2-core machine) reaches a mean stage fraction of

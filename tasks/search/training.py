@@ -1,11 +1,17 @@
 """The search task for ``wtfg train search`` (registered in :data:`wtfg.learning.TRAINABLE`).
 
 * ``rl``: PPO on :class:`~wtfg.tasks.search.modulated.SearchModulatorEnv` (2–5 targets per
-  episode) with the search modulator;
+  episode) with the search modulator. From fresh weights (the paper's RL; ``wtfg train search
+  --method rl``, 10 iterations, 9k team steps) it reached 0.621 efficiency against AICON's 0.690.
+  The shipped ``models/rl.pt`` is PPO started from the LD modulator (``--init
+  tasks/search/models/ld.pt --iterations 12``: 10.4k team steps, 14 min under load), RL
+  fine-tuning from demonstrations: 0.684 against LD's 0.666 and AICON's 0.702 on seeds 100–119;
 * ``ld``: DAgger (:func:`wtfg.dagger.train_dagger`) on the same env with the TSP expert as the
   oracle: the modulator imitates the expert's target on its own states. The paper's LD adds the
   oracle as a bonus to PPO's reward instead (:class:`wtfg.supervised.ExpertBonus`); with this
-  budget the bonus-trained modulator stayed below AICON (0.661 against 0.690 efficiency);
+  budget the bonus-trained modulator stayed below AICON (0.661 against 0.690 efficiency). More
+  DAgger rounds did not help: 16 rounds (6.4k steps) gave 0.605 on seeds 100–119, where the
+  shipped 8-round model gives 0.666;
 * end-to-end baselines: :class:`SearchDirectEnv`, both robots' flat observations concatenated
   (the charted and target grids, positions, velocities, LiDAR, sensor noise) in, both
   velocities out (a 4-vector in units of each robot's speed), the env's own rewards.
