@@ -17,14 +17,23 @@ else
 fi
 
 # panel c: training curves (the shipped models in tasks/*/models were trained with these commands)
-wtfg train search --method rl --seed 0 --out "$OUT/train/search/rl"
+# rl: PPO started from the shipped LD modulator (RL fine-tuning from demonstrations); without
+# --init it starts from fresh weights, the paper's RL, which learned too little here (results/README.md)
 wtfg train search --method ld --seed 0 --out "$OUT/train/search/ld"
+wtfg train search --method rl --seed 0 --iterations 12 --init tasks/search/models/ld.pt --out "$OUT/train/search/rl"
 wtfg train pressure-plate --method ld --seed 0 --out "$OUT/train/pressure-plate/ld"
-wtfg train pressure-plate --method rl --seed 0 --out "$OUT/train/pressure-plate/rl"
+wtfg train pressure-plate --method rl --seed 0 --iterations 16 --init tasks/pressure_plate/models/ld.pt \
+  --out "$OUT/train/pressure-plate/rl"
 for m in mlp rnn mamba transformer; do
   wtfg train pressure-plate --method "$m" --seed 0 --out "$OUT/train/pressure-plate/$m"
 done
 wtfg train handover --method ld --seed 0 --out "$OUT/train/handover/ld"
+
+# Q1 at the grid (5 seeds x 20 episodes; the pressure plate 5 x 10), in distribution only
+wtfg eval search --methods ld,rl,aicon,tsp-optimum,max-grad,mlp,rnn,mamba,transformer --seeds 5 --episodes 20 \
+  --no-sweeps --out "$OUT/q1/search"
+wtfg eval pressure-plate --methods ld,rl,aicon,knn,mlp,rnn,mamba,transformer --seeds 5 --episodes 10 \
+  --no-sweeps --out "$OUT/q1/pressure-plate"
 
 # panels b, d, e
 wtfg eval search "${SEARCH[@]}" --out "$OUT/search"
