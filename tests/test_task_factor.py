@@ -200,6 +200,28 @@ def test_ppo_learns_the_toy_selection_task(tmp_path):
     assert (tmp_path / "curve.csv").is_file() and (tmp_path / "curve.png").is_file()
 
 
+def test_critic_warmup_holds_the_policy_and_fits_the_critic_then_releases_it():
+    from dataclasses import replace
+
+    ppo = _ppo(frames=40)
+    ppo.config = replace(ppo.config, critic_warmup=2)
+    g = torch.Generator().manual_seed(0)
+    seeds = iter(range(1000))
+
+    def snapshot(module):
+        return [p.detach().clone() for p in module.parameters()]
+
+    for k in range(3):
+        policy, critic = snapshot(ppo.policy), snapshot(ppo.critic)
+        ppo.update(ppo.collect(ToyPaths(), 40, seeds, g), g)
+        policy_moved = any(not torch.equal(a, b) for a, b in zip(policy, ppo.policy.parameters()))
+        critic_moved = any(not torch.equal(a, b) for a, b in zip(critic, ppo.critic.parameters()))
+        assert critic_moved and policy_moved == (k >= 2), k
+    resumed = _ppo(seed=4)
+    resumed.load_state_dict(ppo.state_dict())
+    assert resumed.updates == 3  # a resumed run does not warm up again
+
+
 def test_interrupted_training_resumes_to_the_same_result(tmp_path):
     straight = train(_ppo(frames=24), ToyPaths(), 4, tmp_path / "a", seed=3)
     train(_ppo(frames=24), ToyPaths(), 4, tmp_path / "b", seed=3, stop=lambda it: it == 2)  # interrupted after 2

@@ -160,7 +160,8 @@ def _train(args) -> int:
     out = Path(args.out or f"runs/train/{args.task}/{args.method}/seed{args.seed}")
     try:
         r = train_task(args.task, args.method, seed=args.seed, out=out, iterations=args.iterations,
-                       frames_per_batch=args.frames_per_batch, progress=not args.quiet, init=args.init)
+                       frames_per_batch=args.frames_per_batch, progress=not args.quiet, init=args.init,
+                       critic_warmup=args.critic_warmup)
     except (ValueError, FileNotFoundError) as err:
         print(f"wtfg train: {err}", file=sys.stderr)
         return 2
@@ -346,6 +347,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--init", default=None, metavar="MODEL",
                     help="start rl from this trained task-factor model.pt instead of fresh weights (e.g. the "
                     "task's LD model: RL fine-tuning from demonstrations; the paper's RL starts fresh)")
+    tr.add_argument("--critic-warmup", type=int, default=None, metavar="N",
+                    help="first N PPO iterations fit only the critic (useful with --init; default: 0)")
     tr.add_argument("--quiet", action="store_true", help="no progress bar")
     tr.set_defaults(func=_train)
 

@@ -82,11 +82,13 @@ def task_training(name: str) -> TaskTraining:
 
 
 def train_task(task: TaskTraining | str, method: str, *, seed: int = 0, out, iterations: int | None = None,
-               frames_per_batch: int | None = None, progress: bool = False, init=None) -> dict:
+               frames_per_batch: int | None = None, progress: bool = False, init=None,
+               critic_warmup: int | None = None) -> dict:
     """Train ``method`` on ``task`` into ``out`` (resuming a run found there); returns the training record.
 
     ``init``: a task-factor ``model.pt`` of this task whose weights PPO starts from (``rl``, or
     ``ld`` trained by PPO with the bonus); a resumed run takes its weights from its checkpoint.
+    ``critic_warmup``: PPO iterations that fit only the critic first (default: the task's, 0).
     """
     task = task_training(task) if isinstance(task, str) else task
     if init is not None and (method not in ("rl", "ld") or (method == "ld" and task.ld is not None)):
@@ -101,6 +103,10 @@ def train_task(task: TaskTraining | str, method: str, *, seed: int = 0, out, ite
     torch.manual_seed(seed)
     iterations = iterations or task.iterations.get(method, task.iterations["default"])
     config = task.ppo if frames_per_batch is None else replace(task.ppo, frames_per_batch=frames_per_batch)
+    if critic_warmup is not None:
+        if critic_warmup < 0:
+            raise ValueError(f"--critic-warmup must be >= 0 iterations, got {critic_warmup}")
+        config = replace(config, critic_warmup=critic_warmup)
     t0 = time.perf_counter()
     curve: list[dict] = []
     if method == "ld" and task.ld is not None:

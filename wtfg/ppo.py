@@ -40,6 +40,8 @@ class PPOConfig:
     minibatch: int = option(400, "minibatch size (team steps)")
     frames_per_batch: int = option(6400, "environment steps collected per PPO iteration")
     max_grad_norm: float = option(1.0, "gradient norm clip")
+    critic_warmup: int = option(0, "first iterations that fit only the critic, the policy held (for a policy "
+                                "started from trained weights, whose first updates a fresh critic would steer)")
 
 
 def per_robot_gae(rewards, values, dones, robot_mask, gamma: float, lam: float):
@@ -157,12 +159,15 @@ class PPO:
         self.policy, self.critic, self.config = policy, critic, config or PPOConfig()
         self.policy_opt = torch.optim.Adam(policy.parameters(), lr=self.config.lr_policy)
         self.critic_opt = torch.optim.Adam(critic.parameters(), lr=self.config.lr_critic)
+        self.updates = 0  # update() calls so far (the critic warm-up counts them)
 
     def state_dict(self) -> dict:
         return {"policy": self.policy.state_dict(), "critic": self.critic.state_dict(),
-                "policy_opt": self.policy_opt.state_dict(), "critic_opt": self.critic_opt.state_dict()}
+                "policy_opt": self.policy_opt.state_dict(), "critic_opt": self.critic_opt.state_dict(),
+                "updates": self.updates}
 
     def load_state_dict(self, state: dict) -> None:
+        self.updates = int(state.get("updates", 0))
         self.policy.load_state_dict(state["policy"])
         self.critic.load_state_dict(state["critic"])
         self.policy_opt.load_state_dict(state["policy_opt"])
@@ -200,8 +205,13 @@ class PPO:
         return out
 
     def update(self, rollout: Rollout, generator: torch.Generator) -> dict:
-        """``epochs`` passes of minibatch PPO over the rollout; returns mean losses."""
+        """``epochs`` passes of minibatch PPO over the rollout; returns mean losses.
+
+        During the first ``critic_warmup`` calls only the critic is fitted (the policy loss is still
+        reported).
+        """
         cfg = self.config
+        fit_policy = self.updates >= cfg.critic_warmup
         batch = pad_inputs(rollout.inputs)
         B, N = batch.robot_mask.shape
 
@@ -237,10 +247,12 @@ class PPO:
                 loss.backward()
                 nn.utils.clip_grad_norm_(self.policy.parameters(), cfg.max_grad_norm)
                 nn.utils.clip_grad_norm_(self.critic.parameters(), cfg.max_grad_norm)
-                self.policy_opt.step()
+                if fit_policy:
+                    self.policy_opt.step()
                 self.critic_opt.step()
                 stats["policy_loss"] += policy_loss.item()
                 stats["critic_loss"] += critic_loss.item()
                 stats["entropy"] += entropy.item()
                 n += 1
+        self.updates += 1
         return {k: v / max(n, 1) for k, v in stats.items()}
