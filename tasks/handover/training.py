@@ -40,10 +40,12 @@ from wtfg.tasks.handover.layout import ARMS, MAX_DISPLACEMENT, TABLE_TOP_Z
 from wtfg.learning import TaskTraining
 
 DEMO_EPISODES = 10
-DAGGER_ROUNDS = 4
+DAGGER_ROUNDS = 5
 DAGGER_EPISODES = 4
 FIRST_BETA = 0.5
 """Share of the expert's commands in the first DAgger round's rollouts (the later rounds: none)."""
+CLEAR_LIFT = 0.1
+"""Height of the object above the table [m] from which a lift also moves towards the handover point's x."""
 HOLD_FORCE = 20.0
 """Finger–object contact force [N] from which the giver's grasp is firm enough to lift (≈36 N when held)."""
 _SLOW = ("needs ~5e6 environment steps (paper table tab:handover_rl_settings): about two days at the ~27 "
@@ -111,6 +113,12 @@ class StateExpert(ScriptedExpert):
         phases = (self.state.giver, self.state.receiver)
         tgt_g, tgt_r, _, _ = self.targets(obs)
         self.state.giver, self.state.receiver = phases  # targets() may advance them; the state decides
+        obj = obs["object_pos"]
+        if phases[0] in ("lift", "sideways") and obj[2] > TABLE_TOP_Z + CLEAR_LIFT:
+            # Clear of the table: rise and move sideways together (the carry target of both phases), so
+            # a carried object that sags or overshoots the handover point is brought back on both axes.
+            off = obs["grasp_points"][0] - obj
+            tgt_g = np.array([self.handover_point()[0] + off[0], obs["ee_pos"][0][1], CARRY_Z + off[2]])
         ee = obs["ee_pos"]
         d = [np.clip(self.gain * (t - e) / MAX_DISPLACEMENT, -1, 1) for t, e in zip((tgt_g, tgt_r), ee)]
         return np.stack(d)
