@@ -153,6 +153,24 @@ def test_state_expert_labels_states_the_scripted_expert_never_visits():
     assert (st.state.giver, st.state.receiver) == ("release", "hold") and np.allclose(d, 0)
 
 
+def test_state_expert_corrects_a_sagging_or_overshooting_carry_on_both_axes():
+    scenario = SimpleNamespace(obstacles=(WALL,))
+    st = StateExpert(0)
+    st.reset(scenario, 0)
+    hp = st.handover_point()
+    assert hp[0] > WALL.center[0]  # the object is on the +x side of the wall: the +x handover point
+    # Carried past the handover point and sagged 8 cm below the carry height (the selector's drift):
+    # rise and come back along x together, not only one of them.
+    past = _obs([hp[0] + 0.25, -0.35, CARRY_Z - 0.08], [0.0, 0.3, 1.0], [hp[0] + 0.25, -0.30, CARRY_Z - 0.08],
+                grasping=(1, 0))
+    d = st.commands(past)
+    assert st.state.giver == "lift" and d[0][2] > 0.9 and d[0][0] < -0.9 and abs(d[0][1]) < 1e-9
+    # Just off the table the lift stays straight up (moving sideways there drags the object along it).
+    low = _obs([0.05, -0.35, 0.86], [0.0, 0.3, 1.0], [0.05, -0.30, 0.86], grasping=(1, 0))
+    d = st.commands(low)
+    assert st.state.giver == "lift" and d[0][2] == 1.0 and np.allclose(d[0][:2], 0.0)
+
+
 @pytest.fixture(scope="module")
 def env():
     pytest.importorskip("robosuite")

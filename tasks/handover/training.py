@@ -6,9 +6,10 @@ then on the states the selector itself reaches:
 
 1. ``DEMO_EPISODES`` episodes driven by the :class:`StateExpert` (seeds ``1000·seed + i``);
 2. ``DAGGER_ROUNDS`` rounds of ``DAGGER_EPISODES`` episodes driven by the current selector (at
-   each step the expert's command replaces the selector's with probability ``β``: 0.5 in the
-   first round, 0 after), every visited state labelled by the expert; the selector is refitted on
-   all rows after each round.
+   each step the expert's command replaces the selector's with probability ``β = FIRST_BETA**k``
+   in round ``k``: 0.5, 0.25, 0.125, …, so the selector's own states in the later phases are
+   reached and labelled too), every visited state labelled by the expert; the selector is refitted
+   on all rows after each round.
 
 The paper's LD trains offline on demonstrations only (:func:`train_dagger` with ``rounds=0``);
 offline, the selector drifts into states the expert never visited (it lifts the object far too high, carries
@@ -40,10 +41,10 @@ from wtfg.tasks.handover.layout import ARMS, MAX_DISPLACEMENT, TABLE_TOP_Z
 from wtfg.learning import TaskTraining
 
 DEMO_EPISODES = 10
-DAGGER_ROUNDS = 5
+DAGGER_ROUNDS = 8
 DAGGER_EPISODES = 4
 FIRST_BETA = 0.5
-"""Share of the expert's commands in the first DAgger round's rollouts (the later rounds: none)."""
+"""Share of the expert's commands in the first DAgger round's rollouts; round ``k`` uses ``FIRST_BETA**k``."""
 CLEAR_LIFT = 0.1
 """Height of the object above the table [m] from which a lift also moves towards the handover point's x."""
 HOLD_FORCE = 20.0
@@ -273,7 +274,7 @@ def train_dagger(out, seed: int = 0, progress: bool = False, *, demos: int = DEM
                         "rows": int(len(rows["labels"]))})
         model, last = fit_ld(_as_tensors(rows), seed, epochs, lr)
         for k in range(1, rounds + 1):
-            beta = FIRST_BETA if k == 1 else 0.0
+            beta = FIRST_BETA ** k
             start = base + demos + (k - 1) * episodes
             if progress:
                 print(f"handover ld: DAgger round {k}, beta {beta:.3f}", flush=True)
