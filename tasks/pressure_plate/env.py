@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 from pettingzoo import ParallelEnv
 from wtfg.tasks.pressure_plate.layout import HIGH, LOW, Layout, on_right, sample_layout
-from wtfg.tasks.pressure_plate.stage import UNLIMITED, StageMachine, StepFacts, pressing, team_reward
+from wtfg.tasks.pressure_plate.stage import STAGES, UNLIMITED, StageMachine, StepFacts, pressing, team_reward
 from wtfg.tasks.search.grid import GridSpec, grid_reading, occupancy_of
 from wtfg.tasks.search.lidar import Lidar
 from wtfg.tasks.search.world import Arena, PlanarWorld
@@ -161,7 +161,7 @@ class PressurePlateEnv(ParallelEnv):
         w.add_flyer(QUADROTOR, self.layout.quadrotor)
         self.steps = 0
         self.stages.reset()
-        self.held = [0] * 3  # steps of each stage that paid the holding reward
+        self.held = [0] * STAGES  # steps of each stage (0, 1, 2) with the stage's plate pressed
         self.reached = np.zeros(c.robots, dtype=bool)
         self.charted = np.full(self.spec.cells, 0.5)
         self._static_occupancy = occupancy_of(
@@ -192,9 +192,8 @@ class PressurePlateEnv(ParallelEnv):
         newly = facts.at_goal & ~self.reached
         self.reached |= facts.at_goal
         self.stages.update(facts, self.steps)
-        held = self.held[stage] if stage < 3 else 0
-        reward = team_reward(stage, facts, int(newly.sum()), c.hold_steps, held)
-        if stage < 3 and pressing(stage, facts.on_left, facts.on_right_plate):
+        reward = team_reward(stage, facts, int(newly.sum()), c.hold_steps, self.held[stage])
+        if pressing(stage, facts.on_left, facts.on_right_plate):
             self.held[stage] += 1
         self._sense()
         done = bool(facts.at_goal.all())
