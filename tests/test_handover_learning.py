@@ -221,7 +221,7 @@ def test_collected_rows_train_a_selector_that_beats_uniform(env, tmp_path):
 
 @pytest.mark.slow
 def test_shipped_selector_completes_held_out_handovers(tmp_path):
-    """Seeds 100-102, none used in training (0-25): measured 2/3 (4/10 on seeds 100-109; the selector
+    """Seeds 100-102, none used in training (0-41): measured 1/3 (10/20 on seeds 100-119; the selector
     trained offline on the scripted expert's demonstrations completed none)."""
     from wtfg.tasks.handover.env import EnvConfig
     from wtfg.tasks.handover.experiment import RunConfig, run_handover

@@ -23,6 +23,22 @@ where the expert would hold still at a grasp point while the controller's grippe
 (the graph's in-reach estimate, from fixed grasp offsets, lags an object turned in the hand), the
 label closes in along the reach path instead, which would otherwise wait there forever.
 
+Once the object is 10 cm clear of the table (:data:`CLEAR_LIFT`), the state-read expert's "lift"
+and "sideways" both aim at the carry target (the handover point's x at carry height), so a carried
+object that sags below the carry height or overshoots the handover point is labelled back on both
+axes (labelled "lift" only, it used to be carried on past the handover point to the arm's reach).
+
+The shipped selector (``models/ld.pt``, its record ``models/ld.json``) is
+``wtfg train handover --method ld --seed 0``: 10 demonstrations (10/10 succeed) + 8 rounds of 4
+(successes per round 3, 4, 4, 3, 2, 1, 0, 0 of 4 as β falls from 0.5 to 0.004), 22 540 rows,
+about 11 min on 2 cores. On the held-out seeds 100-119
+(``wtfg run handover --policy ld --episodes 20 --seed 100``) it completes 10/20 handovers; the
+previous selector (4 rounds, β 0.5 then 0, lift labelled straight up only) completed 7/20 on the
+same seeds, and one trained with the carry correction but the old β schedule (5 rounds) 4/20. All ten
+failures grasp the object and stall with the receiver still 9-31 cm from its grasp point (the
+object does not reach the handover point within the 500 steps); in the later DAgger rounds the same happens
+to the selector's own rollouts (expert phase ``lift``, ``sideways`` or ``approach`` at the end).
+
 The paper's RL selector and the end-to-end baselines take 5·10⁶ environment steps (table
 ``tab:handover_rl_settings``); at about 27 closed-loop steps/s on 2 cores that is two days, so they
 are not offered here.
