@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Regenerates results/: the evaluation tables, panels b–e and the training curves of panel c.
 #
-#   bash results/reproduce.sh            # the grid of results/README.md (about 3 h on a loaded 2-core machine)
+#   bash results/reproduce.sh            # the grid of results/README.md (about 4 h on a 2-core machine)
 #   FULL=1 bash results/reproduce.sh     # the paper's protocol: 5 seeds × 100 episodes, every method
 #
 # Every command resumes where it stopped when run again. Output goes to runs/results (tables,
@@ -11,8 +11,10 @@ OUT=${OUT:-runs/results}
 if [[ "${FULL:-0}" == 1 ]]; then
   SEARCH=(--seeds 5 --episodes 100); PLATE=("${SEARCH[@]}"); HANDOVER=("${SEARCH[@]}")
 else
-  SEARCH=(--seeds 5 --episodes 4 --sweep-episodes 1 --sweep-methods aicon,tsp-optimum,rl)
-  PLATE=(--seeds 5 --episodes 2 --sweep-episodes 1 --sweep-methods ld,expert)
+  SEARCH=(--methods ld,rl,aicon,tsp-optimum,max-grad,mlp,rnn,mamba,transformer --seeds 5 --episodes 20
+          --sweep-methods aicon,tsp-optimum,rl --sweep-episodes 1)
+  PLATE=(--methods ld,rl,aicon,knn,expert,mlp,rnn,mamba,transformer --seeds 5 --episodes 10
+         --sweep-methods ld,rl,expert --sweep-episodes 1)
   HANDOVER=(--seeds 5 --episodes 2 --sweep-episodes 1 --sweep-methods ld)
 fi
 
@@ -29,15 +31,14 @@ for m in mlp rnn mamba transformer; do
 done
 wtfg train handover --method ld --seed 0 --out "$OUT/train/handover/ld"
 
-# Q1 at the grid (5 seeds x 20 episodes; the pressure plate 5 x 10), in distribution only
-wtfg eval search --methods ld,rl,aicon,tsp-optimum,max-grad,mlp,rnn,mamba,transformer --seeds 5 --episodes 20 \
-  --no-sweeps --out "$OUT/q1/search"
-wtfg eval pressure-plate --methods ld,rl,aicon,knn,mlp,rnn,mamba,transformer --seeds 5 --episodes 10 \
-  --no-sweeps --out "$OUT/q1/pressure-plate"
-
 # panels b, d, e
 wtfg eval search "${SEARCH[@]}" --out "$OUT/search"
 wtfg eval pressure-plate "${PLATE[@]}" --out "$OUT/pressure-plate"
 wtfg eval handover "${HANDOVER[@]}" --out "$OUT/handover"
 
 wtfg figures "$OUT" --out results
+
+# the rows marked "5 x 4" in results/README.md (outside $OUT, so the figures do not pick them up)
+[[ "${FULL:-0}" == 1 ]] || wtfg eval search --methods tsp-planner,seen-oracle --seeds 5 --episodes 4 --no-sweeps \
+  --out "${OUT}-extra/search"
+
