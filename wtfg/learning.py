@@ -91,11 +91,12 @@ def train_task(task: TaskTraining | str, method: str, *, seed: int = 0, out, ite
     ``critic_warmup``: PPO iterations that fit only the critic first (default: the task's, 0).
     """
     task = task_training(task) if isinstance(task, str) else task
-    if init is not None and (method not in ("rl", "ld") or (method == "ld" and task.ld is not None)):
-        raise ValueError(f"--init starts PPO on the task factor from a trained modulator: it applies to "
-                         f"--method rl{'' if task.ld is not None else ' or ld'}, not {method!r}")
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
+    ppo_on_modulator = method == "rl" or (method == "ld" and task.ld is None)
+    if init is not None and not ppo_on_modulator:
+        raise ValueError(f"--init starts PPO on the task factor from a trained modulator; {task.name} trains "
+                         f"--method {method} otherwise")
     if method in task.unavailable:
         raise ValueError(f"{task.name}: method {method!r} is not available: {task.unavailable[method]}")
     out = Path(out)
@@ -112,7 +113,7 @@ def train_task(task: TaskTraining | str, method: str, *, seed: int = 0, out, ite
     if method == "ld" and task.ld is not None:
         record = task.ld(out, seed, progress)
     else:
-        if method in ("rl", "ld"):
+        if ppo_on_modulator:
             if init is not None:
                 from wtfg.models import load_policy
 
