@@ -58,10 +58,26 @@ def test_an_interrupted_evaluation_resumes_without_redoing_episodes(tmp_path):
     part = tmp_path / "part"
     part.mkdir()
     (part / "episodes.csv").write_text("".join(log[:6]) + log[6][:10])
+    (part / "evaluation.json").write_text((tmp_path / "full" / "evaluation.json").read_text())
     CALLS.clear()
     resumed = evaluate(COUNTING, seeds=2, episodes=2, out=part, backend="serial")
     assert len(CALLS) == len(full) - 5
     assert resumed == full
+
+
+def test_evaluation_episodes_never_replay_a_training_seed(tmp_path):
+    from wtfg.evaluation import ENV_SEED_BASE
+
+    specs = plan(COUNTING, ("a",), seeds=5, episodes=100)
+    trainer = {s * 1_000_003 + k for s in range(10) for k in range(10_000)} | set(range(100_000))
+    assert min(s.env_seed for s in specs) >= ENV_SEED_BASE
+    assert not trainer & {s.env_seed for s in specs}
+    assert max(s.env_seed for s in specs) < 2**32  # a legacy numpy seed still takes it
+    # a folder whose episodes were played on other seeds (no rule recorded) is not resumed
+    evaluate(COUNTING, seeds=1, episodes=1, out=tmp_path / "e", backend="serial")
+    (tmp_path / "e" / "evaluation.json").unlink()
+    with pytest.raises(ValueError, match="other environment seeds"):
+        evaluate(COUNTING, seeds=1, episodes=1, out=tmp_path / "e", backend="serial")
 
 
 def test_the_process_pool_and_ray_give_the_same_table(tmp_path):

@@ -6,7 +6,10 @@ generalisation beyond the training range and Q4 out-of-distribution conditions).
 runs the grid methods × seeds × episodes × (in distribution + sweep values):
 
 * the episode's environment seed depends on (seed, episode) only, so every method and every
-  condition meets the same episodes;
+  condition meets the same episodes; it is ``ENV_SEED_BASE + 100 003·seed + episode``, far from
+  the seeds the trainers play (``1 000 003·seed + k`` from 0), so no evaluation episode replays
+  a training layout. ``evaluation.json`` records the rule, and resuming a folder played under
+  another rule is refused;
 * episodes run in a local process pool (default, all cores), serially, or on a Ray cluster
   (``backend="ray"``); the table is the same whichever runs it;
 * each finished episode is appended to ``episodes.csv`` at once (flushed), so an interrupted
@@ -31,6 +34,8 @@ from pathlib import Path
 
 IN_DISTRIBUTION = "in_distribution"
 KEY = ("task", "method", "seed", "episode", "condition", "value")
+ENV_SEED_BASE, ENV_SEED_STRIDE = 1_000_000_000, 100_003
+"""Evaluation episodes play env seed ``ENV_SEED_BASE + ENV_SEED_STRIDE·seed + episode``."""
 
 # Tasks with an evaluation: name → "module:attribute" of their TaskEvaluation (imported when used).
 TASKS = {"demo": "wtfg.demo_evaluation:EVALUATION", "search": "wtfg.tasks.search.evaluation:EVALUATION",
@@ -51,8 +56,8 @@ class EpisodeSpec:
 
     @property
     def env_seed(self) -> int:
-        """The environment's seed: the same for every method and condition."""
-        return self.seed * 100_003 + self.episode
+        """The environment's seed: the same for every method and condition, never a trainer's."""
+        return ENV_SEED_BASE + self.seed * ENV_SEED_STRIDE + self.episode
 
     def key(self) -> tuple:
         return (self.task, self.method, self.seed, self.episode, self.condition,
@@ -145,7 +150,14 @@ def evaluate(task: TaskEvaluation | str, methods=None, *, seeds: int = 5, episod
     methods = tuple(methods or task.methods)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    log = out / "episodes.csv"
+    log, meta_path = out / "episodes.csv", out / "evaluation.json"
+    meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
+    seeding = {"base": ENV_SEED_BASE, "stride": ENV_SEED_STRIDE}
+    if read_rows(log) and meta.get("env_seeds") != seeding:
+        raise ValueError(f"{log} holds episodes played on other environment seeds (recorded "
+                         f"{meta.get('env_seeds', 'none: an older wtfg')}, now {seeding}); resuming would mix "
+                         "them. Evaluate into a new --out, or delete that folder's episodes.csv")
+    meta_path.write_text(json.dumps({**meta, "task": task.name, "env_seeds": seeding}, indent=2, default=list))
     done = {tuple(r[k] for k in KEY): r for r in read_rows(log)}
     specs = plan(task, methods, seeds, episodes, sweeps=sweeps, values=values, sweep_methods=sweep_methods,
                  sweep_episodes=sweep_episodes)
@@ -169,11 +181,10 @@ def evaluate(task: TaskEvaluation | str, methods=None, *, seeds: int = 5, episod
     timing = {"episodes_run": len(todo), "wall_s": round(time.perf_counter() - t0, 3), "backend": backend,
               "workers": workers, "seconds_per_episode": round((time.perf_counter() - t0) / len(todo), 3) if todo
               else None}
-    meta_path = out / "evaluation.json"
-    if not todo and meta_path.exists():  # nothing ran: keep the timing of the run that did the work
-        timing = json.loads(meta_path.read_text()).get("last_run", timing)
-    (out / "evaluation.json").write_text(json.dumps(
-        {"task": task.name, "metric": task.metric, "sweeps": [asdict(s) for s in task.sweeps],
+    if not todo and "last_run" in meta:  # nothing ran: keep the timing of the run that did the work
+        timing = meta["last_run"]
+    meta_path.write_text(json.dumps(
+        {"task": task.name, "metric": task.metric, "env_seeds": seeding, "sweeps": [asdict(s) for s in task.sweeps],
          "last_run": timing}, indent=2, default=list))
     return rows
 
