@@ -309,7 +309,7 @@ def build_parser() -> argparse.ArgumentParser:
         "eval", help="the evaluation protocol: every method on the same seeded episodes, with sweeps",
         description="Runs methods × seeds × episodes, in distribution and over the task's generalisation and "
         "out-of-distribution sweeps, in a process pool (or on Ray). Writes results.csv (one row per episode), "
-        "summary.csv/json (mean and 95 %% CI over seeds); an interrupted run resumes where it stopped.",
+        "summary.csv/json (mean and 95 % CI over seeds); an interrupted run resumes where it stopped.",
     )
     ev.add_argument("task", choices=sorted(TASKS), help="the task")
     ev.add_argument("--methods", default="", help="comma-separated methods (default: all of the task's)")
