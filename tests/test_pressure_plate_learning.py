@@ -190,7 +190,7 @@ def test_the_imitation_loss_is_the_selectors_cross_entropy_plus_the_gain_offset(
     policy = modulator()
     with torch.no_grad():
         h, e = policy.embed(inp)
-        select, gain = policy.head.distributions(h, e, inp.path_mask)
+        select, gain = policy.head.distributions(h, e, inp.path_mask, inp.paths)
         m = valid.float()
         ce = -(select.log_prob(labels) * m).sum() / m.sum()
         offset = ((gain.mean / 20.0) ** 2 * m).sum() / m.sum()

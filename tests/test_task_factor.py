@@ -36,7 +36,7 @@ def _model(head="selector", seed=0):
 
 def _scores(model, inp):
     h, e = model.embed(inp)
-    select, gain = model.head.distributions(h, e, inp.path_mask)
+    select, gain = model.head.distributions(h, e, inp.path_mask, inp.paths)
     return select.logits, gain.mean
 
 

@@ -61,7 +61,7 @@ def imitation_loss(policy: PathModulator, inp: ModulatorInput, labels: torch.Ten
     that the selection loss moves, so without the term nothing would hold its greedy ``Δκ`` near 0.
     """
     h, e = policy.embed(inp)
-    select, gain = policy.head.distributions(h, e, inp.path_mask)
+    select, gain = policy.head.distributions(h, e, inp.path_mask, inp.paths)
     log_prob = select.log_prob(labels.clamp(min=0))
     m = valid.to(log_prob.dtype)
     hits = (select.probs.argmax(-1) == labels) & valid

@@ -123,24 +123,38 @@ class SelectorGainHead(nn.Module):
     """Path selector (categorical over the available paths) and gain ``κ_base + Δκ``.
 
     ``action[..., 0]`` is the path index (as a float), ``action[..., 1]`` the gain offset ``Δκ``.
+    With ``steepest_prior=β0`` each path's logit also gets ``β log ‖∇^p‖`` (``β`` learned, from
+    ``β0``; the path's first two features are its gradient): the untrained selector is then
+    AICON's steepest path, sharpened by ``β``, and learning moves it only where that pays.
     """
 
-    def __init__(self, hidden: int, path_embedding: int, *, kappa_base: float = 100.0, gain: bool = True):
+    def __init__(self, hidden: int, path_embedding: int, *, kappa_base: float = 100.0, gain: bool = True,
+                 steepest_prior: float | None = None):
         super().__init__()
         self.kappa_base, self.has_gain = float(kappa_base), gain
         self.score = mlp([hidden + path_embedding, 64, 1], nn.Tanh)
         self.gain = mlp([hidden, 64, 2], nn.Tanh)
+        if steepest_prior is not None:
+            if not steepest_prior > 0:
+                raise ValueError(f"SelectorGainHead: steepest_prior must be positive, got {steepest_prior}")
+            self.log_beta = nn.Parameter(torch.tensor(math.log(steepest_prior)))
 
-    def distributions(self, h, e, path_mask):
+    def steepness(self, paths: torch.Tensor) -> torch.Tensor:
+        """``β log ‖∇^p‖`` per path from its first two features (the gradient), or 0 without the prior."""
+        if not hasattr(self, "log_beta"):
+            return torch.zeros(paths.shape[:-1], dtype=paths.dtype)
+        return self.log_beta.exp() * paths[..., :2].norm(dim=-1).clamp(min=1e-6).log()
+
+    def distributions(self, h, e, path_mask, paths):
         """``Categorical`` over paths and ``Normal`` over ``Δκ`` per robot."""
         P = e.shape[2]
         joint = torch.cat((h.unsqueeze(2).expand(-1, -1, P, -1), e), dim=-1)
-        logits = self.score(joint).squeeze(-1).masked_fill(~path_mask, NEG)
+        logits = (self.score(joint).squeeze(-1) + self.steepness(paths)).masked_fill(~path_mask, NEG)
         loc, raw = self.gain(h).unbind(-1)
         return Categorical(logits=logits), Normal(loc, nn.functional.softplus(raw) + 1e-4)
 
     def decide(self, h, e, inp: ModulatorInput, *, greedy: bool, generator=None, action=None) -> Decision:
-        select, gain = self.distributions(h, e, inp.path_mask)
+        select, gain = self.distributions(h, e, inp.path_mask, inp.paths)
         if action is None:
             if greedy:
                 index, delta = select.probs.argmax(-1), gain.mean
@@ -204,11 +218,13 @@ class PathModulator(nn.Module):
         action_dim: the action's dimension (admissible head only).
         kappa_base: the task's base gain (selector head).
         gain: learn the gain offset (``False``: the gain is ``kappa_base``).
+        steepest_prior: ``β0`` of :class:`SelectorGainHead`'s steepest-path prior (``None``: the
+            paper's selector, without it).
     """
 
     def __init__(self, robot_features: int, context_features: int, path_features: int, *,
                  head: str = "selector", action_dim: int = 2, kappa_base: float = 100.0, gain: bool = True,
-                 hidden: int = 128, path_embedding: int = 32):
+                 hidden: int = 128, path_embedding: int = 32, steepest_prior: float | None = None):
         super().__init__()
         self.path_encoder = mlp([path_features, path_embedding, path_embedding])
         self.robot_branch = mlp([robot_features + path_embedding, 64, 64])
@@ -217,8 +233,11 @@ class PathModulator(nn.Module):
         self.attention = nn.TransformerEncoderLayer(hidden, nhead=4, dim_feedforward=256, dropout=0.0,
                                                     batch_first=True)
         if head == "selector":
-            self.head = SelectorGainHead(hidden, path_embedding, kappa_base=kappa_base, gain=gain)
+            self.head = SelectorGainHead(hidden, path_embedding, kappa_base=kappa_base, gain=gain,
+                                         steepest_prior=steepest_prior)
         elif head == "admissible":
+            if steepest_prior is not None:
+                raise ValueError("PathModulator: steepest_prior belongs to the selector head, not 'admissible'")
             self.head = AdmissibleHead(hidden, path_embedding, action_dim)
         else:
             raise ValueError(f"PathModulator: head must be 'selector' or 'admissible', got {head!r}")

@@ -29,11 +29,15 @@ from wtfg.modulator import Decision, ModulatorInput, PathModulator
 
 ROBOT_FEATURES, CONTEXT_FEATURES, PATH_FEATURES = 5, 5, 4
 WARMUP = 5
+STEEPEST_PRIOR = 5.0
+"""``β0`` of the selector's steepest-path prior (:class:`wtfg.modulator.SelectorGainHead`)."""
 
 
-def modulator(kappa_base: float = PolicyConfig().ground_gain) -> PathModulator:
+def modulator(kappa_base: float = PolicyConfig().ground_gain, steepest_prior: float | None = STEEPEST_PRIOR
+              ) -> PathModulator:
     """A fresh search modulator (its input sizes are this module's)."""
-    return PathModulator(ROBOT_FEATURES, CONTEXT_FEATURES, PATH_FEATURES, kappa_base=kappa_base)
+    return PathModulator(ROBOT_FEATURES, CONTEXT_FEATURES, PATH_FEATURES, kappa_base=kappa_base,
+                         steepest_prior=steepest_prior)
 
 
 def features(result, names, env: SearchConfig, velocity, step: int, kappa_base: float) -> ModulatorInput:
@@ -46,11 +50,26 @@ def features(result, names, env: SearchConfig, velocity, step: int, kappa_base: 
                            dtype=torch.float32)
     rows, mask = [], []
     for goal, rel in zip(names.goals, names.relatives):
-        g = result.paths.goal_total(goal, names.ground_action).numpy() * kappa_base / env.ground_speed
+        g = steepest_of(result, goal, names.ground_action).numpy() * kappa_base / env.ground_speed
         rows.append([*np.clip(g[:2], -10, 10), *b[rel].mean.numpy()])
         mask.append(bool(result.goal_available[goal]))
     paths = torch.tensor([[rows]], dtype=torch.float32)
     return ModulatorInput(robot, context, paths, torch.ones(1, 1, dtype=torch.bool), torch.tensor([[mask]]))
+
+
+def steepest_of(result, goal: str, action: str) -> torch.Tensor:
+    """The gradient of ``goal``'s steepest available path into ``action`` (zeros where none is).
+
+    The per-path view AICON's own rule ranks by (:func:`wtfg.rules.steepest`); ranking by the sum
+    of the goal's paths instead chooses differently (max-grad 0.687 against AICON's 0.702 on seeds
+    100–119).
+    """
+    paths = result.paths.for_action(action)
+    best = None
+    for p, g, ok in zip(paths.paths, paths.gradients, paths.available):
+        if p.goal == goal and bool(ok) and (best is None or float(g.norm()) > float(best.norm())):
+            best = g
+    return torch.zeros(paths.gradients.shape[1], dtype=paths.gradients.dtype) if best is None else best
 
 
 class Modulated(SearchPolicy):
@@ -68,7 +87,7 @@ class Modulated(SearchPolicy):
 
     def __call__(self, frame, result):
         n, c = self.names, self.config
-        drone = self.follow(result, n.map_goal, n.drone_action, c.drone_gain)
+        drone = self.explore(result)
         inp = features(result, n, self.env, self.velocity, self.steps, self.policy.head.kappa_base)
         with torch.no_grad():
             d = self.policy(inp, greedy=True)
@@ -118,8 +137,7 @@ class SearchModulatorEnv:
         frame = self.driver.reset(seed)
         for _ in range(WARMUP):  # the estimates settle while the drone explores; the ground robot waits
             result = self.graph.step(frame.measurements, frame.actions)
-            drone = self.helper.follow(result, self.names.map_goal, self.names.drone_action,
-                                       self.policy_config.drone_gain)
+            drone = self.helper.explore(result)
             frame = self.driver.step({self.names.drone_action: clip_norm(drone, self.config.drone_speed).numpy(),
                                       self.names.ground_action: np.zeros(2)})
         return self._observe(frame)
@@ -136,7 +154,7 @@ class SearchModulatorEnv:
 
     def step(self, decision: Decision):
         n, r = self.names, self.result
-        drone = self.helper.follow(r, n.map_goal, n.drone_action, self.policy_config.drone_gain)
+        drone = self.helper.explore(r)
         k = int(decision.selection[0, 0])
         ground = self.helper.clearance(r)
         if k >= 0 and bool(r.goal_available[n.goals[k]]):

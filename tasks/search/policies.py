@@ -2,7 +2,9 @@
 
 Every policy maps a step of the AICON graph (and the frame it ran on) to one velocity per robot.
 A robot *follows a goal* by descending that goal's gradient into its action (the sum of the
-goal's paths, ``PathGradients.goal_total``), ``v = clip(-w ∇_a g)``, clipped in norm to its speed:
+goal's paths, ``PathGradients.goal_total``), ``v = clip(-w ∇_a g)``, clipped in norm to its speed.
+The quadrotor of every policy but :class:`Aicon` *explores*: it descends the map goal's steepest
+path, AICON's own law restricted to the map goal, so the policies differ in the ground robot only:
 
 * :class:`Aicon` — AICON's base rule (eq. ``aicon_og``): each action follows its steepest path.
 * :class:`MaxGrad` — the quadrotor follows the map goal; the ground robot follows the available
@@ -76,6 +78,21 @@ class SearchPolicy:
             return torch.zeros(2, dtype=torch.float64)
         return -gain * result.paths.goal_total(goal, action)
 
+    def explore(self, result: StepResult) -> torch.Tensor:
+        """The quadrotor's command: ``-w ∇^{p*}`` of the map goal's steepest available path into its action.
+
+        AICON's law for the quadrotor without the target goals' paths. (Following the sum of the map
+        goal's paths instead explores more slowly: max-grad 0.680 against 0.687 efficiency on seeds
+        100–119.)
+        """
+        n = self.names
+        paths = result.paths.for_action(n.drone_action)
+        mine = torch.tensor([p.goal == n.map_goal for p in paths.paths])
+        norms = paths.gradients.norm(dim=1).masked_fill(~(paths.available & mine), -1.0)
+        if len(norms) == 0 or norms.max() < 0:
+            return torch.zeros(2, dtype=torch.float64)
+        return -self.config.drone_gain * paths.gradients[int(norms.argmax())]
+
     def clearance(self, result: StepResult) -> torch.Tensor:
         """The sum of the obstacles' keep-clear commands for the ground robot."""
         v = torch.zeros(2, dtype=torch.float64)
@@ -89,7 +106,7 @@ class SearchPolicy:
 
     def __call__(self, frame: Frame, result: StepResult) -> dict[str, torch.Tensor]:
         n, c = self.names, self.config
-        drone = self.follow(result, n.map_goal, n.drone_action, c.drone_gain)
+        drone = self.explore(result)
         self.choice = self.choose(frame, result)
         ground = torch.zeros(2, dtype=torch.float64)
         if self.choice is not None:
