@@ -210,3 +210,36 @@ def test_search_runs_under_the_evaluation_protocol(tmp_path):
     rows = evaluate(small, ["tsp-optimum"], seeds=1, episodes=1, out=tmp_path, backend="serial")
     assert {r["condition"] for r in rows} == {"in_distribution", "targets"}
     assert all(0 < float(r["efficiency"]) < 1 and float(r["all_found"]) == 1.0 for r in rows)
+
+
+def test_the_quadrotor_explores_along_the_map_goals_steepest_path_and_the_modulator_sees_each_goals():
+    from wtfg.tasks.search.modulated import features, steepest_of
+    from wtfg.tasks.search.policies import PolicyConfig, make_policy
+
+    env = SearchConfig(targets=3, max_steps=60)
+    tr = run_episode("max-grad", 2, env, keep=True)
+    from wtfg.tasks.search.graph import build_search_graph
+
+    names = build_search_graph(env)[1]
+    policy = make_policy("max-grad", names, env)
+    checked = 0
+    for frame, result in zip(tr.frames, tr.results):
+        # independent reference: every path of the map goal into the drone, the largest norm by hand
+        mine = [(float(g.norm()), g) for p, g, ok in zip(result.paths.paths, result.paths.gradients,
+                                                          result.paths.available)
+                if p.goal == names.map_goal and p.action == names.drone_action and ok]
+        want = -PolicyConfig().drone_gain * max(mine, key=lambda t: t[0])[1] if mine else torch.zeros(2)
+        assert torch.allclose(policy.explore(result), want.to(torch.float64))
+        for goal in names.goals:
+            theirs = [g for p, g, ok in zip(result.paths.paths, result.paths.gradients, result.paths.available)
+                      if p.goal == goal and p.action == names.ground_action and ok]
+            best = max(theirs, key=lambda g: float(g.norm())) if theirs else torch.zeros(2, dtype=torch.float64)
+            assert torch.equal(steepest_of(result, goal, names.ground_action), best)
+            checked += bool(theirs)
+    assert checked > 10
+    # the features' gradient columns are those steepest paths, scaled by kappa_base / speed
+    result = tr.results[-2]
+    inp = features(result, names, env, np.zeros(2), 0, 100.0)
+    for k, goal in enumerate(names.goals):
+        g = steepest_of(result, goal, names.ground_action).numpy() * 100.0 / env.ground_speed
+        assert np.allclose(inp.paths[0, 0, k, :2].numpy(), np.clip(g[:2], -10, 10), atol=1e-5)

@@ -78,6 +78,30 @@ def test_inactive_robot_slots_and_unavailable_paths_change_nothing():
     assert (d.selection[0, :3] < 4).all()  # the unavailable path is never chosen
 
 
+def test_the_steepest_prior_makes_the_untrained_selector_aicon_and_stays_invariant():
+    inp = _input(B=4, N=3, P=5, seed=3)
+    inp.path_mask[0, 0, 2] = False
+    torch.manual_seed(0)
+    model = PathModulator(5, 6, 2, steepest_prior=1000.0).eval()
+    d = model(inp, greedy=True)
+    norms = inp.paths[..., :2].norm(dim=-1).masked_fill(~inp.path_mask, -1.0)
+    assert torch.equal(d.selection, norms.argmax(-1))  # the steepest available path, exhaustively
+    # the prior is a logit term: robots and paths still permute, and without it nothing changes
+    perm = torch.tensor([4, 2, 0, 1, 3])
+    permuted = ModulatorInput(inp.robots, inp.context, inp.paths[:, :, perm], inp.robot_mask, inp.path_mask[:, :, perm])
+    assert torch.allclose(_scores(model, inp)[0][..., perm], _scores(model, permuted)[0], atol=1e-4)
+    torch.manual_seed(0)
+    plain = PathModulator(5, 6, 2).eval()
+    torch.manual_seed(0)
+    weak = PathModulator(5, 6, 2, steepest_prior=1e-9).eval()
+    assert torch.allclose(_scores(plain, inp)[0], _scores(weak, inp)[0], atol=1e-5)
+    assert "head.log_beta" in weak.state_dict() and "head.log_beta" not in plain.state_dict()
+    with pytest.raises(ValueError, match="positive"):
+        PathModulator(5, 6, 2, steepest_prior=0.0)
+    with pytest.raises(ValueError, match="selector head"):
+        PathModulator(5, 6, 2, head="admissible", steepest_prior=1.0)
+
+
 def test_masked_paths_are_never_sampled():
     model, inp = _model(), _input(B=64, N=2, P=4)
     inp.path_mask[:, :, 1:3] = False
