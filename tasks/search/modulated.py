@@ -2,15 +2,21 @@
 
 The ground robot is the modulated robot: per step the modulator chooses which target goal it
 follows and with what gain, ``v = clip(−κ ∇_a g_choice)`` (plus the obstacles' keep-clear
-commands); the quadrotor keeps following its map goal. Its inputs (appendix B.1, in the
+commands); the quadrotor explores along the map goal's steepest path
+(:meth:`~wtfg.tasks.search.policies.SearchPolicy.explore`). Its inputs (appendix B.1, in the
 count-invariant form of :class:`wtfg.modulator.PathModulator`):
 
 * robot: identifier, the ground robot's own position estimate, its last velocity;
 * context: the drone's position estimate, the mean cell entropy of the map, the sensor-noise
   scalar the quadrotor observes, the fraction of the step budget used;
-* one entry per target goal: the first two components of its gradient into the ground robot's
-  velocity (scaled by ``κ_base``, so 1 means "saturates the speed"), and the robot-frame
-  estimate of the target; available while the goal is (seen by the drone, not collected).
+* one entry per target goal: the first two components of the gradient of its steepest path
+  into the ground robot's velocity (:func:`steepest_of`; scaled by ``κ_base``, so 1 means
+  "saturates the speed", clipped to ±10), and the robot-frame estimate of the target; available
+  while the goal is (seen by the drone, not collected).
+
+The selector adds ``β log ‖∇^p‖`` to each target's logit (:data:`STEEPEST_PRIOR`, ``β`` learned):
+a structural prior beyond appendix B.1 that makes the untrained modulator AICON's steepest
+choice. ``modulator(steepest_prior=None)`` is the paper's selector without it.
 
 :class:`SearchModulatorEnv` is the task as :class:`wtfg.ppo.ModulatorEnv` (rewards from the
 env, the TSP expert as ``expert()``, a 5-step AICON warm-up, the number of targets drawn from
@@ -30,7 +36,9 @@ from wtfg.modulator import Decision, ModulatorInput, PathModulator
 ROBOT_FEATURES, CONTEXT_FEATURES, PATH_FEATURES = 5, 5, 4
 WARMUP = 5
 STEEPEST_PRIOR = 5.0
-"""``β0`` of the selector's steepest-path prior (:class:`wtfg.modulator.SelectorGainHead`)."""
+"""``β0`` of the selector's steepest-path prior (:class:`wtfg.modulator.SelectorGainHead`): a
+gradient twice another's gets ``5 log 2 ≈ 3.5`` more logit. 5 and 50 gave the same greedy
+efficiency untrained (0.693 on seeds 100–119)."""
 
 
 def modulator(kappa_base: float = PolicyConfig().ground_gain, steepest_prior: float | None = STEEPEST_PRIOR

@@ -1,17 +1,19 @@
 """The search task for ``wtfg train search`` (registered in :data:`wtfg.learning.TRAINABLE`).
 
+The search modulator carries the steepest-path prior (:data:`~wtfg.tasks.search.modulated.STEEPEST_PRIOR`):
+its selector's logits add ``β log ‖∇^p‖``, so before any learning it follows AICON's choice
+(0.693 efficiency on seeds 100–119, AICON 0.702), and training changes the choice where that pays.
+
 * ``rl``: PPO on :class:`~wtfg.tasks.search.modulated.SearchModulatorEnv` (2–5 targets per
-  episode) with the search modulator. From fresh weights (the paper's RL; ``wtfg train search
-  --method rl``, 10 iterations, 9k team steps) it reached 0.621 efficiency against AICON's 0.690.
-  The shipped ``models/rl.pt`` is PPO started from the LD modulator (``--init
-  tasks/search/models/ld.pt --iterations 12``: 10.4k team steps, 14 min under load), RL
-  fine-tuning from demonstrations: 0.684 against LD's 0.666 and AICON's 0.702 on seeds 100–119;
+  episode) from fresh weights, the paper's RL. The shipped ``models/rl.pt`` is ``wtfg train
+  search --method rl --seed 0 --iterations 12`` (10 274 team steps, 9 min under load): 0.697 on
+  seeds 100–119. Without the prior, 30 iterations (26k steps) reached only 0.648; started from
+  the LD model (``--init tasks/search/models/ld.pt``) the same 12 iterations give 0.686;
 * ``ld``: DAgger (:func:`wtfg.dagger.train_dagger`) on the same env with the TSP expert as the
-  oracle: the modulator imitates the expert's target on its own states. The paper's LD adds the
-  oracle as a bonus to PPO's reward instead (:class:`wtfg.supervised.ExpertBonus`); with this
-  budget the bonus-trained modulator stayed below AICON (0.661 against 0.690 efficiency). More
-  DAgger rounds did not help: 16 rounds (6.4k steps) gave 0.605 on seeds 100–119, where the
-  shipped 8-round model gives 0.666;
+  oracle: the modulator imitates the expert's target on its own states (8 rounds, 3 130 steps,
+  76 s): 0.681 on seeds 100–119 (0.666 without the prior). The paper's LD adds the oracle as a
+  bonus to PPO's reward instead (:class:`wtfg.supervised.ExpertBonus`); with this budget the
+  bonus-trained modulator stayed below AICON (0.661 against 0.690 efficiency);
 * end-to-end baselines: :class:`SearchDirectEnv`, both robots' flat observations concatenated
   (the charted and target grids, positions, velocities, LiDAR, sensor noise) in, both
   velocities out (a 4-vector in units of each robot's speed), the env's own rewards.
