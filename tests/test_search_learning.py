@@ -48,3 +48,9 @@ def test_a_trained_model_runs_as_a_search_policy(tmp_path):
     with pytest.raises(ValueError, match="not a search task-factor model"):
         run_episode("rl", 3, SearchConfig(targets=2, max_steps=5),
                     policy=PolicyConfig(checkpoint=str(tmp_path / "other.pt")))
+    # a model saved without the steepest-path prior does not load silently into one that has it
+    save_checkpoint(tmp_path / "plain.pt", {"task": "search", "method": "rl", "spec": {"kind": "modulator"},
+                                            "state_dict": modulator(steepest_prior=None).state_dict()})
+    with pytest.raises(ValueError, match="another architecture.*log_beta"):
+        run_episode("rl", 3, SearchConfig(targets=2, max_steps=5),
+                    policy=PolicyConfig(checkpoint=str(tmp_path / "plain.pt")))

@@ -29,7 +29,12 @@ def load_policy(factory, task: str, method: str, checkpoint: str | Path | None =
         raise ValueError(f"{path} holds a {state.get('task')!r} {state.get('method')!r} model, "
                          f"not a {task} task-factor model")
     policy = factory()
-    policy.load_state_dict(state["state_dict"])
+    try:
+        policy.load_state_dict(state["state_dict"])
+    except RuntimeError as e:
+        raise ValueError(f"{path} was saved by a {task} task factor of another architecture than this "
+                         f"wtfg's ({str(e).splitlines()[1].strip() if len(str(e).splitlines()) > 1 else e}); "
+                         f"retrain it with `wtfg train {task} --method {method}`") from None
     return policy.eval()
 
 
