@@ -19,10 +19,11 @@ else
 fi
 
 # panel c: training curves (the shipped models in tasks/*/models were trained with these commands)
-# rl: PPO started from the shipped LD modulator (RL fine-tuning from demonstrations); without
-# --init it starts from fresh weights, the paper's RL, which learned too little here (results/README.md)
+# search rl: PPO from fresh weights (the paper's RL), on the modulator with the steepest-path prior;
+# pressure-plate rl: PPO started from the shipped LD modulator (RL fine-tuning from demonstrations),
+# because from fresh weights it solved nothing here (results/README.md)
 wtfg train search --method ld --seed 0 --out "$OUT/train/search/ld"
-wtfg train search --method rl --seed 0 --iterations 12 --init tasks/search/models/ld.pt --out "$OUT/train/search/rl"
+wtfg train search --method rl --seed 0 --iterations 12 --out "$OUT/train/search/rl"
 wtfg train pressure-plate --method ld --seed 0 --out "$OUT/train/pressure-plate/ld"
 wtfg train pressure-plate --method rl --seed 0 --iterations 16 --init tasks/pressure_plate/models/ld.pt \
   --out "$OUT/train/pressure-plate/rl"
