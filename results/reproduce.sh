@@ -39,7 +39,10 @@ wtfg eval handover "${HANDOVER[@]}" --out "$OUT/handover"
 
 wtfg figures "$OUT" --out results
 
-# the rows marked "5 x 4" in results/README.md (outside $OUT, so the figures do not pick them up)
-[[ "${FULL:-0}" == 1 ]] || wtfg eval search --methods tsp-planner,seen-oracle --seeds 5 --episodes 4 --no-sweeps \
-  --out "${OUT}-extra/search"
+# the rows marked "5 x 4" and the handover's LD at 5 x 20 in results/README.md (outside $OUT, so the
+# figures do not pick them up)
+if [[ "${FULL:-0}" != 1 ]]; then
+  wtfg eval search --methods tsp-planner,seen-oracle --seeds 5 --episodes 4 --no-sweeps --out "${OUT}-extra/search"
+  wtfg eval handover --methods ld --seeds 5 --episodes 20 --no-sweeps --out "${OUT}-extra/handover20"
+fi
 
