@@ -35,8 +35,9 @@ about 11 min on 2 cores. On the held-out seeds 100-119
 (``wtfg run handover --policy ld --episodes 20 --seed 100``) it completes 10/20 handovers; the
 previous selector (4 rounds, β 0.5 then 0, lift labelled straight up only) completed 7/20 on the
 same seeds, and one trained with the carry correction but the old β schedule (5 rounds) 4/20.
-In the evaluation grid's in-distribution cell (``wtfg eval handover --methods ld --seeds 5
---episodes 2 --no-sweeps``) it completes 7/10 (the previous selector: 2/10). All ten
+In the evaluation grid (``wtfg eval handover --methods ld --seeds 5 --episodes 20 --no-sweeps``,
+on the evaluation's disjoint seeds) it completes 53/100, 4/10 in its first 2 episodes per seed
+(on the overlapping seeds used before, 7/10; the previous selector 2/10). All ten
 failures grasp the object and stall with the receiver still 9-31 cm from its grasp point (the
 object does not reach the handover point within the 500 steps); in the later DAgger rounds the same happens
 to the selector's own rollouts (expert phase ``lift``, ``sideways`` or ``approach`` at the end).
