@@ -93,3 +93,14 @@ def test_the_demo_modulator_env_exposes_both_paths_and_an_expert():
         d = task_training("demo").modulator()(inp)
         inp, reward, done, _ = env.step(d)
     assert inp.paths.abs().max() > 0 and reward.shape == (1,)
+
+
+def test_policy_lr_reaches_the_actors_optimiser_and_is_checked(tmp_path):
+    out = tmp_path / "slow"
+    assert main(["train", "demo", "--method", "rl", "--iterations", "1", "--frames-per-batch", "40",
+                 "--policy-lr", "1e-5", "--out", str(out), "--quiet"]) == 0
+    assert json.loads((out / "training.json").read_text())["ppo"]["lr_policy"] == 1e-5
+    opt = load_checkpoint(out / "checkpoint.pt")["ppo"]["policy_opt"]
+    assert [g["lr"] for g in opt["param_groups"]] == [1e-5]
+    with pytest.raises(ValueError, match="--policy-lr must be positive"):
+        train_task("demo", "rl", out=tmp_path / "bad", iterations=1, frames_per_batch=40, policy_lr=0.0)

@@ -161,7 +161,7 @@ def _train(args) -> int:
     try:
         r = train_task(args.task, args.method, seed=args.seed, out=out, iterations=args.iterations,
                        frames_per_batch=args.frames_per_batch, progress=not args.quiet, init=args.init,
-                       critic_warmup=args.critic_warmup)
+                       critic_warmup=args.critic_warmup, policy_lr=args.policy_lr)
     except (ValueError, FileNotFoundError) as err:
         print(f"wtfg train: {err}", file=sys.stderr)
         return 2
@@ -349,6 +349,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "task's LD model: RL fine-tuning from demonstrations; the paper's RL starts fresh)")
     tr.add_argument("--critic-warmup", type=int, default=None, metavar="N",
                     help="first N PPO iterations fit only the critic (useful with --init; default: 0)")
+    tr.add_argument("--policy-lr", type=float, default=None, metavar="LR",
+                    help="the PPO actor's learning rate (default: the task's, 3e-4; smaller keeps an --init "
+                    "model closer to where it started)")
     tr.add_argument("--quiet", action="store_true", help="no progress bar")
     tr.set_defaults(func=_train)
 

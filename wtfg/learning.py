@@ -83,12 +83,13 @@ def task_training(name: str) -> TaskTraining:
 
 def train_task(task: TaskTraining | str, method: str, *, seed: int = 0, out, iterations: int | None = None,
                frames_per_batch: int | None = None, progress: bool = False, init=None,
-               critic_warmup: int | None = None) -> dict:
+               critic_warmup: int | None = None, policy_lr: float | None = None) -> dict:
     """Train ``method`` on ``task`` into ``out`` (resuming a run found there); returns the training record.
 
     ``init``: a task-factor ``model.pt`` of this task whose weights PPO starts from (``rl``, or
     ``ld`` trained by PPO with the bonus); a resumed run takes its weights from its checkpoint.
     ``critic_warmup``: PPO iterations that fit only the critic first (default: the task's, 0).
+    ``policy_lr``: the actor's Adam step size (default: the task's, table ``tab:hyperparams``).
     """
     task = task_training(task) if isinstance(task, str) else task
     if method not in METHODS:
@@ -108,6 +109,10 @@ def train_task(task: TaskTraining | str, method: str, *, seed: int = 0, out, ite
         if critic_warmup < 0:
             raise ValueError(f"--critic-warmup must be >= 0 iterations, got {critic_warmup}")
         config = replace(config, critic_warmup=critic_warmup)
+    if policy_lr is not None:
+        if not policy_lr > 0:
+            raise ValueError(f"--policy-lr must be positive, got {policy_lr}")
+        config = replace(config, lr_policy=policy_lr)
     t0 = time.perf_counter()
     curve: list[dict] = []
     if method == "ld" and task.ld is not None:
