@@ -213,8 +213,10 @@ def test_search_runs_under_the_evaluation_protocol(tmp_path):
 
 
 def test_the_quadrotor_explores_along_the_map_goals_steepest_path_and_the_modulator_sees_each_goals():
-    from wtfg.tasks.search.modulated import features, steepest_of
+    from wtfg.tasks.search.modulated import features
     from wtfg.tasks.search.policies import PolicyConfig, make_policy
+
+    from wtfg.rules import steepest_step
 
     env = SearchConfig(targets=3, max_steps=60)
     tr = run_episode("max-grad", 2, env, keep=True)
@@ -223,7 +225,7 @@ def test_the_quadrotor_explores_along_the_map_goals_steepest_path_and_the_modula
     names = build_search_graph(env)[1]
     policy = make_policy("max-grad", names, env)
     checked = 0
-    for frame, result in zip(tr.frames, tr.results):
+    for result in tr.results:
         # independent reference: every path of the map goal into the drone, the largest norm by hand
         mine = [(float(g.norm()), g) for p, g, ok in zip(result.paths.paths, result.paths.gradients,
                                                           result.paths.available)
@@ -234,12 +236,12 @@ def test_the_quadrotor_explores_along_the_map_goals_steepest_path_and_the_modula
             theirs = [g for p, g, ok in zip(result.paths.paths, result.paths.gradients, result.paths.available)
                       if p.goal == goal and p.action == names.ground_action and ok]
             best = max(theirs, key=lambda g: float(g.norm())) if theirs else torch.zeros(2, dtype=torch.float64)
-            assert torch.equal(steepest_of(result, goal, names.ground_action), best)
+            assert torch.equal(steepest_step(result.paths.for_action(names.ground_action), goal=goal), best)
             checked += bool(theirs)
     assert checked > 10
     # the features' gradient columns are those steepest paths, scaled by kappa_base / speed
     result = tr.results[-2]
     inp = features(result, names, env, np.zeros(2), 0, 100.0)
     for k, goal in enumerate(names.goals):
-        g = steepest_of(result, goal, names.ground_action).numpy() * 100.0 / env.ground_speed
+        g = steepest_step(result.paths.for_action(names.ground_action), goal=goal).numpy() * 100.0 / env.ground_speed
         assert np.allclose(inp.paths[0, 0, k, :2].numpy(), np.clip(g[:2], -10, 10), atol=1e-5)

@@ -19,17 +19,20 @@ import torch
 from wtfg.paths import ActionPaths
 
 
-def steepest(paths: ActionPaths) -> int | None:
-    """Index of the available path with the largest gradient norm (``None`` if none is)."""
-    norms = paths.gradients.norm(dim=1).masked_fill(~paths.available, -1.0)
+def steepest(paths: ActionPaths, goal: str | None = None) -> int | None:
+    """Index of the available path (of ``goal``'s, if given) with the largest gradient norm (``None`` if none is)."""
+    ok = paths.available
+    if goal is not None:
+        ok = ok & torch.tensor([p.goal == goal for p in paths.paths], dtype=torch.bool)
+    norms = paths.gradients.norm(dim=1).masked_fill(~ok, -1.0)
     if len(norms) == 0 or norms.max() < 0:
         return None
     return int(norms.argmax())
 
 
-def steepest_step(paths: ActionPaths, gain: float = 1.0) -> torch.Tensor:
-    """``Δ = w ∇^{p*}`` (zero when no path is available). Returns ``(d_a,)``."""
-    i = steepest(paths)
+def steepest_step(paths: ActionPaths, gain: float = 1.0, goal: str | None = None) -> torch.Tensor:
+    """``Δ = w ∇^{p*}`` over all paths or ``goal``'s (zero when none is available). Returns ``(d_a,)``."""
+    i = steepest(paths, goal)
     if i is None:
         return torch.zeros(paths.gradients.shape[1], dtype=paths.gradients.dtype)
     return gain * paths.gradients[i]

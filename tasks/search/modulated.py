@@ -10,7 +10,7 @@ count-invariant form of :class:`wtfg.modulator.PathModulator`):
 * context: the drone's position estimate, the mean cell entropy of the map, the sensor-noise
   scalar the quadrotor observes, the fraction of the step budget used;
 * one entry per target goal: the first two components of the gradient of its steepest path
-  into the ground robot's velocity (:func:`steepest_of`; scaled by ``κ_base``, so 1 means
+  into the ground robot's velocity (:func:`wtfg.rules.steepest_step`; scaled by ``κ_base``, so 1 means
   "saturates the speed", clipped to ±10), and the robot-frame estimate of the target; available
   while the goal is (seen by the drone, not collected).
 
@@ -32,6 +32,7 @@ from wtfg.tasks.search.graph import GraphConfig, build_search_graph
 from wtfg.tasks.search.policies import PolicyConfig, SearchPolicy, TspExpert, clip_norm
 
 from wtfg.modulator import Decision, ModulatorInput, PathModulator
+from wtfg.rules import steepest_step
 
 ROBOT_FEATURES, CONTEXT_FEATURES, PATH_FEATURES = 5, 5, 4
 WARMUP = 5
@@ -56,28 +57,15 @@ def features(result, names, env: SearchConfig, velocity, step: int, kappa_base: 
     entropy = float(result.goal_costs[names.map_goal]) / max(len(names.occupancy), 1)
     context = torch.tensor([[*b[names.drone].mean.numpy(), entropy, env.sensor_noise * 10, step / env.max_steps]],
                            dtype=torch.float32)
-    rows, mask = [], []
+    rows, mask, ground_paths = [], [], result.paths.for_action(names.ground_action)
     for goal, rel in zip(names.goals, names.relatives):
-        g = steepest_of(result, goal, names.ground_action).numpy() * kappa_base / env.ground_speed
+        # the goal's steepest path, the per-path view AICON ranks by (ranking by the sum of the
+        # goal's paths chooses differently: max-grad 0.686 against AICON's 0.702 on seeds 100–119)
+        g = steepest_step(ground_paths, goal=goal).numpy() * kappa_base / env.ground_speed
         rows.append([*np.clip(g[:2], -10, 10), *b[rel].mean.numpy()])
         mask.append(bool(result.goal_available[goal]))
     paths = torch.tensor([[rows]], dtype=torch.float32)
     return ModulatorInput(robot, context, paths, torch.ones(1, 1, dtype=torch.bool), torch.tensor([[mask]]))
-
-
-def steepest_of(result, goal: str, action: str) -> torch.Tensor:
-    """The gradient of ``goal``'s steepest available path into ``action`` (zeros where none is).
-
-    The per-path view AICON's own rule ranks by (:func:`wtfg.rules.steepest`); ranking by the sum
-    of the goal's paths instead chooses differently (max-grad 0.687 against AICON's 0.702 on seeds
-    100–119).
-    """
-    paths = result.paths.for_action(action)
-    best = None
-    for p, g, ok in zip(paths.paths, paths.gradients, paths.available):
-        if p.goal == goal and bool(ok) and (best is None or float(g.norm()) > float(best.norm())):
-            best = g
-    return torch.zeros(paths.gradients.shape[1], dtype=paths.gradients.dtype) if best is None else best
 
 
 class Modulated(SearchPolicy):
@@ -94,7 +82,7 @@ class Modulated(SearchPolicy):
         self.steps, self.velocity = 0, np.zeros(2)
 
     def __call__(self, frame, result):
-        n, c = self.names, self.config
+        n = self.names
         drone = self.explore(result)
         inp = features(result, n, self.env, self.velocity, self.steps, self.policy.head.kappa_base)
         with torch.no_grad():

@@ -7,8 +7,8 @@ The quadrotor of every policy but :class:`Aicon` *explores*: it descends the map
 path, AICON's own law restricted to the map goal, so the policies differ in the ground robot only:
 
 * :class:`Aicon` — AICON's base rule (eq. ``aicon_og``): each action follows its steepest path.
-* :class:`MaxGrad` — the quadrotor follows the map goal; the ground robot follows the available
-  target goal whose gradient is the largest.
+* :class:`MaxGrad` — the ground robot follows the available target goal whose gradient (the sum
+  of its paths) is the largest.
 * :class:`TspPlanner` — the ground robot follows the first target of the shortest path through
   the targets discovered so far (replanned when that set changes).
 * :class:`TspOptimum` — the shortest path through all targets, known from the start (privileged:
@@ -36,7 +36,7 @@ from wtfg.tasks.search.tsp import shortest_open_path
 from wtfg.config import option
 from wtfg.drivers import Frame
 from wtfg.graph import StepResult
-from wtfg.rules import steepest
+from wtfg.rules import steepest, steepest_step
 
 
 @dataclass(frozen=True)
@@ -82,16 +82,11 @@ class SearchPolicy:
         """The quadrotor's command: ``-w ∇^{p*}`` of the map goal's steepest available path into its action.
 
         AICON's law for the quadrotor without the target goals' paths. (Following the sum of the map
-        goal's paths instead explores more slowly: max-grad 0.680 against 0.687 efficiency on seeds
+        goal's paths instead explores more slowly: max-grad 0.680 against 0.686 efficiency on seeds
         100–119.)
         """
-        n = self.names
-        paths = result.paths.for_action(n.drone_action)
-        mine = torch.tensor([p.goal == n.map_goal for p in paths.paths])
-        norms = paths.gradients.norm(dim=1).masked_fill(~(paths.available & mine), -1.0)
-        if len(norms) == 0 or norms.max() < 0:
-            return torch.zeros(2, dtype=torch.float64)
-        return -self.config.drone_gain * paths.gradients[int(norms.argmax())]
+        paths = result.paths.for_action(self.names.drone_action)
+        return -steepest_step(paths, self.config.drone_gain, goal=self.names.map_goal)
 
     def clearance(self, result: StepResult) -> torch.Tensor:
         """The sum of the obstacles' keep-clear commands for the ground robot."""
