@@ -165,9 +165,10 @@ def test_obstacle_episode_runs_and_keeps_the_robot_out_of_obstacles():
 @pytest.mark.slow
 def test_twenty_episodes_informed_methods_near_the_optimum():
     """20 seeded episodes with 5 targets (the issue's comparison; `wtfg run search --policy P --episodes 20
-    --seed 100 --targets 5`). Seen on 2026-12-14 (mean ± std of the task efficiency, all found in):
-    tsp-optimum 0.781 ± 0.043 (20/20), aicon 0.702 ± 0.094 (20/20), tsp-planner 0.684 ± 0.118 (20/20),
-    max-grad 0.680 ± 0.114 (20/20): the informed methods cluster 0.08-0.10 below the optimum, as in the paper."""
+    --seed 100 --targets 5`). Seen on 2026-12-16, with every quadrotor exploring by AICON's law (mean ± std of
+    the task efficiency, all found in): tsp-optimum 0.781 ± 0.043 (20/20), aicon 0.702 ± 0.094 (20/20),
+    tsp-planner 0.701 ± 0.089 (20/20), max-grad 0.686 ± 0.108 (20/20): the informed methods cluster 0.08-0.10
+    below the optimum, as in the paper."""
     env = SearchConfig(targets=5)
     res = {p: run_search(RunConfig(policy=p, episodes=20, seed=100, log=False, plot=False), env)["aggregate"]
            for p in ("tsp-optimum", "max-grad", "tsp-planner", "aicon")}
