@@ -153,12 +153,13 @@ def evaluate(task: TaskEvaluation | str, methods=None, *, seeds: int = 5, episod
     log, meta_path = out / "episodes.csv", out / "evaluation.json"
     meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
     seeding = {"base": ENV_SEED_BASE, "stride": ENV_SEED_STRIDE}
-    if read_rows(log) and meta.get("env_seeds") != seeding:
+    played = read_rows(log)
+    if played and meta.get("env_seeds") != seeding:
         raise ValueError(f"{log} holds episodes played on other environment seeds (recorded "
                          f"{meta.get('env_seeds', 'none: an older wtfg')}, now {seeding}); resuming would mix "
                          "them. Evaluate into a new --out, or delete that folder's episodes.csv")
     meta_path.write_text(json.dumps({**meta, "task": task.name, "env_seeds": seeding}, indent=2, default=list))
-    done = {tuple(r[k] for k in KEY): r for r in read_rows(log)}
+    done = {tuple(r[k] for k in KEY): r for r in played}
     specs = plan(task, methods, seeds, episodes, sweeps=sweeps, values=values, sweep_methods=sweep_methods,
                  sweep_episodes=sweep_episodes)
     todo = [s for s in specs if tuple(map(str, s.key())) not in done]

@@ -31,9 +31,9 @@ def load_policy(factory, task: str, method: str, checkpoint: str | Path | None =
     policy = factory()
     try:
         policy.load_state_dict(state["state_dict"])
-    except RuntimeError as e:
+    except RuntimeError as e:  # torch's message: a header line, then the missing/unexpected keys
         raise ValueError(f"{path} was saved by a {task} task factor of another architecture than this "
-                         f"wtfg's ({str(e).splitlines()[1].strip() if len(str(e).splitlines()) > 1 else e}); "
+                         f"wtfg's ({str(e).splitlines()[-1].strip()}); "
                          f"retrain it with `wtfg train {task} --method {method}`") from None
     return policy.eval()
 
