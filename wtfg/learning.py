@@ -34,7 +34,7 @@ from wtfg.checkpoint import save_checkpoint
 from wtfg.end_to_end import KINDS, DirectPolicy, DirectPPO
 from wtfg.ppo import PPO, PPOConfig
 from wtfg.supervised import ExpertBonus
-from wtfg.training import train
+from wtfg.training import read_curve, train
 
 METHODS = ("rl", "ld") + KINDS
 
@@ -57,6 +57,8 @@ class TaskTraining:
         ppo: the task's PPO settings (budget per iteration etc.).
         iterations: default PPO iterations per method (key ``"default"`` for the rest).
         ld: the task's own learner from demonstrations, ``(out, seed, progress) → dict``, or None.
+        rl: the task's own RL trainer, ``(out, seed, progress, iterations=, config=) → dict``, or None
+            (PPO on ``modulator`` with per-robot advantages otherwise).
         unavailable: method → why the task does not offer it here.
     """
 
@@ -69,6 +71,7 @@ class TaskTraining:
     ppo: PPOConfig = PPOConfig()
     iterations: dict = field(default_factory=lambda: {"default": 20})
     ld: Callable | None = None
+    rl: Callable | None = None
     bonus: float = 0.3
     unavailable: dict = field(default_factory=dict)
 
@@ -94,7 +97,8 @@ def train_task(task: TaskTraining | str, method: str, *, seed: int = 0, out, ite
     task = task_training(task) if isinstance(task, str) else task
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
-    ppo_on_modulator = method == "rl" or (method == "ld" and task.ld is None)
+    own_rl = method == "rl" and task.rl is not None
+    ppo_on_modulator = (method == "rl" and not own_rl) or (method == "ld" and task.ld is None)
     if init is not None and not ppo_on_modulator:
         raise ValueError(f"--init starts PPO on the task factor from a trained modulator; {task.name} trains "
                          f"--method {method} otherwise")
@@ -117,6 +121,9 @@ def train_task(task: TaskTraining | str, method: str, *, seed: int = 0, out, ite
     curve: list[dict] = []
     if method == "ld" and task.ld is not None:
         record = task.ld(out, seed, progress)
+    elif own_rl:
+        record = task.rl(out, seed, progress, iterations=iterations, config=config)
+        curve = read_curve(out / "curve.csv")
     else:
         if ppo_on_modulator:
             if init is not None:

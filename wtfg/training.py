@@ -40,7 +40,7 @@ def train(ppo: PPO, env: ModulatorEnv, iterations: int, out: str | Path, *, seed
         ppo.load_state_dict(state["ppo"])
         generator.set_state(state["generator"])
         start, episodes, frames = state["iteration"], state["episodes"], state["frames"]
-        curve = [r for r in _read_curve(curve_path) if int(r["iteration"]) <= start]
+        curve = [r for r in read_curve(curve_path) if int(r["iteration"]) <= start]
     t0 = time.perf_counter() - (float(curve[-1]["wall_s"]) if curve else 0.0)
     for it in tqdm(range(start, iterations), desc="PPO", disable=not progress, initial=start, total=iterations):
         seeds = itertools.count(seed * 1_000_003 + episodes)
@@ -49,8 +49,11 @@ def train(ppo: PPO, env: ModulatorEnv, iterations: int, out: str | Path, *, seed
         episodes += len(rollout.episode_returns)
         frames += len(rollout.actions)
         returns = torch.tensor(rollout.episode_returns)
-        curve.append({"iteration": it + 1, "frames": frames, "episodes": episodes,
-                      "mean_return": float(returns.mean()), **stats, "wall_s": time.perf_counter() - t0})
+        row = {"iteration": it + 1, "frames": frames, "episodes": episodes, "mean_return": float(returns.mean()),
+               **stats, "wall_s": time.perf_counter() - t0}
+        if getattr(rollout, "successes", None) is not None:  # tasks with a success flag (the handover)
+            row["success_rate"] = float(sum(rollout.successes)) / max(len(rollout.successes), 1)
+        curve.append(row)
         if (it + 1) % checkpoint_every == 0 or it + 1 == iterations:
             _write_curve(curve_path, curve)
             save_checkpoint(ckpt, {"ppo": ppo.state_dict(), "generator": generator.get_state(),
@@ -61,7 +64,8 @@ def train(ppo: PPO, env: ModulatorEnv, iterations: int, out: str | Path, *, seed
     return curve
 
 
-def _read_curve(path: Path) -> list[dict]:
+def read_curve(path: Path) -> list[dict]:
+    """The rows of a ``curve.csv`` (strings, as written); empty when there is none."""
     if not path.exists():
         return []
     with open(path, newline="") as f:
@@ -71,7 +75,7 @@ def _read_curve(path: Path) -> list[dict]:
 def _write_curve(path: Path, curve: list[dict]) -> None:
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=FIELDS)
+        w = csv.DictWriter(f, fieldnames=FIELDS + tuple(k for k in curve[0] if k not in FIELDS) if curve else FIELDS)
         w.writeheader()
         w.writerows(curve)
     tmp.replace(path)
@@ -84,5 +88,9 @@ def _plot_curve(path: Path, curve: list[dict]) -> None:
     ax = fig.add_subplot()
     ax.plot([float(r["frames"]) for r in curve], [float(r["mean_return"]) for r in curve], "o-")
     ax.set(xlabel="environment steps (team)", ylabel="mean episode return", title="training curve")
+    if curve and "success_rate" in curve[-1]:
+        ax2 = ax.twinx()
+        ax2.plot([float(r["frames"]) for r in curve], [float(r["success_rate"]) for r in curve], "s--", color="C1")
+        ax2.set(ylabel="success rate (sampled episodes)", ylim=(-0.05, 1.05))
     fig.tight_layout()
     fig.savefig(path, dpi=120)

@@ -1,12 +1,13 @@
 """``wtfg run handover`` and ``wtfg demos handover``: seeded episodes, metrics, logs and pictures.
 
 :func:`run_handover` runs episodes of one policy (``aicon``: steepest path; ``expert``: the scripted
-expert) through the handover graph and writes ``summary.json`` (success rate, steps, per-episode
-records, env steps/s, graph step time), one MCAP log per episode (sensors, actions, ground truth,
-beliefs, goal costs, gradient paths and the policy's candidates and choices; Foxglove opens them)
-and a path plot per episode for the first ``plots`` episodes (plus an off-screen snapshot where
-robosuite can render). :func:`record_demos` runs the expert and stores every step's candidate
-directions with the NNLS soft label of the demonstrated direction in ``demos.npz``.
+expert; ``ld``, ``rl``: the learned selectors) through the handover graph and writes
+``summary.json`` (success rate, steps, per-episode records, env steps/s, graph step time), one
+MCAP log per episode (sensors, actions, ground truth, beliefs, goal costs, gradient paths and the
+policy's candidates and choices; Foxglove opens them) and a path plot per episode for the first
+``plots`` episodes (plus an off-screen snapshot where robosuite can render). :func:`record_demos`
+runs the expert and stores every step's candidate directions with the NNLS soft label of the
+demonstrated direction in ``demos.npz``.
 Episode ``i`` uses seed ``seed + i`` (scenario, expert handover point): same seed, same result.
 """
 
@@ -24,7 +25,7 @@ from wtfg.tasks.handover.layout import ARMS
 
 from wtfg.config import option
 
-POLICIES = ("aicon", "expert", "ld")
+POLICIES = ("aicon", "expert", "ld", "rl")
 
 
 @dataclass(frozen=True)
@@ -35,7 +36,7 @@ class RunConfig:
     seed: int = option(0, "seed of the first episode (episode i uses seed + i)")
     log: bool = option(True, "write one MCAP log per episode")
     plots: int = option(3, "draw the path plot (and snapshot, if rendering) of the first this many episodes")
-    checkpoint: str = option("", "model.pt of a trained LD selector for --policy ld (default: the shipped one)")
+    checkpoint: str = option("", "model.pt of a trained selector for --policy ld or rl (default: the shipped one)")
 
 
 def _make_policy(kind: str, driver, checkpoint: str = ""):
@@ -49,6 +50,12 @@ def _make_policy(kind: str, driver, checkpoint: str = ""):
         from wtfg.models import load_policy
 
         return SelectorPolicy(load_policy(selector, "handover", "ld", checkpoint or None))
+    if kind == "rl":
+        from wtfg.tasks.handover.rl import JointSelectorPolicy, joint_selector
+
+        from wtfg.models import load_policy
+
+        return JointSelectorPolicy(load_policy(joint_selector, "handover", "rl", checkpoint or None))
     return AiconPolicy() if kind == "aicon" else ExpertPolicy(driver)
 
 

@@ -56,6 +56,7 @@ import numpy as np
 import torch
 from wtfg.tasks.handover.expert import CARRY_Z, ExpertState, ScriptedExpert
 from wtfg.tasks.handover.layout import ARMS, MAX_DISPLACEMENT, TABLE_TOP_Z
+from wtfg.tasks.handover.rl import HANDOVER_PPO, ITERATIONS, train_rl
 
 from wtfg.learning import TaskTraining
 
@@ -334,5 +335,5 @@ def _ld(out, seed: int, progress: bool) -> dict:
     return train_dagger(out, seed, progress)
 
 
-TRAINING = TaskTraining(name="handover", ld=_ld,
-                        unavailable={m: _SLOW for m in ("rl", "mlp", "rnn", "mamba", "transformer")})
+TRAINING = TaskTraining(name="handover", ld=_ld, rl=train_rl, ppo=HANDOVER_PPO, iterations={"default": ITERATIONS},
+                        unavailable={m: _SLOW for m in ("mlp", "rnn", "mamba", "transformer")})
