@@ -112,7 +112,7 @@ class _ScriptedEpisodes:
         self.masks[:, 1, :3] = False  # some receiver candidates invalid
 
     def play(self, state_dict, seeds, sample_seeds):
-        model = joint_selector()
+        model = joint_selector(None)  # random features: no gradient norms for a prior to read
         model.load_state_dict(state_dict)
         out = []
         for s, z in zip(seeds, sample_seeds):
@@ -122,13 +122,14 @@ class _ScriptedEpisodes:
             a = torch.multinomial(p.reshape(-1, CHOICES), 1, generator=g).view(self.T, 2)
             rewards = (a[:, 0] == self.good).float()
             out.append({"features": self.features, "masks": self.masks, "actions": a, "rewards": rewards,
-                        "terminated": s % 2 == 1, "success": False, "steps": self.T})
+                        "terminated": s % 2 == 1, "success": False, "grasped": True,
+                        "steps": self.T})
         return out
 
 
 def test_joint_ppo_advantages_are_the_textbook_gae_of_each_episode():
     torch.manual_seed(0)
-    ppo = JointPPO(joint_selector(), JointCritic(), HANDOVER_PPO)
+    ppo = JointPPO(joint_selector(None), JointCritic(), HANDOVER_PPO)
     eps = _ScriptedEpisodes()
     batch = ppo.collect(eps, 10, itertools.count(0), torch.Generator().manual_seed(0))
     assert len(batch.actions) == 4 * eps.T  # a group of four episodes fills 10 frames
@@ -158,7 +159,7 @@ def test_joint_ppo_advantages_are_the_textbook_gae_of_each_episode():
 
 def test_joint_ppo_learns_to_prefer_the_rewarded_candidate():
     torch.manual_seed(0)
-    ppo = JointPPO(joint_selector(), JointCritic(), replace(HANDOVER_PPO, lr_policy=3e-3, minibatch=24))
+    ppo = JointPPO(joint_selector(None), JointCritic(), replace(HANDOVER_PPO, lr_policy=3e-3, minibatch=24))
     eps = _ScriptedEpisodes(T=12, good=2)
     g = torch.Generator().manual_seed(0)
     seeds = itertools.count(0)
@@ -217,10 +218,33 @@ def test_training_writes_a_loadable_selector_and_resumes_to_the_same_curve(tmp_p
     straight = train_rl(tmp_path / "b", 0, iterations=2, config=cfg, workers=1, env_config=small)
     assert resumed["iterations"] == straight["iterations"] == 2
     ra, rb = read_curve(tmp_path / "a" / "curve.csv"), read_curve(tmp_path / "b" / "curve.csv")
-    for key in ("frames", "episodes", "mean_return", "policy_loss", "success_rate"):
+    for key in ("frames", "episodes", "mean_return", "policy_loss", "success_rate", "grasp_rate"):
         assert [r[key] for r in ra] == [r[key] for r in rb], key
     model = load_policy(joint_selector, "handover", "rl", tmp_path / "a" / "model.pt")
     other = load_policy(joint_selector, "handover", "rl", tmp_path / "b" / "model.pt")
     for k, v in model.state_dict().items():
         assert torch.equal(v, other.state_dict()[k]), k
     assert (tmp_path / "a" / "curve.png").is_file()
+
+
+def test_steepest_prior_makes_the_untrained_selector_choose_the_steepest_valid_path():
+    from wtfg.tasks.handover.rl import GRADIENT_NORMS, SteepestJointSelector
+
+    from wtfg.modulator import JointSelector
+
+    torch.manual_seed(0)
+    x = torch.randn(64, 2, FEATURES) * 0.1
+    norms = 10.0 ** torch.empty(64, 2, 3).uniform_(-11, -4)
+    x[..., GRADIENT_NORMS] = torch.as_tensor(scaled_log_norm(norms.numpy()), dtype=torch.float32)
+    mask = torch.ones(64, 2, CHOICES, dtype=torch.bool)
+    mask[::3, 0, 0] = False  # the first real path of the giver invalid on some steps
+    model = joint_selector(1e3)
+    assert isinstance(model, SteepestJointSelector)
+    greedy = model(x, mask).probs.argmax(-1)
+    # exhaustive reference: the largest gradient norm among the valid real paths
+    best = norms.masked_fill(~mask[..., :3], -1.0).argmax(-1)
+    assert torch.equal(greedy, best)
+    plain = joint_selector(None)
+    assert type(plain) is JointSelector and not torch.equal(plain(x, mask).probs.argmax(-1), best)
+    with pytest.raises(ValueError, match="positive"):
+        joint_selector(0.0)

@@ -275,10 +275,13 @@ class JointSelector(nn.Module):
         self.arms, self.candidates = arms, candidates
         self.net = mlp([arms * arm_features, width, width, arms * candidates], nn.Tanh)
 
+    def logits(self, features: torch.Tensor) -> torch.Tensor:
+        """``features (B, arms, F)`` → unmasked logits ``(B, arms, K)``."""
+        return self.net(features.flatten(1)).view(-1, self.arms, self.candidates)
+
     def forward(self, features: torch.Tensor, mask: torch.Tensor) -> Categorical:
         """``features (B, arms, F)``, ``mask (B, arms, K)`` → a categorical per arm ``(B, arms)``."""
-        logits = self.net(features.flatten(1)).view(-1, self.arms, self.candidates)
-        return Categorical(logits=masked_logits(logits, mask))
+        return Categorical(logits=masked_logits(self.logits(features), mask))
 
 
 class ArmSelector(nn.Module):

@@ -1,10 +1,11 @@
 """The training loop around :class:`wtfg.ppo.PPO`: curves, checkpoints, resume after an interruption.
 
 ``out/`` receives ``curve.csv`` (one row per PPO iteration: frames, episodes, mean episode
-return, losses, wall time), ``curve.png`` and ``checkpoint.pt`` (policy, critic, optimisers,
-random state, iteration), rewritten atomically every ``checkpoint_every`` iterations. Running
-again with the same ``out`` resumes from the checkpoint, and the curve is cut back to it, so an
-interrupted and resumed run gives the same numbers as an uninterrupted one.
+return, losses, wall time, and any ``metrics`` dict the batch carries), ``curve.png`` and
+``checkpoint.pt`` (policy, critic, optimisers, random state, iteration), rewritten atomically
+every ``checkpoint_every`` iterations. Running again with the same ``out`` resumes from the
+checkpoint, and the curve is cut back to it, so an interrupted and resumed run gives the same
+numbers as an uninterrupted one.
 """
 
 from __future__ import annotations
@@ -51,8 +52,7 @@ def train(ppo: PPO, env: ModulatorEnv, iterations: int, out: str | Path, *, seed
         returns = torch.tensor(rollout.episode_returns)
         row = {"iteration": it + 1, "frames": frames, "episodes": episodes, "mean_return": float(returns.mean()),
                **stats, "wall_s": time.perf_counter() - t0}
-        if getattr(rollout, "successes", None) is not None:  # tasks with a success flag (the handover)
-            row["success_rate"] = float(sum(rollout.successes)) / max(len(rollout.successes), 1)
+        row.update(getattr(rollout, "metrics", {}))  # a task's own per-batch figures (the handover's success rate)
         curve.append(row)
         if (it + 1) % checkpoint_every == 0 or it + 1 == iterations:
             _write_curve(curve_path, curve)
@@ -88,9 +88,13 @@ def _plot_curve(path: Path, curve: list[dict]) -> None:
     ax = fig.add_subplot()
     ax.plot([float(r["frames"]) for r in curve], [float(r["mean_return"]) for r in curve], "o-")
     ax.set(xlabel="environment steps (team)", ylabel="mean episode return", title="training curve")
-    if curve and "success_rate" in curve[-1]:
+    rates = [k for k in curve[-1] if k.endswith("_rate")] if curve else []
+    if rates:  # a task's rates (the handover's success and grasp rates) on a second axis
         ax2 = ax.twinx()
-        ax2.plot([float(r["frames"]) for r in curve], [float(r["success_rate"]) for r in curve], "s--", color="C1")
-        ax2.set(ylabel="success rate (sampled episodes)", ylim=(-0.05, 1.05))
+        for i, k in enumerate(rates):
+            ax2.plot([float(r["frames"]) for r in curve], [float(r[k]) for r in curve], "s--", color=f"C{i + 1}",
+                     label=k.replace("_", " "))
+        ax2.set(ylabel="rate (sampled episodes)", ylim=(-0.05, 1.05))
+        ax2.legend(loc="lower right", fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=120)

@@ -64,6 +64,8 @@ GROUP = 4
 """Episodes dispatched together (to the workers) while a batch fills; fixed, so results do not depend on workers."""
 GRADIENT_NORMS = slice(28, 31)
 """Where :meth:`Candidates.features` puts the three real paths' gradient norms."""
+STEEPEST_PRIOR = 20.0
+"""Initial ``β`` of the steepest-path prior (:class:`SteepestJointSelector`)."""
 
 
 @dataclass(frozen=True)
@@ -130,9 +132,39 @@ def step_reward(before: dict, after: dict, scenario, rest_z: float, gamma: float
     return r
 
 
-def joint_selector() -> JointSelector:
-    """A fresh RL selector: both arms' :data:`FEATURES` → one categorical over :data:`CHOICES` per arm."""
-    return JointSelector(FEATURES, arms=len(ARMS), candidates=CHOICES, width=64)
+class SteepestJointSelector(JointSelector):
+    """The :class:`JointSelector` with a steepest-path prior on its logits (beyond the paper's B.2).
+
+    Each real candidate's logit gains ``β s_k``, where ``s_k`` is its gated gradient norm on the
+    log scale of :func:`scaled_log_norm` (features ``GRADIENT_NORMS``) and ``β = exp(log_beta)``
+    is learned, starting at ``steepest_prior``; nullspace candidates and "stay" gain nothing. With a
+    large ``β`` the greedy choice is AICON's steepest path, so an untrained selector starts from
+    AICON's behaviour (which reaches and grasps the object) and PPO has to learn only where
+    deviating from it pays.
+    """
+
+    def __init__(self, steepest_prior: float):
+        super().__init__(FEATURES, arms=len(ARMS), candidates=CHOICES, width=64)
+        if not steepest_prior > 0:
+            raise ValueError(f"steepest_prior must be positive (None: no prior), got {steepest_prior}")
+        self.log_beta = nn.Parameter(torch.tensor(math.log(steepest_prior)))
+
+    def logits(self, features: torch.Tensor) -> torch.Tensor:
+        out = super().logits(features)
+        real = features[..., GRADIENT_NORMS]
+        pad = real.new_zeros(*real.shape[:-1], CHOICES - real.shape[-1])
+        return out + self.log_beta.exp() * torch.cat([real, pad], dim=-1)
+
+
+def joint_selector(steepest_prior: float | None = STEEPEST_PRIOR) -> JointSelector:
+    """A fresh RL selector: both arms' :data:`FEATURES` → one categorical over :data:`CHOICES` per arm.
+
+    ``steepest_prior``: the initial ``β`` of :class:`SteepestJointSelector`; ``None``: the paper's
+    plain selector.
+    """
+    if steepest_prior is None:
+        return JointSelector(FEATURES, arms=len(ARMS), candidates=CHOICES, width=64)
+    return SteepestJointSelector(steepest_prior)
 
 
 class JointCritic(nn.Module):
@@ -235,7 +267,7 @@ def play_episode(state_dict: dict, seed: int, sample_seed: int, *, env=None, gam
 
     Returns ``features (T+1, 2, F)``, ``masks (T+1, 2, K)`` (the last: the state after the last
     action, for bootstrapping), ``actions (T, 2)``, ``rewards (T,)``, ``terminated``, ``success``,
-    ``steps``.
+    ``grasped`` (the giver held the object at some step), ``steps``.
     """
     from wtfg.tasks.handover.driver import HandoverDriver
     from wtfg.tasks.handover.experiment import run_episode
@@ -262,7 +294,8 @@ def play_episode(state_dict: dict, seed: int, sample_seed: int, *, env=None, gam
         raise FloatingPointError(f"handover RL episode {seed}: a non-finite reward")
     return {"features": torch.stack(policy.features + [last_x]), "masks": torch.stack(policy.masks + [last_m]),
             "actions": torch.stack(policy.actions), "rewards": torch.tensor(rewards, dtype=torch.float32),
-            "terminated": bool(rec["success"]), "success": bool(rec["success"]), "steps": T}
+            "terminated": bool(rec["success"]), "success": bool(rec["success"]), "grasped": bool(rec["giver_grasped"]),
+            "steps": T}
 
 
 def _play_in_worker(args) -> dict:
@@ -328,6 +361,13 @@ class JointBatch:
     targets: torch.Tensor
     episode_returns: list
     successes: list
+    grasps: list
+
+    @property
+    def metrics(self) -> dict:
+        """Per-batch figures for the training curve: success and giver-grasp rates of the sampled episodes."""
+        n = max(len(self.successes), 1)
+        return {"success_rate": sum(self.successes) / n, "grasp_rate": sum(self.grasps) / n}
 
 
 class JointPPO:
@@ -356,7 +396,7 @@ class JointPPO:
         """Play groups of :data:`GROUP` episodes until at least ``frames`` decisions are collected."""
         cfg = self.config
         state = {k: v.clone() for k, v in self.selector.state_dict().items()}
-        F, M, A, LP, ADV, TG, returns, successes = [], [], [], [], [], [], [], []
+        F, M, A, LP, ADV, TG, returns, successes, grasps = [], [], [], [], [], [], [], [], []
         n = 0
         while n < frames:
             group = [next(seeds) for _ in range(GROUP)]
@@ -379,9 +419,10 @@ class JointPPO:
                 TG.append(tg)
                 returns.append(float(ep["rewards"].sum()))
                 successes.append(ep["success"])
+                grasps.append(ep["grasped"])
                 n += T
         return JointBatch(torch.cat(F), torch.cat(M), torch.cat(A), torch.cat(LP), torch.cat(ADV), torch.cat(TG),
-                          returns, successes)
+                          returns, successes, grasps)
 
     def update(self, batch: JointBatch, generator: torch.Generator) -> dict:
         """``epochs`` passes of clipped-surrogate minibatch updates; returns mean losses."""
