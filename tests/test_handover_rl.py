@@ -248,3 +248,38 @@ def test_steepest_prior_makes_the_untrained_selector_choose_the_steepest_valid_p
     assert type(plain) is JointSelector and not torch.equal(plain(x, mask).probs.argmax(-1), best)
     with pytest.raises(ValueError, match="positive"):
         joint_selector(0.0)
+
+
+def test_fit_joint_reproduces_a_rule_for_both_arms():
+    from wtfg.tasks.handover.rl import fit_joint
+
+    torch.manual_seed(0)
+    x = torch.randn(2000, 2, FEATURES)
+    mask = torch.ones(2000, 2, CHOICES, dtype=torch.bool)
+    mask[:, 1, 0] = False
+    # the rule: the giver takes the sign pattern of two features, the receiver "stay" or candidate 1
+    y = torch.stack([(x[:, 0, 0] > 0).long() * 2 + (x[:, 0, 1] > 0).long(),
+                     torch.where(x[:, 1, 2] > 0, torch.tensor(STAY), torch.tensor(1))], dim=1)
+    model = joint_selector(None)
+    before = float((model(x, mask).probs.argmax(-1) == y).float().mean())
+    fit_joint(model, x[:1600], mask[:1600], y[:1600], epochs=60)
+    with torch.no_grad():
+        after = float((model(x[1600:], mask[1600:]).probs.argmax(-1) == y[1600:]).float().mean())
+    assert after > 0.9 and after > before + 0.4, (before, after)
+
+
+def test_training_from_the_ld_selector_records_the_fit_and_resumes(tmp_path):
+    pytest.importorskip("robosuite")
+    from wtfg.tasks.handover.env import EnvConfig
+    from wtfg.tasks.handover.rl import train_rl
+
+    from wtfg.models import shipped_model
+
+    cfg = replace(HANDOVER_PPO, frames_per_batch=16, minibatch=16, epochs=1, critic_warmup=1)
+    kw = dict(config=cfg, workers=1, env_config=EnvConfig(horizon=6), init=shipped_model("handover", "ld"),
+              distill_episodes=3)
+    first = train_rl(tmp_path, 0, iterations=1, **kw)
+    assert first["distill_episodes"] == 3 and first["distill_steps"] == 3 * 6
+    assert 0.0 <= first["held_out_agreement"] <= 1.0 and (tmp_path / "distill.json").is_file()
+    resumed = train_rl(tmp_path, 0, iterations=2, **kw)  # reads distill.json, does not refit
+    assert resumed["iterations"] == 2 and resumed["fit_loss"] == first["fit_loss"]

@@ -346,7 +346,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--out", default=None, help="output folder (default: runs/train/TASK/METHOD/seedS)")
     tr.add_argument("--init", default=None, metavar="MODEL",
                     help="start rl from this trained task-factor model.pt instead of fresh weights (e.g. the "
-                    "task's LD model: RL fine-tuning from demonstrations; the paper's RL starts fresh)")
+                    "task's LD model: RL fine-tuning from demonstrations; the paper's RL starts fresh). The "
+                    "handover's joint selector is first fitted to the LD selector's decisions")
     tr.add_argument("--critic-warmup", type=int, default=None, metavar="N",
                     help="first N PPO iterations fit only the critic (useful with --init; default: 0)")
     tr.add_argument("--policy-lr", type=float, default=None, metavar="LR",

@@ -57,7 +57,7 @@ class TaskTraining:
         ppo: the task's PPO settings (budget per iteration etc.).
         iterations: default PPO iterations per method (key ``"default"`` for the rest).
         ld: the task's own learner from demonstrations, ``(out, seed, progress) → dict``, or None.
-        rl: the task's own RL trainer, ``(out, seed, progress, iterations=, config=) → dict``, or None
+        rl: the task's own RL trainer, ``(out, seed, progress, iterations=, config=, init=) → dict``, or None
             (PPO on ``modulator`` with per-robot advantages otherwise).
         unavailable: method → why the task does not offer it here.
     """
@@ -99,7 +99,7 @@ def train_task(task: TaskTraining | str, method: str, *, seed: int = 0, out, ite
         raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
     own_rl = method == "rl" and task.rl is not None
     ppo_on_modulator = (method == "rl" and not own_rl) or (method == "ld" and task.ld is None)
-    if init is not None and not ppo_on_modulator:
+    if init is not None and not (ppo_on_modulator or own_rl):
         raise ValueError(f"--init starts PPO on the task factor from a trained modulator; {task.name} trains "
                          f"--method {method} otherwise")
     if method in task.unavailable:
@@ -122,7 +122,7 @@ def train_task(task: TaskTraining | str, method: str, *, seed: int = 0, out, ite
     if method == "ld" and task.ld is not None:
         record = task.ld(out, seed, progress)
     elif own_rl:
-        record = task.rl(out, seed, progress, iterations=iterations, config=config)
+        record = task.rl(out, seed, progress, iterations=iterations, config=config, init=init)
         curve = read_curve(out / "curve.csv")
     else:
         if ppo_on_modulator:

@@ -318,21 +318,25 @@ class SelectorEpisodes:
         self._env = None
 
     def play(self, state_dict: dict, seeds: list[int], sample_seeds: list[int]) -> list[dict]:
-        """One episode per seed, in seed order."""
+        """One sampled episode of the selector per seed, in seed order."""
+        return self.map(_play_in_worker, [(state_dict, s, z, self.gamma, self.reward)
+                                          for s, z in zip(seeds, sample_seeds)])
+
+    def map(self, fn, jobs: list) -> list:
+        """``[fn(job) for job in jobs]`` in the workers (``fn`` a module-level function; the env is ``_WORKER``)."""
         if self.workers == 1:
             if self._env is None:
                 _worker_init(self.env_config)
-                self._env = _WORKER.pop("env")
-            return [play_episode(state_dict, s, z, env=self._env, gamma=self.gamma, reward=self.reward)
-                    for s, z in zip(seeds, sample_seeds)]
+                self._env = _WORKER["env"]
+            _WORKER["env"] = self._env
+            return [fn(job) for job in jobs]
         if self._pool is None:
             import multiprocessing as mp
             from concurrent.futures import ProcessPoolExecutor
 
             self._pool = ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"),
                                              initializer=_worker_init, initargs=(self.env_config,))
-        jobs = [(state_dict, s, z, self.gamma, self.reward) for s, z in zip(seeds, sample_seeds)]
-        return list(self._pool.map(_play_in_worker, jobs))
+        return list(self._pool.map(fn, jobs))
 
     def close(self) -> None:
         if self._pool is not None:
@@ -341,12 +345,107 @@ class SelectorEpisodes:
         if self._env is not None:
             self._env.close()
             self._env = None
+            _WORKER.pop("env", None)
 
     def __enter__(self):
         return self
 
     def __exit__(self, *exc):
         self.close()
+
+
+# -- starting from the LD selector ----------------------------------------------------------------------------
+
+DISTILL_EPISODES = 16
+"""LD episodes whose decisions :func:`distill_ld` fits the joint selector to."""
+
+
+class _DecisionRecorder:
+    """Wraps the LD :class:`~.learned.SelectorPolicy`: records the joint inputs and its decision per arm."""
+
+    def __init__(self, policy):
+        self.policy, self.features, self.masks, self.labels = policy, [], [], []
+
+    @property
+    def records(self):
+        return self.policy.records
+
+    def reset(self, scenario=None, seed: int | None = None) -> None:
+        self.policy.reset(scenario, seed)
+
+    def __call__(self, graph, result, previous):
+        x, m, _ = joint_inputs(graph, result)
+        out = self.policy(graph, result, previous)
+        choice = self.policy.records[-1].choice
+        self.features.append(x)
+        self.masks.append(m)
+        self.labels.append(torch.tensor([STAY if choice[a] is None else int(choice[a]) for a in ARMS]))
+        return out
+
+
+def _ld_in_worker(args) -> dict:
+    """One greedy episode of the LD selector (weights ``state_dict``) on scenario ``seed``: its decisions."""
+    from wtfg.tasks.handover.driver import HandoverDriver
+    from wtfg.tasks.handover.experiment import run_episode
+    from wtfg.tasks.handover.graph import build_graph
+    from wtfg.tasks.handover.learned import SelectorPolicy, selector
+
+    state_dict, seed = args
+    model = selector()
+    model.load_state_dict(state_dict)
+    rec = _DecisionRecorder(SelectorPolicy(model))
+    driver = HandoverDriver(_WORKER["env"])
+    driver.on_reset = rec.reset
+    _, summary = run_episode(build_graph().build(), driver, rec, int(seed))
+    return {"features": torch.stack(rec.features), "masks": torch.stack(rec.masks), "labels": torch.stack(rec.labels),
+            "success": bool(summary["success"])}
+
+
+def fit_joint(model: JointSelector, features, masks, labels, *, epochs: int = 100, lr: float = 1e-3,
+              batch: int = 256, seed: int = 0) -> float:
+    """Fit ``model`` to hard per-arm ``labels (S, 2)`` by cross-entropy (Adam); returns the final mean loss."""
+    g = torch.Generator().manual_seed(seed)
+    opt = torch.optim.Adam(model.parameters(), lr=lr)
+    model.train()
+    total = float("nan")
+    for _ in range(epochs):
+        total, n = 0.0, 0
+        for idx in torch.randperm(len(labels), generator=g).split(batch):
+            loss = -model(features[idx], masks[idx]).log_prob(labels[idx]).sum(-1).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            total, n = total + loss.item() * len(idx), n + len(idx)
+        total /= max(n, 1)
+    model.eval()
+    return total
+
+
+def distill_ld(model: JointSelector, ld_checkpoint, episodes: SelectorEpisodes, seeds: list[int],
+               seed: int = 0) -> dict:
+    """Fit ``model`` to the LD selector's greedy decisions on its own episodes; returns a record.
+
+    The last fifth of the episodes is held out: ``agreement`` is the share of arm-steps there where
+    the fitted selector's greedy choice is LD's.
+    """
+    from wtfg.tasks.handover.learned import selector
+
+    from wtfg.models import load_policy
+
+    ld = load_policy(selector, "handover", "ld", ld_checkpoint)
+    eps = episodes.map(_ld_in_worker, [(ld.state_dict(), s) for s in seeds])
+    held = max(1, len(eps) // 5)
+    fit, val = eps[:-held], eps[-held:]
+
+    def cat(key, part):
+        return torch.cat([e[key] for e in part])
+
+    loss = fit_joint(model, cat("features", fit), cat("masks", fit), cat("labels", fit), seed=seed)
+    with torch.no_grad():
+        greedy = model(cat("features", val), cat("masks", val)).probs.argmax(-1)
+    return {"init": str(ld_checkpoint), "distill_episodes": len(eps), "ld_successes": sum(e["success"] for e in eps),
+            "distill_steps": int(sum(len(e["labels"]) for e in eps)), "fit_loss": loss,
+            "held_out_agreement": float((greedy == cat("labels", val)).float().mean())}
 
 
 @dataclass
@@ -381,15 +480,17 @@ class JointPPO:
         self.selector, self.critic, self.config = selector, critic, config
         self.optimizer = torch.optim.Adam([{"params": selector.parameters(), "lr": config.lr_policy},
                                            {"params": critic.parameters(), "lr": config.lr_critic}])
+        self.updates = 0  # update() calls so far (the critic warm-up counts them)
 
     def state_dict(self) -> dict:
         return {"selector": self.selector.state_dict(), "critic": self.critic.state_dict(),
-                "optimizer": self.optimizer.state_dict()}
+                "optimizer": self.optimizer.state_dict(), "updates": self.updates}
 
     def load_state_dict(self, state: dict) -> None:
         self.selector.load_state_dict(state["selector"])
         self.critic.load_state_dict(state["critic"])
         self.optimizer.load_state_dict(state["optimizer"])
+        self.updates = int(state.get("updates", 0))
 
     @torch.no_grad()
     def collect(self, episodes: SelectorEpisodes, frames: int, seeds, generator: torch.Generator) -> JointBatch:
@@ -425,8 +526,13 @@ class JointPPO:
                           returns, successes, grasps)
 
     def update(self, batch: JointBatch, generator: torch.Generator) -> dict:
-        """``epochs`` passes of clipped-surrogate minibatch updates; returns mean losses."""
+        """``epochs`` passes of clipped-surrogate minibatch updates; returns mean losses.
+
+        During the first ``critic_warmup`` calls only the critic is fitted (for a selector started
+        from trained weights, which a fresh critic's advantages would otherwise steer).
+        """
         cfg = self.config
+        fit_policy = self.updates >= cfg.critic_warmup
         n, stats, k = len(batch.actions), {"policy_loss": 0.0, "critic_loss": 0.0, "entropy": 0.0}, 0
         ones = torch.ones(n, 1, dtype=torch.bool)
         self.selector.train()
@@ -438,7 +544,9 @@ class JointPPO:
                 policy_loss = clipped_surrogate(lp, batch.log_probs[idx].unsqueeze(1), adv, ones[idx], cfg.clip)
                 entropy = dist.entropy().sum(-1).mean()
                 critic_loss = ((self.critic(batch.features[idx]) - batch.targets[idx]) ** 2).mean()
-                loss = policy_loss - cfg.entropy_coef * entropy + cfg.critic_coef * critic_loss
+                loss = cfg.critic_coef * critic_loss
+                if fit_policy:
+                    loss = loss + policy_loss - cfg.entropy_coef * entropy
                 if not torch.isfinite(loss):
                     raise FloatingPointError("handover PPO: the loss became non-finite")
                 self.optimizer.zero_grad()
@@ -451,27 +559,46 @@ class JointPPO:
                 stats["entropy"] += entropy.item()
                 k += 1
         self.selector.eval()
+        self.updates += 1
         return {key: v / max(k, 1) for key, v in stats.items()}
 
 
 def train_rl(out, seed: int = 0, progress: bool = False, *, iterations: int | None = None,
-             config: PPOConfig = HANDOVER_PPO, workers: int | None = None, env_config=None) -> dict:
+             config: PPOConfig = HANDOVER_PPO, workers: int | None = None, env_config=None, init=None,
+             distill_episodes: int = DISTILL_EPISODES) -> dict:
     """PPO on the joint selector into ``out`` (resuming a run there); writes ``out/model.pt``; returns a record.
 
     ``workers``: episode processes (default: every core); ``env_config``: the training environment
-    (default: the training distribution).
+    (default: the training distribution). ``init``: an LD selector's ``model.pt``; PPO then starts
+    from the joint selector fitted to its decisions (:func:`distill_ld`, on ``distill_episodes``
+    episodes of seeds ``1000·seed + 500 + i``, recorded in ``out/distill.json``) instead of fresh
+    weights.
     """
+    import json
+
     from wtfg.checkpoint import save_checkpoint
     from wtfg.training import train
 
     out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(seed)
     selector = joint_selector()
     ppo = JointPPO(selector, JointCritic(), config)
+    record = {}
     with SelectorEpisodes(workers, env_config=env_config, gamma=config.gamma) as episodes:
+        if init is not None:
+            if (out / "checkpoint.pt").exists():  # resuming: the checkpoint holds the weights
+                record = json.loads((out / "distill.json").read_text())
+            else:
+                if progress:
+                    print(f"handover rl: fitting the joint selector to {init} on {distill_episodes} episodes",
+                          flush=True)
+                seeds = [1000 * seed + 500 + i for i in range(distill_episodes)]
+                record = distill_ld(selector, init, episodes, seeds, seed)
+                (out / "distill.json").write_text(json.dumps(record, indent=2))
         curve = train(ppo, episodes, iterations or ITERATIONS, out, seed=seed, progress=progress)
     save_checkpoint(out / "model.pt", {"task": "handover", "method": "rl", "spec": {"kind": "modulator"},
                                        "state_dict": selector.state_dict()})
     last = curve[-1] if curve else {}
     return {"iterations": len(curve), "frames": int(last.get("frames", 0)), "episodes": int(last.get("episodes", 0)),
-            "final_mean_return": float(last.get("mean_return", float("nan"))), "workers": episodes.workers}
+            "final_mean_return": float(last.get("mean_return", float("nan"))), "workers": episodes.workers, **record}

@@ -42,9 +42,9 @@ failures grasp the object and stall with the receiver still 9-31 cm from its gra
 object does not reach the handover point within the 500 steps); in the later DAgger rounds the same happens
 to the selector's own rollouts (expert phase ``lift``, ``sideways`` or ``approach`` at the end).
 
-The paper's RL selector and the end-to-end baselines take 5·10⁶ environment steps (table
-``tab:handover_rl_settings``); at about 27 closed-loop steps/s on 2 cores that is two days, so they
-are not offered here.
+``rl`` is PPO on the joint two-arm selector (:mod:`.rl`, table ``tab:handover_rl_settings``) at a
+budget this machine affords (the paper's 5·10⁶ environment steps are weeks here). The end-to-end
+baselines need the same 5·10⁶ steps and are not offered.
 """
 
 from __future__ import annotations
@@ -69,7 +69,7 @@ CLEAR_LIFT = 0.1
 """Height of the object above the table [m] from which a lift also moves towards the handover point's x."""
 HOLD_FORCE = 20.0
 """Finger–object contact force [N] from which the giver's grasp is firm enough to lift (≈36 N when held)."""
-_SLOW = ("needs ~5e6 environment steps (paper table tab:handover_rl_settings): about two days at the ~27 "
+_SLOW = ("needs ~5e6 environment steps (paper table tab:handover_rl_settings): about two days at the ~30 "
          "closed-loop steps/s of 2 CPU cores")
 
 
