@@ -283,3 +283,16 @@ def test_training_from_the_ld_selector_records_the_fit_and_resumes(tmp_path):
     assert 0.0 <= first["held_out_agreement"] <= 1.0 and (tmp_path / "distill.json").is_file()
     resumed = train_rl(tmp_path, 0, iterations=2, **kw)  # reads distill.json, does not refit
     assert resumed["iterations"] == 2 and resumed["fit_loss"] == first["fit_loss"]
+
+
+def test_shipped_rl_selector_runs_as_a_policy_and_logs_its_choices(short_env, tmp_path):
+    from wtfg.tasks.handover.experiment import RunConfig, run_handover
+
+    from wtfg.runlog import RunLogReader
+
+    s = run_handover("rl", short_env.config, RunConfig(episodes=1, seed=100, plots=0), tmp_path, env=short_env)
+    r = s["per_episode"][0]
+    assert r["steps"] == 12 and np.isfinite(r["final_receiver_grasp_distance"])
+    assert sum(r["choices"]["giver"].values()) > 0  # it moved the giver along candidates
+    choices = [m["choice"] for _, _, m in RunLogReader(s["files"]["logs"][0]).messages(prefix="/policy/")]
+    assert len(choices) == 2 * 12 and all(-1 <= c < CHOICES - 1 for c in choices)

@@ -1,6 +1,6 @@
 """The handover under the evaluation protocol (``wtfg eval handover``).
 
-Methods: steepest-path AICON, the scripted expert and the shipped LD selector. Metrics:
+Methods: steepest-path AICON, the scripted expert and the shipped LD and RL selectors. Metrics:
 ``success`` (the main one), ``steps``, ``giver_grasped``, the receiver's final distance to its
 grasp point. Sweeps (paper fig. 3d–e, table ``tab:handover_eval_conditions``): the number of box
 obstacles (generalisation; training used one) and each out-of-distribution condition.

@@ -12,29 +12,46 @@ with the same gripper logic as AICON's and the LD selector's policies.
 is ours). A potential ``Φ(s)`` on the true state, rewarded as ``γ Φ(s') − Φ(s)``
 (potential-based shaping, which leaves the optimal policy of the sparse task unchanged):
 
-* giver progress: ``−‖ee_g − grasp_g‖`` (reach), ``+GRASP`` while the giver holds the object,
-  ``+LIFT · min(h, 0.1)/0.1`` for the held object's height ``h`` above where it lay;
+* giver progress: ``−‖ee_g − grasp_g‖`` (reach), ``+grasp`` while the giver holds the object,
+  ``+lift · min(h, 0.1)/0.1`` for the held object's height ``h`` above where it lay;
 * transfer progress, once the object is held 5 cm up: ``+1 − min(d, 0.6)/0.6`` for the object's
   distance ``d`` to the nearer handover point beside the reference wall (where the scripted expert
   hands over), the same for the receiver's end-effector to its grasp point, and ``+1`` while the
   receiver holds the lifted object;
 
-plus ``SUCCESS_BONUS`` on the success step and an obstacle penalty of ``OBSTACLE`` per arm and step,
+plus ``success_bonus`` on the success step and an obstacle penalty of ``obstacle`` per arm and step,
 growing linearly from 0 at 5 cm from any active box to its full value at the box's surface.
 
-**Two departures, as in the LD selector**: each arm has the eighth choice "stay" (the controller's
-zero command: PPO has no other way to hold still while a gripper closes), and the three real
-paths' gradient norms enter on a log scale (:func:`scaled_log_norm`): raw, they lie between about
-10⁻¹² and 10⁻⁴, too small for a freshly initialised network to tell apart.
+On seed 100 the scripted expert's episode returns 11.0, the LD selector's 9.0 (both succeed) and
+AICON's −2.1 (it grasps and lifts, and never hands over).
 
-**Budget.** The paper's 5·10⁶ environment steps (8 parallel environments) are about 35 days of
-this machine's ~17 closed-loop steps/s per core; :data:`HANDOVER_PPO` keeps the paper's settings
+**Three departures from the paper's B.2.** As in the LD selector, each arm has an eighth choice,
+"stay" (the controller's zero command: PPO has no other way to hold still while a gripper closes).
+The three real paths' gradient norms enter on a log scale (:func:`scaled_log_norm`): raw, they lie
+between about 10⁻¹² and 10⁻⁴, too small for a freshly initialised network to tell apart. And the
+default selector carries a steepest-path prior (:class:`SteepestJointSelector`), as the search
+modulator does; ``joint_selector(None)`` is the paper's plain selector.
+
+**Budget.** The paper's 5·10⁶ environment steps (8 parallel environments) are about two days of
+this machine's ~30 closed-loop steps/s on 2 cores; :data:`HANDOVER_PPO` keeps the paper's settings
 (learning rate 3·10⁻⁴ for actor and critic, γ 0.99, λ 0.95, clip 0.2, entropy 0.005, critic 0.5,
-5 epochs, minibatches of 400, gradient clip 1) and takes batches of 2 000 steps (four 500-step
-episodes), and ``wtfg train handover --method rl`` runs ``ITERATIONS`` iterations by default.
-Episodes run in ``workers`` processes (:class:`SelectorEpisodes`); each episode's sampling noise
-is seeded from the PPO generator in episode order, so the result does not depend on the number of
-workers.
+5 epochs, minibatches of 400, gradient clip 1) and takes batches of at least 2 000 steps (groups
+of four episodes), and ``wtfg train handover --method rl`` runs :data:`ITERATIONS` iterations by
+default. Episodes run in ``workers`` processes (:class:`SelectorEpisodes`); each episode's
+sampling noise is seeded from the PPO generator in episode order, so the result does not depend on
+the number of workers.
+
+**Measured here** (seed 0; held-out seeds 100–119, greedy; ``wtfg run handover --policy rl
+--checkpoint M --episodes 20 --seed 100``):
+
+* from fresh weights without the prior, 4 iterations (8 000 steps): return falling from −1.3 to
+  −4.6, no success (stopped);
+* from fresh weights with the prior, 13 iterations (26 000 steps): every sampled episode grasps,
+  none succeeds, the return flat at AICON's −2.0 (stopped);
+* the shipped ``models/rl.pt``: ``--init tasks/handover/models/ld.pt --critic-warmup 2 --policy-lr
+  1e-4``, 30 iterations, 87 796 steps, 228 episodes, 41 min on 2 cores. The joint selector fitted
+  to LD agrees with LD on 61 % of held-out arm-steps; the sampled success rate over the 30
+  iterations swings between 0 and 0.75 without a trend. Greedy, it completes 12/20 (LD 10/20).
 """
 
 from __future__ import annotations

@@ -43,8 +43,8 @@ object does not reach the handover point within the 500 steps); in the later DAg
 to the selector's own rollouts (expert phase ``lift``, ``sideways`` or ``approach`` at the end).
 
 ``rl`` is PPO on the joint two-arm selector (:mod:`.rl`, table ``tab:handover_rl_settings``) at a
-budget this machine affords (the paper's 5·10⁶ environment steps are weeks here). The end-to-end
-baselines need the same 5·10⁶ steps and are not offered.
+budget this machine affords; the shipped ``models/rl.pt`` starts from the LD selector (see
+:mod:`.rl`). The end-to-end baselines need the paper's 5·10⁶ steps and are not offered.
 """
 
 from __future__ import annotations
