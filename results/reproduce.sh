@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Regenerates results/: the evaluation tables, panels b–e and the training curves of panel c.
 #
-#   bash results/reproduce.sh            # the grid of results/README.md (about 4 h on a 2-core machine)
+#   bash results/reproduce.sh            # the grid of results/README.md (about 5 h on a 2-core machine)
 #   FULL=1 bash results/reproduce.sh     # the paper's protocol: 5 seeds × 100 episodes, every method
 #
 # Every command resumes where it stopped when run again. Output goes to runs/results (tables,
@@ -31,6 +31,10 @@ for m in mlp rnn mamba transformer; do
   wtfg train pressure-plate --method "$m" --seed 0 --out "$OUT/train/pressure-plate/$m"
 done
 wtfg train handover --method ld --seed 0 --out "$OUT/train/handover/ld"
+# handover rl: PPO on the joint selector, started from one fitted to the shipped LD selector's decisions
+# (from fresh weights it stayed at AICON's level within 26k steps; results/README.md)
+wtfg train handover --method rl --seed 0 --init tasks/handover/models/ld.pt --critic-warmup 2 --policy-lr 1e-4 \
+  --out "$OUT/train/handover/rl"
 
 # panels b, d, e
 wtfg eval search "${SEARCH[@]}" --out "$OUT/search"
@@ -43,6 +47,6 @@ wtfg figures "$OUT" --out results
 # figures do not pick them up)
 if [[ "${FULL:-0}" != 1 ]]; then
   wtfg eval search --methods tsp-planner,seen-oracle --seeds 5 --episodes 4 --no-sweeps --out "${OUT}-extra/search"
-  wtfg eval handover --methods ld --seeds 5 --episodes 20 --no-sweeps --out "${OUT}-extra/handover20"
+  wtfg eval handover --methods ld,rl --seeds 5 --episodes 20 --no-sweeps --out "${OUT}-extra/handover20"
 fi
 

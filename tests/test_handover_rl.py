@@ -296,3 +296,18 @@ def test_shipped_rl_selector_runs_as_a_policy_and_logs_its_choices(short_env, tm
     assert sum(r["choices"]["giver"].values()) > 0  # it moved the giver along candidates
     choices = [m["choice"] for _, _, m in RunLogReader(s["files"]["logs"][0]).messages(prefix="/policy/")]
     assert len(choices) == 2 * 12 and all(-1 <= c < CHOICES - 1 for c in choices)
+
+
+@pytest.mark.slow
+def test_training_does_not_depend_on_the_number_of_workers(tmp_path):
+    pytest.importorskip("robosuite")
+    from wtfg.tasks.handover.env import EnvConfig
+    from wtfg.tasks.handover.rl import train_rl
+
+    from wtfg.training import read_curve
+
+    cfg = replace(HANDOVER_PPO, frames_per_batch=20, minibatch=20, epochs=1)
+    for w in (1, 2):
+        train_rl(tmp_path / f"w{w}", 0, iterations=2, config=cfg, workers=w, env_config=EnvConfig(horizon=8))
+    a, b = read_curve(tmp_path / "w1" / "curve.csv"), read_curve(tmp_path / "w2" / "curve.csv")
+    assert [(r["mean_return"], r["policy_loss"]) for r in a] == [(r["mean_return"], r["policy_loss"]) for r in b]
