@@ -23,15 +23,12 @@ from wtfg.tasks.handover.experiment import RunConfig, record_demos, run_handover
 from wtfg.tasks.handover.layout import BASE_YAW, base_position  # noqa: E402
 from wtfg.tasks.handover.obstacles import padded_aabbs  # noqa: E402
 
-SHORT = 30
+SHORT = HANDOVER_HORIZON = 30
 
 
 @pytest.fixture(scope="module")
-def env():
-    torch.set_num_threads(1)
-    e = HandoverEnv(EnvConfig(horizon=SHORT))
-    yield e
-    e.close()
+def env(handover_env):
+    return handover_env
 
 
 def test_graph_kinematics_match_the_simulator_site_within_1e_6_m(env):

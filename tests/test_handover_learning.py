@@ -6,7 +6,6 @@ runs one 30-step episode; the tests that collect rows or run full episodes are m
 
 from __future__ import annotations
 
-import logging
 from types import SimpleNamespace
 
 import numpy as np
@@ -172,15 +171,8 @@ def test_state_expert_corrects_a_sagging_or_overshooting_carry_on_both_axes():
 
 
 @pytest.fixture(scope="module")
-def env():
-    pytest.importorskip("robosuite")
-    logging.getLogger("robosuite").setLevel(logging.ERROR)
-    from wtfg.tasks.handover.env import EnvConfig, HandoverEnv
-
-    torch.set_num_threads(1)
-    e = HandoverEnv(EnvConfig(horizon=30))
-    yield e
-    e.close()
+def env(handover_env):
+    return handover_env  # HANDOVER_HORIZON: the default 30 steps
 
 
 def test_shipped_selector_loads_and_runs_a_short_episode(env, tmp_path):

@@ -7,7 +7,6 @@ training tests run a few 10-15-step episodes.
 from __future__ import annotations
 
 import itertools
-import logging
 from dataclasses import replace
 from types import SimpleNamespace
 
@@ -174,16 +173,12 @@ def test_joint_ppo_learns_to_prefer_the_rewarded_candidate():
     assert p_good() > max(0.5, 3 * before), (before, p_good())
 
 
-@pytest.fixture(scope="module")
-def short_env():
-    pytest.importorskip("robosuite")
-    logging.getLogger("robosuite").setLevel(logging.ERROR)
-    from wtfg.tasks.handover.env import EnvConfig, HandoverEnv
+HANDOVER_HORIZON = 12
 
-    torch.set_num_threads(1)
-    e = HandoverEnv(EnvConfig(horizon=12))
-    yield e
-    e.close()
+
+@pytest.fixture(scope="module")
+def short_env(handover_env):
+    return handover_env
 
 
 def test_sampled_episodes_are_seeded_and_their_rewards_come_from_the_frames(short_env):
