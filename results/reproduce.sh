@@ -43,10 +43,11 @@ wtfg eval handover "${HANDOVER[@]}" --out "$OUT/handover"
 
 wtfg figures "$OUT" --out results
 
-# the rows marked "5 x 4" and the handover's LD at 5 x 20 in results/README.md (outside $OUT, so the
+# the rows marked "5 x 4" and the LD and RL at 5 x 20 in results/README.md (outside $OUT, so the
 # figures do not pick them up)
 if [[ "${FULL:-0}" != 1 ]]; then
   wtfg eval search --methods tsp-planner,seen-oracle --seeds 5 --episodes 4 --no-sweeps --out "${OUT}-extra/search"
   wtfg eval handover --methods ld,rl --seeds 5 --episodes 20 --no-sweeps --out "${OUT}-extra/handover20"
+  wtfg eval pressure-plate --methods ld,rl --seeds 5 --episodes 20 --no-sweeps --out "${OUT}-extra/plate20"
 fi
 
