@@ -195,10 +195,11 @@ def _execute(task: TaskEvaluation, todo: list[EpisodeSpec], backend: str, worker
         for s in todo:
             yield _run_one(task, s)
     elif backend == "process":
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor, as_completed
+        from concurrent.futures import as_completed
 
-        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+        from wtfg.workers import process_pool
+
+        with process_pool(workers) as pool:
             futures = [pool.submit(_run_one, task, s) for s in todo]
             for f in as_completed(futures):
                 yield f.result()

@@ -268,26 +268,11 @@ class JointSelectorPolicy:
 _WORKER: dict = {}
 
 
-def _exit_with(parent: int) -> None:
-    """End this worker process once ``parent`` is gone (a trainer killed by SIGTERM leaves its pool behind)."""
-    import threading
-    import time
-
-    def watch():
-        while os.getppid() == parent:
-            time.sleep(2.0)
-        os._exit(0)
-
-    threading.Thread(target=watch, daemon=True).start()
-
-
-def _worker_init(env_config=None, parent: int | None = None) -> None:
+def _worker_init(env_config=None) -> None:
     import logging
 
     from wtfg.tasks.handover.env import EnvConfig, HandoverEnv
 
-    if parent is not None:
-        _exit_with(parent)
     torch.set_num_threads(1)
     logging.getLogger("robosuite").setLevel(logging.ERROR)
     _WORKER["env"] = HandoverEnv(env_config or EnvConfig())
@@ -363,11 +348,9 @@ class SelectorEpisodes:
             _WORKER["env"] = self._env
             return [fn(job) for job in jobs]
         if self._pool is None:
-            import multiprocessing as mp
-            from concurrent.futures import ProcessPoolExecutor
+            from wtfg.workers import process_pool
 
-            self._pool = ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"),
-                                             initializer=_worker_init, initargs=(self.env_config, os.getpid()))
+            self._pool = process_pool(self.workers, _worker_init, (self.env_config,))
         return list(self._pool.map(fn, jobs))
 
     def close(self) -> None:
