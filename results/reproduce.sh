@@ -15,7 +15,7 @@ else
           --sweep-methods aicon,tsp-optimum,rl --sweep-episodes 1)
   PLATE=(--methods ld,rl,aicon,knn,expert,mlp,rnn,mamba,transformer --seeds 5 --episodes 10
          --sweep-methods ld,rl,expert --sweep-episodes 1)
-  HANDOVER=(--seeds 5 --episodes 2 --sweep-episodes 1 --sweep-methods ld)
+  HANDOVER=(--seeds 5 --episodes 2 --sweep-episodes 1 --sweep-methods ld,rl)
 fi
 
 # panel c: training curves (the shipped models in tasks/*/models were trained with these commands)
