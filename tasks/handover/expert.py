@@ -24,6 +24,12 @@ SIDE_CLEARANCE = 0.15
 """Distance of the handover point from the wall's end along x: the Panda hand is ≈0.2 m wide there."""
 
 
+def wall_handover_point(wall, side: float) -> np.ndarray:
+    """``(3,)`` the handover point beside ``wall`` (a :class:`~.obstacles.Box`) on ``side`` (±1 along x)."""
+    x = wall.center[0] + side * (wall.half_size[0] + SIDE_CLEARANCE)
+    return np.array([x, wall.center[1], CARRY_Z])
+
+
 @dataclass
 class ExpertState:
     """The expert's phases and counters (one per episode)."""
@@ -58,9 +64,7 @@ class ScriptedExpert:
 
     def handover_point(self) -> np.ndarray:
         """Where the object's centre is handed over: beside the reference wall, at carry height."""
-        wall = self.scenario.obstacles[0]
-        x = wall.center[0] + self.state.side * (wall.half_size[0] + SIDE_CLEARANCE)
-        return np.array([x, wall.center[1], CARRY_Z]) + self.state.jitter
+        return wall_handover_point(self.scenario.obstacles[0], self.state.side) + self.state.jitter
 
     def targets(self, obs: dict) -> tuple[np.ndarray, np.ndarray, float, float]:
         """One step of the state machine: the two end-effector targets and the two grip commands."""

@@ -64,7 +64,8 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch import nn
-from wtfg.tasks.handover.expert import CARRY_Z, SIDE_CLEARANCE
+from wtfg.tasks.handover.candidates import CANDIDATE_NAMES
+from wtfg.tasks.handover.expert import wall_handover_point
 from wtfg.tasks.handover.layout import ARMS
 from wtfg.tasks.handover.learned import CHOICES, FEATURES, STAY, arm_inputs
 
@@ -79,8 +80,8 @@ ITERATIONS = 30
 """Default PPO iterations of ``wtfg train handover --method rl`` (≈ 60 000 environment steps)."""
 GROUP = 4
 """Episodes dispatched together (to the workers) while a batch fills; fixed, so results do not depend on workers."""
-GRADIENT_NORMS = slice(28, 31)
-"""Where :meth:`Candidates.features` puts the three real paths' gradient norms."""
+GRADIENT_NORMS = slice(4 * len(CANDIDATE_NAMES), 4 * len(CANDIDATE_NAMES) + 3)
+"""Where :meth:`Candidates.features` puts the three real paths' gradient norms (after directions and mask)."""
 STEEPEST_PRIOR = 20.0
 """Initial ``β`` of the steepest-path prior (:class:`SteepestJointSelector`)."""
 
@@ -100,16 +101,9 @@ class RewardConfig:
     obstacle_margin: float = option(0.05, "distance [m] from a box where the obstacle penalty starts")
 
 
-def _box_distance(p: np.ndarray, center: np.ndarray, half: np.ndarray) -> float:
-    """Euclidean distance from point ``p`` to an axis-aligned box (0 inside)."""
-    return float(np.linalg.norm(np.maximum(np.abs(p - center) - half, 0.0)))
-
-
 def handover_points(scenario) -> np.ndarray:
     """``(2, 3)`` the two handover points beside the reference wall, at carry height (the expert's, unjittered)."""
-    wall = scenario.obstacles[0]
-    x = wall.center[0] + np.array([-1.0, 1.0]) * (wall.half_size[0] + SIDE_CLEARANCE)
-    return np.stack([[xi, wall.center[1], CARRY_Z] for xi in x])
+    return np.stack([wall_handover_point(scenario.obstacles[0], side) for side in (-1.0, 1.0)])
 
 
 def potential(truth: dict, scenario, rest_z: float, config: RewardConfig = RewardConfig()) -> float:
@@ -131,12 +125,9 @@ def potential(truth: dict, scenario, rest_z: float, config: RewardConfig = Rewar
 def obstacle_penalty(truth: dict, scenario, config: RewardConfig = RewardConfig()) -> float:
     """The obstacle term (≥ 0, subtracted) of a state: both arms' end-effectors against every active box."""
     c = config
-    total = 0.0
-    for p in truth["ee_pos"]:
-        for box in scenario.obstacles:
-            d = _box_distance(np.asarray(p), np.asarray(box.center), np.asarray(box.half_size))
-            total += c.obstacle * max(0.0, 1.0 - d / c.obstacle_margin)
-    return total
+    ee = np.asarray(truth["ee_pos"], float)
+    return float(sum(c.obstacle * np.maximum(0.0, 1.0 - box.distance(ee) / c.obstacle_margin).sum()
+                     for box in scenario.obstacles))
 
 
 def step_reward(before: dict, after: dict, scenario, rest_z: float, gamma: float,
@@ -278,6 +269,15 @@ def _worker_init(env_config=None) -> None:
     _WORKER["env"] = HandoverEnv(env_config or EnvConfig())
 
 
+def _graph():
+    """This process's handover graph, built once (~1.4 s; ``run`` resets it at every episode)."""
+    if "graph" not in _WORKER:
+        from wtfg.tasks.handover.graph import build_graph
+
+        _WORKER["graph"] = build_graph().build()
+    return _WORKER["graph"]
+
+
 def play_episode(state_dict: dict, seed: int, sample_seed: int, *, env=None, gamma: float = HANDOVER_PPO.gamma,
                  reward: RewardConfig = RewardConfig()) -> dict:
     """One sampled episode of the selector with weights ``state_dict`` on scenario ``seed``.
@@ -288,15 +288,14 @@ def play_episode(state_dict: dict, seed: int, sample_seed: int, *, env=None, gam
     """
     from wtfg.tasks.handover.driver import HandoverDriver
     from wtfg.tasks.handover.experiment import run_episode
-    from wtfg.tasks.handover.graph import build_graph
 
     env = env if env is not None else _WORKER["env"]
+    graph = _graph()
     model = joint_selector()
     model.load_state_dict(state_dict)
     policy = JointSelectorPolicy(model, greedy=False, generator=torch.Generator().manual_seed(int(sample_seed)))
     driver = HandoverDriver(env)
     driver.on_reset = policy.reset
-    graph = build_graph().build()
     rollout, rec = run_episode(graph, driver, policy, int(seed))
     frames = rollout.frames
     T = len(policy.actions)
@@ -402,7 +401,6 @@ def _ld_in_worker(args) -> dict:
     """One greedy episode of the LD selector (weights ``state_dict``) on scenario ``seed``: its decisions."""
     from wtfg.tasks.handover.driver import HandoverDriver
     from wtfg.tasks.handover.experiment import run_episode
-    from wtfg.tasks.handover.graph import build_graph
     from wtfg.tasks.handover.learned import SelectorPolicy, selector
 
     state_dict, seed = args
@@ -411,7 +409,7 @@ def _ld_in_worker(args) -> dict:
     rec = _DecisionRecorder(SelectorPolicy(model))
     driver = HandoverDriver(_WORKER["env"])
     driver.on_reset = rec.reset
-    _, summary = run_episode(build_graph().build(), driver, rec, int(seed))
+    _, summary = run_episode(_graph(), driver, rec, int(seed))
     return {"features": torch.stack(rec.features), "masks": torch.stack(rec.masks), "labels": torch.stack(rec.labels),
             "success": bool(summary["success"])}
 
@@ -520,9 +518,7 @@ class JointPPO:
             for ep in episodes.play(state, group, sample):
                 T = ep["steps"]
                 x, m = ep["features"], ep["masks"]
-                values = self.critic(x)
-                if ep["terminated"]:
-                    values[-1] = 0.0
+                values = self.critic(x)  # a terminal state's value is not used: per_robot_gae masks it
                 dones = torch.zeros(T)
                 dones[-1] = float(ep["terminated"])
                 adv, tg = per_robot_gae(ep["rewards"].view(T, 1), values, dones, torch.ones(T, 1, dtype=torch.bool),
