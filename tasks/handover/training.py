@@ -54,6 +54,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from wtfg.tasks.handover.direct import ACTION_SIZE, OBSERVATION_SIZE, HandoverDirectEnv
 from wtfg.tasks.handover.expert import CARRY_Z, ExpertState, ScriptedExpert
 from wtfg.tasks.handover.layout import ARMS, MAX_DISPLACEMENT, TABLE_TOP_Z
 from wtfg.tasks.handover.rl import HANDOVER_PPO, ITERATIONS, train_rl
@@ -69,10 +70,6 @@ CLEAR_LIFT = 0.1
 """Height of the object above the table [m] from which a lift also moves towards the handover point's x."""
 HOLD_FORCE = 20.0
 """Finger–object contact force [N] from which the giver's grasp is firm enough to lift (≈36 N when held)."""
-_SLOW = ("needs ~5e6 environment steps (paper table tab:handover_rl_settings): about two days at the ~30 "
-         "closed-loop steps/s of 2 CPU cores")
-
-
 class StateExpert(ScriptedExpert):
     """The scripted expert with its phase read from the true state (see the module docstring).
 
@@ -336,4 +333,4 @@ def _ld(out, seed: int, progress: bool) -> dict:
 
 
 TRAINING = TaskTraining(name="handover", ld=_ld, rl=train_rl, ppo=HANDOVER_PPO, iterations={"default": ITERATIONS},
-                        unavailable={m: _SLOW for m in ("mlp", "rnn", "mamba", "transformer")})
+                        direct_env=HandoverDirectEnv, direct_dims=(OBSERVATION_SIZE, ACTION_SIZE))

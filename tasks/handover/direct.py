@@ -1,0 +1,108 @@
+"""The handover as the end-to-end baselines see it: flat observations in, the env's own action out.
+
+:class:`HandoverDirectEnv` is a Gymnasium-style single-agent view of :class:`~.env.HandoverEnv`
+for :mod:`wtfg.end_to_end` (``wtfg train handover --method {mlp,rnn,mamba,transformer}``):
+
+* **observation** ``(69,)``: every entry of the env's observation dict, flattened in the order of
+  :data:`OBSERVATION_KEYS` (both end-effector positions, both arms' joint and finger positions,
+  the object's pose and its two grasp points, the four obstacle boxes with their mask, the grip
+  forces and grasp flags). No world factor: no estimator, no gradient path, no candidate;
+* **action** ``(8,)``: the env's action, giver ``(dx, dy, dz, grip)`` then receiver, clipped to
+  ``[-1, 1]`` (a unit displacement asks for 5 cm; ``grip > 0`` closes);
+* **reward**: the task factor's RL reward (:func:`~.rl.step_reward`: the same potential shaping,
+  obstacle penalty and success bonus, with the discount of :data:`~.rl.HANDOVER_PPO`);
+* **termination**: success; **truncation**: the horizon (500 steps), as for every policy.
+
+At an episode's end ``info`` holds its metrics: ``success``, ``giver_grasped`` (the giver held the
+object at some step), ``steps``, ``return`` and ``receiver_distance`` (the receiver's end-effector
+to its grasp point).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from wtfg.tasks.handover.env import EnvConfig, HandoverEnv
+from wtfg.tasks.handover.rl import HANDOVER_PPO, RewardConfig, step_reward
+
+OBSERVATION_KEYS = ("ee_pos", "joint_pos", "gripper_qpos", "object_pos", "object_quat", "grasp_points",
+                    "obstacles", "obstacle_mask", "grip_force", "grasping")
+"""The env's observation entries, in the order they are flattened."""
+
+OBSERVATION_SIZE = 69
+"""Length of the flat observation (checked against the env's observation space when one is built)."""
+
+ACTION_SIZE = 8
+"""Length of the action: the env's."""
+
+TRUTH_KEYS = ("ee_pos", "object_pos", "grasp_points", "grasping")
+"""What :func:`~.rl.step_reward` reads of a state (with ``success``)."""
+
+
+class HandoverDirectEnv:
+    """Gymnasium-style single-agent handover for the end-to-end baselines (module docstring).
+
+    Args:
+        env: the environment's options (default: the training distribution, one box), or a
+            :class:`~.env.HandoverEnv` to wrap (built models are reused).
+        reward: the reward weights (default: the task factor's RL reward).
+        gamma: the discount of the potential shaping (default: the handover PPO's).
+    """
+
+    def __init__(self, env: EnvConfig | HandoverEnv | None = None, reward: RewardConfig | None = None,
+                 gamma: float = HANDOVER_PPO.gamma):
+        self.env = env if isinstance(env, HandoverEnv) else HandoverEnv(env or EnvConfig())
+        self.reward_config, self.gamma = reward or RewardConfig(), float(gamma)
+        space = self.env.observation_space
+        self.observation_size = sum(int(np.prod(space[k].shape)) for k in OBSERVATION_KEYS)
+        self.action_size = int(self.env.action_space.shape[0])
+        if (self.observation_size, self.action_size) != (OBSERVATION_SIZE, ACTION_SIZE):
+            raise RuntimeError(f"HandoverDirectEnv: the env's spaces give {self.observation_size} observation and "
+                               f"{self.action_size} action numbers; OBSERVATION_SIZE/ACTION_SIZE say "
+                               f"{OBSERVATION_SIZE}/{ACTION_SIZE}")
+        self._truth: dict | None = None
+
+    @staticmethod
+    def flatten(obs: dict) -> np.ndarray:
+        """The flat observation of one env observation dict."""
+        return np.concatenate([np.asarray(obs[k], dtype=np.float32).reshape(-1) for k in OBSERVATION_KEYS])
+
+    @staticmethod
+    def _state(obs: dict, success: bool) -> dict:
+        return {**{k: np.asarray(obs[k]) for k in TRUTH_KEYS}, "success": success}
+
+    def reset(self, seed=None):
+        """Start an episode on scenario ``seed``; returns ``(observation, {})``."""
+        obs, info = self.env.reset(seed=seed)
+        self.scenario = info["scenario"]
+        self._truth = self._state(obs, False)
+        self.rest_z = float(obs["object_pos"][2])
+        self.episode_return, self.giver_grasped = 0.0, bool(obs["grasping"][0])
+        return self.flatten(obs), {}
+
+    def step(self, action):
+        """Apply the ``(8,)`` action; returns ``(obs, reward, terminated, truncated, info)``."""
+        if self._truth is None:
+            raise RuntimeError("HandoverDirectEnv.step() before reset(): call reset(seed=...) first")
+        a = np.asarray(action, dtype=float).reshape(-1)
+        if a.shape != (self.action_size,) or not np.isfinite(a).all():
+            raise ValueError(f"HandoverDirectEnv: the action must be {self.action_size} finite numbers "
+                             f"(giver dx dy dz grip, then the receiver's), got shape {a.shape}")
+        obs, _, terminated, truncated, info = self.env.step(np.clip(a, -1.0, 1.0))
+        after = self._state(obs, bool(info["success"]))
+        reward = step_reward(self._truth, after, self.scenario, self.rest_z, self.gamma, self.reward_config)
+        if not math.isfinite(reward):
+            raise FloatingPointError(f"handover end-to-end step {self.env.steps}: a non-finite reward")
+        self._truth = after
+        self.episode_return += reward
+        self.giver_grasped |= bool(obs["grasping"][0])
+        out = {}
+        if terminated or truncated:
+            out = {"success": bool(terminated), "giver_grasped": self.giver_grasped, "steps": self.env.steps,
+                   "return": self.episode_return,
+                   "receiver_distance": float(np.linalg.norm(obs["ee_pos"][1] - obs["grasp_points"][1]))}
+        return self.flatten(obs), reward, bool(terminated), bool(truncated), out
+
+    def close(self) -> None:
+        self.env.close()
