@@ -84,6 +84,32 @@ def test_unknown_task_and_method_give_clear_errors(tmp_path, capsys):
     assert set(METHODS) == {"rl", "ld", "mlp", "rnn", "mamba", "transformer"}
 
 
+def test_workers_is_refused_where_the_trainer_plays_in_one_process(tmp_path, capsys):
+    with pytest.raises(ValueError, match="--workers sets the episode processes"):
+        train_task("demo", "rl", out=tmp_path, workers=2)
+    assert main(["train", "demo", "--method", "mlp", "--workers", "2", "--out", str(tmp_path)]) == 2
+    assert "leave --workers out" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="--workers must be >= 1"):
+        train_task("handover", "rl", out=tmp_path, workers=0)
+
+
+def test_workers_reaches_a_task_s_own_rl_trainer(tmp_path):
+    import dataclasses
+
+    seen = {}
+
+    def rl(out, seed, progress, **kw):
+        seen.update(kw)
+        return {}
+
+    task = dataclasses.replace(task_training("demo"), rl=rl)
+    train_task(task, "rl", out=tmp_path / "a", workers=3)
+    assert seen["workers"] == 3
+    seen.clear()
+    train_task(task, "rl", out=tmp_path / "b")
+    assert "workers" not in seen, "without --workers the trainer keeps its own default"
+
+
 def test_the_demo_modulator_env_exposes_both_paths_and_an_expert():
     env = task_training("demo").modulator_env()
     inp = env.reset(0)

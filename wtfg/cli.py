@@ -161,7 +161,7 @@ def _train(args) -> int:
     try:
         r = train_task(args.task, args.method, seed=args.seed, out=out, iterations=args.iterations,
                        frames_per_batch=args.frames_per_batch, progress=not args.quiet, init=args.init,
-                       critic_warmup=args.critic_warmup, policy_lr=args.policy_lr)
+                       critic_warmup=args.critic_warmup, policy_lr=args.policy_lr, workers=args.workers)
     except (ValueError, FileNotFoundError) as err:
         print(f"wtfg train: {err}", file=sys.stderr)
         return 2
@@ -353,6 +353,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--policy-lr", type=float, default=None, metavar="LR",
                     help="the PPO actor's learning rate (default: the task's, 3e-4; smaller keeps an --init "
                     "model closer to where it started)")
+    tr.add_argument("--workers", type=int, default=None, metavar="N",
+                    help="episode processes of the handover's rl trainer (default: every core; the other "
+                    "trainers play in one process)")
     tr.add_argument("--quiet", action="store_true", help="no progress bar")
     tr.set_defaults(func=_train)
 

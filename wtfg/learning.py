@@ -57,7 +57,8 @@ class TaskTraining:
         ppo: the task's PPO settings (budget per iteration etc.).
         iterations: default PPO iterations per method (key ``"default"`` for the rest).
         ld: the task's own learner from demonstrations, ``(out, seed, progress) → dict``, or None.
-        rl: the task's own RL trainer, ``(out, seed, progress, iterations=, config=, init=) → dict``, or None
+        rl: the task's own RL trainer, ``(out, seed, progress, iterations=, config=, init=[, workers=]) → dict``,
+            or None
             (PPO on ``modulator`` with per-robot advantages otherwise).
         unavailable: method → why the task does not offer it here.
     """
@@ -86,13 +87,15 @@ def task_training(name: str) -> TaskTraining:
 
 def train_task(task: TaskTraining | str, method: str, *, seed: int = 0, out, iterations: int | None = None,
                frames_per_batch: int | None = None, progress: bool = False, init=None,
-               critic_warmup: int | None = None, policy_lr: float | None = None) -> dict:
+               critic_warmup: int | None = None, policy_lr: float | None = None, workers: int | None = None) -> dict:
     """Train ``method`` on ``task`` into ``out`` (resuming a run found there); returns the training record.
 
     ``init``: a task-factor ``model.pt`` of this task whose weights PPO starts from (``rl``, or
     ``ld`` trained by PPO with the bonus); a resumed run takes its weights from its checkpoint.
     ``critic_warmup``: PPO iterations that fit only the critic first (default: the task's, 0).
     ``policy_lr``: the actor's Adam step size (default: the task's, table ``tab:hyperparams``).
+    ``workers``: episode processes, for a task whose own RL trainer plays episodes in parallel (the
+    handover's; default: every core); the other trainers play in this process.
     """
     task = task_training(task) if isinstance(task, str) else task
     if method not in METHODS:
@@ -102,6 +105,12 @@ def train_task(task: TaskTraining | str, method: str, *, seed: int = 0, out, ite
     if init is not None and not (ppo_on_modulator or own_rl):
         raise ValueError(f"--init starts PPO on the task factor from a trained modulator; {task.name} trains "
                          f"--method {method} otherwise")
+    if workers is not None:
+        if not own_rl:
+            raise ValueError(f"--workers sets the episode processes of the handover's rl trainer; {task.name} "
+                             f"--method {method} plays its episodes in this process (leave --workers out)")
+        if workers < 1:
+            raise ValueError(f"--workers must be >= 1, got {workers}")
     if method in task.unavailable:
         raise ValueError(f"{task.name}: method {method!r} is not available: {task.unavailable[method]}")
     out = Path(out)
@@ -122,7 +131,8 @@ def train_task(task: TaskTraining | str, method: str, *, seed: int = 0, out, ite
     if method == "ld" and task.ld is not None:
         record = task.ld(out, seed, progress)
     elif own_rl:
-        record = task.rl(out, seed, progress, iterations=iterations, config=config, init=init)
+        extra = {} if workers is None else {"workers": workers}
+        record = task.rl(out, seed, progress, iterations=iterations, config=config, init=init, **extra)
         curve = read_curve(out / "curve.csv")
     else:
         if ppo_on_modulator:
