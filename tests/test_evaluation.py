@@ -49,6 +49,42 @@ def test_sweeps_can_run_fewer_methods_and_episodes_than_the_main_grid():
         plan(COUNTING, ("a",), 1, 1, sweep_episodes=0)
 
 
+TWO_SWEEPS = TaskEvaluation("two", ("a", "b"), _count_episode, "score",
+                            sweeps=(Sweep("size", (1, 2, 3)), Sweep("ood", ("wet", "dark"), "ood")))
+
+
+def test_one_sweep_or_some_of_its_values_can_run_alone():
+    from wtfg.evaluation import select_sweeps
+
+    full = plan(TWO_SWEEPS, ("a",), seeds=2, episodes=1)
+    only = plan(TWO_SWEEPS, ("a",), seeds=2, episodes=1, only_sweeps=select_sweeps(TWO_SWEEPS, ["size=3", "ood"]),
+                grid=False)
+    assert {(s.condition, s.value) for s in only} == {("size", 3), ("ood", "wet"), ("ood", "dark")}
+    assert all(s in full for s in only), "a selected episode is the full protocol's, on the same seeds"
+    assert select_sweeps(TWO_SWEEPS, ["size=1", "size=3,1"]) == {"size": (1, 3)}
+    assert select_sweeps(TWO_SWEEPS, ["size", "size=2"]) == {"size": None}
+    with pytest.raises(ValueError, match="no sweep 'rain'; its sweeps: size, ood"):
+        select_sweeps(TWO_SWEEPS, ["rain"])
+    with pytest.raises(ValueError, match="no value 7; its values: 1, 2, 3"):
+        select_sweeps(TWO_SWEEPS, ["size=7"])
+
+
+def test_cli_eval_runs_a_single_sweep_value(tmp_path, capsys):
+    from wtfg.cli import main
+
+    out = tmp_path / "one"
+    assert main(["eval", "demo", "--quick", "--sweep", "ood=wrench", "--out", str(out), "--quiet"]) == 2
+    assert "no sweep 'ood'" in capsys.readouterr().err
+    sweep = task_evaluation("demo").sweeps[0]
+    value = f"{float(sweep.values[-1]):g}" if not isinstance(sweep.values[-1], str) else sweep.values[-1]
+    assert main(["eval", "demo", "--seeds", "1", "--episodes", "1", "--sweep", f"{sweep.condition}={value}",
+                 "--sweeps-only", "--out", str(out), "--quiet", "--workers", "1"]) == 0
+    rows = read_rows(out / "results.csv")
+    assert {(r["condition"], r["value"]) for r in rows} == {(sweep.condition, value)}
+    assert f"{sweep.condition}={value}" in capsys.readouterr().out
+    assert main(["eval", "demo", "--no-sweeps", "--sweeps-only", "--out", str(out), "--quiet"]) == 2
+
+
 def test_an_interrupted_evaluation_resumes_without_redoing_episodes(tmp_path):
     CALLS.clear()
     full = evaluate(COUNTING, seeds=2, episodes=2, out=tmp_path / "full", backend="serial")

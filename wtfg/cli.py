@@ -122,7 +122,7 @@ TASK_COMMANDS = ("wtfg.tasks.search.cli", "wtfg.tasks.handover.cli", "wtfg.tasks
 
 
 def _eval(args) -> int:
-    from wtfg.evaluation import evaluate, task_evaluation
+    from wtfg.evaluation import evaluate, select_sweeps, task_evaluation
 
     task = task_evaluation(args.task)
     seeds, episodes, values = args.seeds, args.episodes, None
@@ -131,9 +131,13 @@ def _eval(args) -> int:
     methods = args.methods.split(",") if args.methods else None
     sweep_methods = args.sweep_methods.split(",") if args.sweep_methods else None
     try:
+        if args.no_sweeps and (args.sweep or args.sweeps_only):
+            raise ValueError("--no-sweeps leaves out every sweep; drop it to run --sweep/--sweeps-only")
+        only = select_sweeps(task, args.sweep) if args.sweep else None
         rows = evaluate(task, methods, seeds=seeds, episodes=episodes, out=Path(args.out), sweeps=not args.no_sweeps,
                         values=values, sweep_methods=sweep_methods, sweep_episodes=args.sweep_episodes,
-                        backend=args.backend, workers=args.workers, progress=not args.quiet)
+                        backend=args.backend, workers=args.workers, progress=not args.quiet, only_sweeps=only,
+                        grid=not args.sweeps_only)
     except (ValueError, RuntimeError) as err:
         print(f"wtfg eval: {err}", file=sys.stderr)
         return 2
@@ -144,8 +148,9 @@ def _eval(args) -> int:
     print(f"wtfg eval {task.name}: {len(rows)} episodes ({seeds} seeds × {episodes} episodes per method and "
           f"condition) in {args.out}")
     for r in summary["rows"]:
-        if r["condition"] == "in_distribution":
-            print(f"  {r['method']:<16} {m} {r[m + '_mean']:.3f} ± {r[m + '_ci95']:.3f} (95 % CI over seeds)")
+        if r["condition"] == "in_distribution" or args.sweeps_only:
+            where = "" if r["condition"] == "in_distribution" else f" {r['condition']}={r['value']}"
+            print(f"  {r['method']:<16}{where} {m} {r[m + '_mean']:.3f} ± {r[m + '_ci95']:.3f} (95 % CI over seeds)")
     print(f"  tables: {args.out}/results.csv (one row per episode), {args.out}/summary.csv; "
           f"figures: wtfg figures {args.out}")
     return 0
@@ -320,6 +325,11 @@ def build_parser() -> argparse.ArgumentParser:
                     help="episodes per seed in each sweep condition (default: --episodes)")
     ev.add_argument("--quick", action="store_true", help="a few seeds, episodes and sweep values: minutes")
     ev.add_argument("--no-sweeps", action="store_true", help="in distribution only")
+    ev.add_argument("--sweep", action="append", default=[], metavar="CONDITION[=V1,V2]",
+                    help="run only this sweep, or only these of its values (repeatable; e.g. --sweep ood=wrench "
+                    "--sweep obstacles); default: every sweep")
+    ev.add_argument("--sweeps-only", action="store_true",
+                    help="leave out the in-distribution grid (run the sweeps alone)")
     ev.add_argument("--backend", choices=("process", "serial", "ray"), default="process",
                     help="process pool (default), serial, or a Ray cluster (pip install -e '.[cluster]')")
     ev.add_argument("--workers", type=int, default=None, help="parallel episodes (default: all cores)")

@@ -95,12 +95,42 @@ def task_evaluation(name: str) -> TaskEvaluation:
     return getattr(importlib.import_module(module), attr)
 
 
+def select_sweeps(task: TaskEvaluation, selection) -> dict:
+    """``{condition: values or None}`` from ``"CONDITION"`` / ``"CONDITION=V1,V2"`` strings, checked against ``task``.
+
+    ``None`` means every value of that sweep; a value is matched by its printed form (``2``, ``wrench``).
+    """
+    sweeps = {sw.condition: sw for sw in task.sweeps}
+    chosen: dict = {}
+    for item in selection:
+        condition, _, listed = str(item).partition("=")
+        if condition not in sweeps:
+            raise ValueError(f"task {task.name!r} has no sweep {condition!r}; "
+                             f"its sweeps: {', '.join(sweeps) or 'none'}")
+        if not listed:
+            chosen[condition] = None
+            continue
+        by_name = {_fmt(v): v for v in sweeps[condition].values}
+        wanted = [v.strip() for v in listed.split(",") if v.strip()]
+        unknown = [v for v in wanted if v not in by_name]
+        if unknown or not wanted:
+            raise ValueError(f"sweep {condition!r} of {task.name} has no value {', '.join(unknown) or '(empty)'}; "
+                             f"its values: {', '.join(by_name)}")
+        if condition in chosen and chosen[condition] is None:
+            continue  # already every value
+        chosen[condition] = tuple(dict.fromkeys((*chosen.get(condition, ()), *(by_name[v] for v in wanted))))
+    return chosen
+
+
 def plan(task: TaskEvaluation, methods, seeds: int, episodes: int, *, sweeps: bool = True,
-         values: int | None = None, sweep_methods=None, sweep_episodes: int | None = None) -> list[EpisodeSpec]:
+         values: int | None = None, sweep_methods=None, sweep_episodes: int | None = None,
+         only_sweeps: dict | None = None, grid: bool = True) -> list[EpisodeSpec]:
     """The episodes of the protocol, in a fixed order.
 
     ``values`` keeps only that many values per sweep; ``sweep_methods`` (default: ``methods``) and
     ``sweep_episodes`` (default: ``episodes``) size the sweeps apart from the in-distribution grid.
+    ``only_sweeps`` (from :func:`select_sweeps`) runs only those sweeps (and values); ``grid=False``
+    leaves out the in-distribution grid.
     """
     sweep_methods = tuple(methods if sweep_methods is None else sweep_methods)
     sweep_episodes = episodes if sweep_episodes is None else sweep_episodes
@@ -109,10 +139,15 @@ def plan(task: TaskEvaluation, methods, seeds: int, episodes: int, *, sweeps: bo
         raise ValueError(f"task {task.name!r} has no method {', '.join(unknown)}; it has {', '.join(task.methods)}")
     if seeds < 1 or episodes < 1 or sweep_episodes < 1:
         raise ValueError(f"seeds and episodes must be at least 1, got {seeds}, {episodes} (sweeps: {sweep_episodes})")
-    specs = [EpisodeSpec(task.name, m, s, e) for m in methods for s in range(seeds) for e in range(episodes)]
+    specs = [EpisodeSpec(task.name, m, s, e) for m in methods for s in range(seeds) for e in range(episodes)] \
+        if grid else []
     if sweeps:
         for sw in task.sweeps:
+            if only_sweeps is not None and sw.condition not in only_sweeps:
+                continue
             vals = sw.values if values is None else _spread(sw.values, values)
+            if only_sweeps is not None and only_sweeps[sw.condition] is not None:
+                vals = only_sweeps[sw.condition]
             specs += [EpisodeSpec(task.name, m, s, e, sw.condition, v) for v in vals for m in sweep_methods
                       for s in range(seeds) for e in range(sweep_episodes)]
     return specs
@@ -142,7 +177,8 @@ def _run_one(task: TaskEvaluation, spec: EpisodeSpec) -> dict:
 
 def evaluate(task: TaskEvaluation | str, methods=None, *, seeds: int = 5, episodes: int = 100, out,
              sweeps: bool = True, values: int | None = None, sweep_methods=None, sweep_episodes: int | None = None,
-             backend: str = "process", workers: int | None = None, progress: bool = False) -> list[dict]:
+             backend: str = "process", workers: int | None = None, progress: bool = False,
+             only_sweeps: dict | None = None, grid: bool = True) -> list[dict]:
     """Run (or resume) the protocol into ``out``; returns the sorted table rows (see :func:`plan` for the grid)."""
     from tqdm import tqdm
 
@@ -161,7 +197,9 @@ def evaluate(task: TaskEvaluation | str, methods=None, *, seeds: int = 5, episod
     meta_path.write_text(json.dumps({**meta, "task": task.name, "env_seeds": seeding}, indent=2, default=list))
     done = {tuple(r[k] for k in KEY): r for r in played}
     specs = plan(task, methods, seeds, episodes, sweeps=sweeps, values=values, sweep_methods=sweep_methods,
-                 sweep_episodes=sweep_episodes)
+                 sweep_episodes=sweep_episodes, only_sweeps=only_sweeps, grid=grid)
+    if not specs:
+        raise ValueError("nothing to evaluate: no in-distribution grid and no sweep selected")
     todo = [s for s in specs if tuple(map(str, s.key())) not in done]
     workers = workers or os.cpu_count() or 1
     bar = tqdm(total=len(specs), initial=len(specs) - len(todo), desc=f"eval {task.name}", disable=not progress)
