@@ -101,7 +101,9 @@ def test_train_and_run_an_end_to_end_baseline(handover_env, tmp_path):
     task = dataclasses.replace(TRAINING, direct_env=lambda: HandoverDirectEnv(handover_env))
     record = train_task(task, "mlp", seed=0, out=tmp_path, iterations=2, frames_per_batch=HANDOVER_HORIZON)
     assert record["frames"] == 2 * HANDOVER_HORIZON and record["episodes"] == 2
-    assert len(read_curve(tmp_path / "curve.csv")) == 2
+    curve = read_curve(tmp_path / "curve.csv")
+    assert len(curve) == 2
+    assert float(curve[-1]["success_rate"]) == 0.0 and float(curve[-1]["giver_grasped_rate"]) == 0.0, "rates"
     info = run_direct_episode(task, "mlp", 7, checkpoint=tmp_path / "model.pt", env=HandoverDirectEnv(handover_env))
     assert info["steps"] == HANDOVER_HORIZON and info["success"] is False
     assert np.isfinite(info["return"])

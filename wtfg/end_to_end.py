@@ -142,6 +142,16 @@ class _Batch:
     advantages: torch.Tensor
     targets: torch.Tensor
     episode_returns: list
+    metrics: dict
+
+
+def episode_rates(finals: list[dict]) -> dict:
+    """``{"KEY_rate": share}`` of every yes/no entry that all episodes' final ``info`` carry (``success`` …)."""
+    if not finals:
+        return {}
+    keys = [k for k, v in finals[0].items() if isinstance(v, (bool, np.bool_))]
+    return {f"{k}_rate": float(np.mean([bool(f[k]) for f in finals])) for k in keys
+            if all(isinstance(f.get(k), (bool, np.bool_)) for f in finals)}
 
 
 class DirectPPO:
@@ -171,7 +181,7 @@ class DirectPPO:
     @torch.no_grad()
     def collect(self, env, frames: int, seeds, generator: torch.Generator) -> _Batch:
         cfg, hist = self.config, History(self.policy.window)
-        W, A, LP, ADV, TG, returns = [], [], [], [], [], []
+        W, A, LP, ADV, TG, returns, finals = [], [], [], [], [], [], []
         while len(W) < frames:
             obs, _ = env.reset(seed=next(seeds))
             window, done, rewards, values, dones, ret = hist.reset(obs), False, [], [], [], 0.0
@@ -182,7 +192,7 @@ class DirectPPO:
                 A.append(a[0])
                 LP.append(d.log_prob(a).sum(-1)[0])
                 values.append(self.policy.value(window.unsqueeze(0))[0])
-                obs, r, terminated, truncated, _ = env.step(a[0].numpy())
+                obs, r, terminated, truncated, info = env.step(a[0].numpy())
                 done = bool(terminated or truncated)
                 rewards.append(float(r))
                 ret += float(r)
@@ -196,7 +206,9 @@ class DirectPPO:
             ADV.extend(adv[:, 0])
             TG.extend(tg)
             returns.append(ret)
-        return _Batch(torch.stack(W), torch.stack(A), torch.stack(LP), torch.stack(ADV), torch.stack(TG), returns)
+            finals.append(info)
+        return _Batch(torch.stack(W), torch.stack(A), torch.stack(LP), torch.stack(ADV), torch.stack(TG), returns,
+                      episode_rates(finals))
 
     def update(self, batch: _Batch, generator: torch.Generator) -> dict:
         cfg = self.config
