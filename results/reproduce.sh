@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Regenerates results/: the evaluation tables, panels b–e and the training curves of panel c.
 #
-#   bash results/reproduce.sh            # the grid of results/README.md (about 5 h on a 2-core machine)
+#   bash results/reproduce.sh            # the grid of results/README.md (about 7 h on a 2-core machine)
 #   FULL=1 bash results/reproduce.sh     # the paper's protocol: 5 seeds × 100 episodes, every method
 #
 # Every command resumes where it stopped when run again. Output goes to runs/results (tables,
@@ -13,9 +13,10 @@ if [[ "${FULL:-0}" == 1 ]]; then
 else
   SEARCH=(--methods ld,rl,aicon,tsp-optimum,max-grad,mlp,rnn,mamba,transformer --seeds 5 --episodes 20
           --sweep-methods aicon,tsp-optimum,rl --sweep-episodes 1)
-  PLATE=(--methods ld,rl,aicon,knn,expert,mlp,rnn,mamba,transformer --seeds 5 --episodes 10
+  PLATE=(--methods ld,rl,aicon,knn,expert,mlp,rnn,mamba,transformer --seeds 5 --episodes 20
          --sweep-methods ld,rl,expert --sweep-episodes 1)
-  HANDOVER=(--seeds 5 --episodes 2 --sweep-episodes 1 --sweep-methods ld,rl)
+  HANDOVER=(--methods ld,rl,aicon,expert,mlp,rnn,mamba,transformer --seeds 5 --episodes 20
+            --sweep-methods ld,rl --sweep-episodes 1)
 fi
 
 # panel c: training curves (the shipped models in tasks/*/models were trained with these commands)
@@ -35,6 +36,10 @@ wtfg train handover --method ld --seed 0 --out "$OUT/train/handover/ld"
 # (from fresh weights it stayed at AICON's level within 26k steps; results/README.md)
 wtfg train handover --method rl --seed 0 --init tasks/handover/models/ld.pt --critic-warmup 2 --policy-lr 1e-4 \
   --out "$OUT/train/handover/rl"
+# handover end-to-end: direct-action PPO with the rl's settings and iterations (60k steps, ~20 min each)
+for m in mlp rnn mamba transformer; do
+  wtfg train handover --method "$m" --seed 0 --out "$OUT/train/handover/$m"
+done
 
 # panels b, d, e
 wtfg eval search "${SEARCH[@]}" --out "$OUT/search"
@@ -43,11 +48,8 @@ wtfg eval handover "${HANDOVER[@]}" --out "$OUT/handover"
 
 wtfg figures "$OUT" --out results
 
-# the rows marked "5 x 4" and the LD and RL at 5 x 20 in results/README.md (outside $OUT, so the
-# figures do not pick them up)
+# the rows marked "5 x 4" in results/README.md (outside $OUT, so the figures do not pick them up)
 if [[ "${FULL:-0}" != 1 ]]; then
   wtfg eval search --methods tsp-planner,seen-oracle --seeds 5 --episodes 4 --no-sweeps --out "${OUT}-extra/search"
-  wtfg eval handover --methods ld,rl --seeds 5 --episodes 20 --no-sweeps --out "${OUT}-extra/handover20"
-  wtfg eval pressure-plate --methods ld,rl --seeds 5 --episodes 20 --no-sweeps --out "${OUT}-extra/plate20"
 fi
 
