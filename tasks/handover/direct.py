@@ -29,7 +29,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from wtfg.tasks.handover.env import EnvConfig, HandoverEnv
+from wtfg.tasks.handover.env import EnvConfig, HandoverEnv, ground_truth
 from wtfg.tasks.handover.rl import HANDOVER_PPO, RewardConfig, step_reward
 
 OBSERVATION_KEYS = ("ee_pos", "joint_pos", "gripper_qpos", "object_pos", "object_quat", "grasp_points",
@@ -37,13 +37,10 @@ OBSERVATION_KEYS = ("ee_pos", "joint_pos", "gripper_qpos", "object_pos", "object
 """The env's observation entries, in the order they are flattened."""
 
 OBSERVATION_SIZE = 69
-"""Length of the flat observation (checked against the env's observation space when one is built)."""
+"""Length of the flat observation (the sizes of :data:`OBSERVATION_KEYS` in the env's observation space)."""
 
 ACTION_SIZE = 8
 """Length of the action: the env's."""
-
-TRUTH_KEYS = ("ee_pos", "object_pos", "grasp_points", "grasping")
-"""What :func:`~.rl.step_reward` reads of a state (with ``success``)."""
 
 
 class HandoverDirectEnv:
@@ -60,13 +57,7 @@ class HandoverDirectEnv:
                  gamma: float = HANDOVER_PPO.gamma):
         self.env = env if isinstance(env, HandoverEnv) else HandoverEnv(env or EnvConfig())
         self.reward_config, self.gamma = reward or RewardConfig(), float(gamma)
-        space = self.env.observation_space
-        self.observation_size = sum(int(np.prod(space[k].shape)) for k in OBSERVATION_KEYS)
-        self.action_size = int(self.env.action_space.shape[0])
-        if (self.observation_size, self.action_size) != (OBSERVATION_SIZE, ACTION_SIZE):
-            raise RuntimeError(f"HandoverDirectEnv: the env's spaces give {self.observation_size} observation and "
-                               f"{self.action_size} action numbers; OBSERVATION_SIZE/ACTION_SIZE say "
-                               f"{OBSERVATION_SIZE}/{ACTION_SIZE}")
+        self.observation_size, self.action_size = OBSERVATION_SIZE, ACTION_SIZE
         self._truth: dict | None = None
 
     @staticmethod
@@ -74,15 +65,11 @@ class HandoverDirectEnv:
         """The flat observation of one env observation dict."""
         return np.concatenate([np.asarray(obs[k], dtype=np.float32).reshape(-1) for k in OBSERVATION_KEYS])
 
-    @staticmethod
-    def _state(obs: dict, success: bool) -> dict:
-        return {**{k: np.asarray(obs[k]) for k in TRUTH_KEYS}, "success": success}
-
     def reset(self, seed=None):
         """Start an episode on scenario ``seed``; returns ``(observation, {})``."""
         obs, info = self.env.reset(seed=seed)
         self.scenario = info["scenario"]
-        self._truth = self._state(obs, False)
+        self._truth = ground_truth(obs, False)
         self.rest_z = float(obs["object_pos"][2])
         self.episode_return, self.giver_grasped = 0.0, bool(obs["grasping"][0])
         return self.flatten(obs), {}
@@ -96,7 +83,7 @@ class HandoverDirectEnv:
             raise ValueError(f"HandoverDirectEnv: the action must be {self.action_size} finite numbers "
                              f"(giver dx dy dz grip, then the receiver's), got shape {a.shape}")
         obs, _, terminated, truncated, info = self.env.step(np.clip(a, -1.0, 1.0))
-        after = self._state(obs, bool(info["success"]))
+        after = ground_truth(obs, info["success"])
         reward = step_reward(self._truth, after, self.scenario, self.rest_z, self.gamma, self.reward_config)
         if not math.isfinite(reward):
             raise FloatingPointError(f"handover end-to-end step {self.env.steps}: a non-finite reward")

@@ -15,7 +15,7 @@ from collections.abc import Mapping
 
 import numpy as np
 import torch
-from wtfg.tasks.handover.env import HandoverEnv
+from wtfg.tasks.handover.env import HandoverEnv, ground_truth
 from wtfg.tasks.handover.graph import name
 from wtfg.tasks.handover.layout import ARMS, BASE_YAW, CONTROL_HZ, base_position
 
@@ -90,6 +90,5 @@ class HandoverDriver:
 
     def _frame(self, applied) -> Frame:
         o = self.obs
-        truth = {"ee_pos": o["ee_pos"], "object_pos": o["object_pos"], "grasp_points": o["grasp_points"],
-                 "grasping": o["grasping"], "success": np.array(bool(self.info.get("success", False)))}
+        truth = ground_truth(o, self.info.get("success", False))
         return Frame(self.steps, self.steps / CONTROL_HZ, self.measurements(o), applied, truth)

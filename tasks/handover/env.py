@@ -56,6 +56,12 @@ class EnvConfig:
     render_offscreen: bool = option(False, "allow off-screen pictures (MuJoCo renderer; needs EGL or OSMesa)")
 
 
+def ground_truth(obs: dict, success: bool) -> dict[str, np.ndarray]:
+    """The true state a frame records and the RL reward reads: from an observation and the success flag."""
+    return {"ee_pos": obs["ee_pos"], "object_pos": obs["object_pos"], "grasp_points": obs["grasp_points"],
+            "grasping": obs["grasping"], "success": np.array(bool(success))}
+
+
 def _suite_class():
     """The robosuite environment class (defined lazily: importing robosuite takes a second)."""
     from robosuite.environments.manipulation.two_arm_handover import TwoArmHandover
