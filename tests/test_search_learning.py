@@ -54,3 +54,35 @@ def test_a_trained_model_runs_as_a_search_policy(tmp_path):
     with pytest.raises(ValueError, match="another architecture.*log_beta"):
         run_episode("rl", 3, SearchConfig(targets=2, max_steps=5),
                     policy=PolicyConfig(checkpoint=str(tmp_path / "plain.pt")))
+
+
+def test_search_ld_is_ppo_on_the_reward_plus_the_tsp_experts_bonus(tmp_path):
+    from wtfg.tasks.search.experiment import run_episode
+    from wtfg.tasks.search.policies import PolicyConfig
+
+    from wtfg.learning import task_training, train_task
+    from wtfg.supervised import ExpertBonus
+
+    plain, bonus = SearchModulatorEnv(targets=(2,)), ExpertBonus(SearchModulatorEnv(targets=(2,)), 0.3)
+    plain.reset(5), bonus.reset(5)
+    seen = set()
+    for _ in range(60):  # the same decisions in both: the expert's, then a wrong one every third step
+        label = plain.expert()
+        if _ % 3 == 2 and label >= 0:
+            other = [k for k, g in enumerate(plain.names.goals) if plain.result.goal_available[g] and k != label]
+            label = torch.tensor(other[:1] or [int(label)])
+        agree = bool(label == bonus.env.expert())
+        _, r0, done, _ = plain.step(_follow(label))
+        _, r1, _, info = bonus.step(_follow(label))
+        assert float(r1 - r0) == pytest.approx(0.3 if agree else 0.0) and bool(info["expert_hits"]) == agree
+        seen.add(agree)
+        if done:
+            break
+    assert seen == {True, False}
+    # `wtfg train search --method ld` trains the modulator that way, and the result runs as `ld`
+    assert task_training("search").ld is None
+    record = train_task("search", "ld", seed=0, out=tmp_path, iterations=1, frames_per_batch=60)
+    assert record["iterations"] == 1 and record["frames"] >= 60
+    trace = run_episode("ld", 3, SearchConfig(targets=2, max_steps=20),
+                        policy=PolicyConfig(checkpoint=str(tmp_path / "model.pt")))
+    assert trace.metrics.steps <= 20

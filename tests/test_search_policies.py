@@ -214,7 +214,7 @@ def test_search_runs_under_the_evaluation_protocol(tmp_path):
 
 
 def test_the_quadrotor_explores_along_the_map_goals_steepest_path_and_the_modulator_sees_each_goals():
-    from wtfg.tasks.search.modulated import features
+    from wtfg.tasks.search.modulated import GRADIENT_CLIP, features
     from wtfg.tasks.search.policies import PolicyConfig, make_policy
 
     from wtfg.rules import steepest_step
@@ -245,4 +245,4 @@ def test_the_quadrotor_explores_along_the_map_goals_steepest_path_and_the_modula
     inp = features(result, names, env, np.zeros(2), 0, 100.0)
     for k, goal in enumerate(names.goals):
         g = steepest_step(result.paths.for_action(names.ground_action), goal=goal).numpy() * 100.0 / env.ground_speed
-        assert np.allclose(inp.paths[0, 0, k, :2].numpy(), np.clip(g[:2], -10, 10), atol=1e-5)
+        assert np.allclose(inp.paths[0, 0, k, :2].numpy(), np.clip(g[:2], -GRADIENT_CLIP, GRADIENT_CLIP), atol=1e-5)

@@ -11,7 +11,7 @@ count-invariant form of :class:`wtfg.modulator.PathModulator`):
   scalar the quadrotor observes, the fraction of the step budget used;
 * one entry per target goal: the first two components of the gradient of its steepest path
   into the ground robot's velocity (:func:`wtfg.rules.steepest_step`; scaled by ``κ_base``, so 1 means
-  "saturates the speed", clipped to ±10), and the robot-frame estimate of the target; available
+  "saturates the speed", clipped to ±:data:`GRADIENT_CLIP`), and the robot-frame estimate of the target; available
   while the goal is (seen by the drone, not collected).
 
 The selector adds ``β log ‖∇^p‖`` to each target's logit (:data:`STEEPEST_PRIOR`, ``β`` learned):
@@ -36,6 +36,12 @@ from wtfg.rules import steepest_step
 
 ROBOT_FEATURES, CONTEXT_FEATURES, PATH_FEATURES = 5, 5, 4
 WARMUP = 5
+GRADIENT_CLIP = 100.0
+"""Bound on the scaled gradient features. A target goal's gradient is 5–15 here (0.03–0.08 raw
+into the velocity, times ``κ_base / speed``). The earlier bound, 10, flattened the largest ones
+to one norm, so the steepest-path prior could not tell them apart: the untrained selector was
+not AICON's (0.693 against 0.702 on seeds 100–119, drone at 0.6 m/s). At 100 it is (torch seed
+0: 0.754 against AICON's 0.755, drone at 2 m/s)."""
 STEEPEST_PRIOR = 5.0
 """``β0`` of the selector's steepest-path prior (:class:`wtfg.modulator.SelectorGainHead`): a
 gradient twice another's gets ``5 log 2 ≈ 3.5`` more logit. 5 and 50 gave the same greedy
@@ -62,7 +68,7 @@ def features(result, names, env: SearchConfig, velocity, step: int, kappa_base: 
         # the goal's steepest path, the per-path view AICON ranks by (ranking by the sum of the
         # goal's paths chooses differently: max-grad 0.686 against AICON's 0.702 on seeds 100–119)
         g = steepest_step(ground_paths, goal=goal).numpy() * kappa_base / env.ground_speed
-        rows.append([*np.clip(g[:2], -10, 10), *b[rel].mean.numpy()])
+        rows.append([*np.clip(g[:2], -GRADIENT_CLIP, GRADIENT_CLIP), *b[rel].mean.numpy()])
         mask.append(bool(result.goal_available[goal]))
     paths = torch.tensor([[rows]], dtype=torch.float32)
     return ModulatorInput(robot, context, paths, torch.ones(1, 1, dtype=torch.bool), torch.tensor([[mask]]))

@@ -2,18 +2,19 @@
 
 The search modulator carries the steepest-path prior (:data:`~wtfg.tasks.search.modulated.STEEPEST_PRIOR`):
 its selector's logits add ``β log ‖∇^p‖``, so before any learning it follows AICON's choice
-(0.693 efficiency on seeds 100–119, AICON 0.702), and training changes the choice where that pays.
+(torch seed 0: 0.754 efficiency on seeds 100–119, AICON 0.755, with the drone at 2 m/s), and
+training changes the choice where that pays. Both task factors train on
+:class:`~wtfg.tasks.search.modulated.SearchModulatorEnv` (2–5 targets per episode) from fresh
+weights, 12 PPO iterations of 800 team steps (about 10k steps, 3.5 min on one core):
 
-* ``rl``: PPO on :class:`~wtfg.tasks.search.modulated.SearchModulatorEnv` (2–5 targets per
-  episode) from fresh weights, the paper's RL. The shipped ``models/rl.pt`` is ``wtfg train
-  search --method rl --seed 0 --iterations 12`` (10 274 team steps, 9 min under load): 0.697 on
-  seeds 100–119. Without the prior, 30 iterations (26k steps) reached only 0.648; started from
-  the LD model (``--init tasks/search/models/ld.pt``) the same 12 iterations give 0.686;
-* ``ld``: DAgger (:func:`wtfg.dagger.train_dagger`) on the same env with the TSP expert as the
-  oracle: the modulator imitates the expert's target on its own states (8 rounds, 3 130 steps,
-  76 s): 0.681 on seeds 100–119 (0.666 without the prior). The paper's LD adds the oracle as a
-  bonus to PPO's reward instead (:class:`wtfg.supervised.ExpertBonus`); with this budget the
-  bonus-trained modulator stayed below AICON (0.661 against 0.690 efficiency);
+* ``rl``: PPO on the env's reward, the paper's RL: 0.758 on seeds 100–119;
+* ``ld``: the same PPO with the TSP expert's bonus added to the reward
+  (:class:`wtfg.supervised.ExpertBonus`, ``bonus`` per step the ground robot's choice agrees
+  with the expert's), the paper's LD: 0.753. DAgger on the same expert (8 rounds, 32 episodes;
+  :func:`wtfg.dagger.train_dagger`, the pressure plate's LD) reached 0.738–0.746 over five
+  variants (more rounds, fewer epochs, a step-wise replanning expert, a memory of the last
+  choice): imitation misses the expert's switch when a new target is sighted, and each miss
+  costs a detour;
 * end-to-end baselines: :class:`SearchDirectEnv`, both robots' flat observations concatenated
   (the charted and target grids, positions, velocities, LiDAR, sensor noise) in, both
   velocities out (a 4-vector in units of each robot's speed), the env's own rewards.
@@ -25,7 +26,6 @@ import numpy as np
 from wtfg.tasks.search.env import GROUND, QUADROTOR, SearchConfig, SearchEnv
 from wtfg.tasks.search.modulated import CONTEXT_FEATURES, PATH_FEATURES, ROBOT_FEATURES, SearchModulatorEnv, modulator
 
-from wtfg.dagger import DaggerConfig, train_dagger
 from wtfg.learning import TaskTraining
 from wtfg.ppo import CentralCritic, PPOConfig
 
@@ -76,15 +76,6 @@ class SearchDirectEnv:
         return self.last, reward, term, trunc, info
 
 
-LD = DaggerConfig(rounds=8, episodes=4)
-"""The LD budget: 8 DAgger rounds of 4 episodes (about 5k team steps)."""
-
-
-def _ld(out, seed: int, progress: bool) -> dict:
-    return train_dagger(modulator(), SearchModulatorEnv(), out, config=LD, seed=seed, task="search",
-                        progress=progress)
-
-
 TRAINING = TaskTraining(
     name="search",
     modulator_env=SearchModulatorEnv,
@@ -93,6 +84,5 @@ TRAINING = TaskTraining(
     direct_env=SearchDirectEnv,
     direct_dims=(SearchDirectEnv(targets=(2,)).observation_size, 4),
     ppo=PPOConfig(frames_per_batch=800, minibatch=200),
-    iterations={"default": 10},
-    ld=_ld,
+    iterations={"default": 10, "rl": 12, "ld": 12},
 )
