@@ -21,10 +21,15 @@ fi
 
 # panel c: training curves (the shipped models in tasks/*/models were trained with these commands)
 # search rl: PPO from fresh weights (the paper's RL), on the modulator with the steepest-path prior;
+# search ld: the same PPO with the TSP expert's bonus in the reward (the paper's LD); 12 iterations each;
+# search end-to-end: direct-action PPO, 10 iterations (8k steps, under a minute each);
 # pressure-plate rl: PPO started from the shipped LD modulator (RL fine-tuning from demonstrations),
 # because from fresh weights it solved nothing here (results/README.md)
 wtfg train search --method ld --seed 0 --out "$OUT/train/search/ld"
-wtfg train search --method rl --seed 0 --iterations 12 --out "$OUT/train/search/rl"
+wtfg train search --method rl --seed 0 --out "$OUT/train/search/rl"
+for m in mlp rnn mamba transformer; do
+  wtfg train search --method "$m" --seed 0 --out "$OUT/train/search/$m"
+done
 wtfg train pressure-plate --method ld --seed 0 --out "$OUT/train/pressure-plate/ld"
 wtfg train pressure-plate --method rl --seed 0 --iterations 16 --init tasks/pressure_plate/models/ld.pt \
   --out "$OUT/train/pressure-plate/rl"
@@ -48,8 +53,8 @@ wtfg eval handover "${HANDOVER[@]}" --out "$OUT/handover"
 
 wtfg figures "$OUT" --out results
 
-# the rows marked "5 x 4" in results/README.md (outside $OUT, so the figures do not pick them up)
+# the tsp-planner and seen-oracle rows of results/README.md (outside $OUT, so the figures do not pick them up)
 if [[ "${FULL:-0}" != 1 ]]; then
-  wtfg eval search --methods tsp-planner,seen-oracle --seeds 5 --episodes 4 --no-sweeps --out "${OUT}-extra/search"
+  wtfg eval search --methods tsp-planner,seen-oracle --seeds 5 --episodes 20 --no-sweeps --out "${OUT}-extra/search"
 fi
 

@@ -74,7 +74,8 @@ def register(run, demos) -> None:
 
     p = run.add_parser(
         "search", help="multi-robot search: a quadrotor charts, a ground robot collects (paper task 1)",
-        description="Runs seeded episodes of the search task with a policy that needs no learning and writes "
+        description="Runs seeded episodes of the search task with an analytical policy or a trained task factor "
+        "(rl, ld: the shipped models, or --checkpoint) and writes "
         "summary.json (per-episode metrics, mean/std, options), one MCAP log per episode and episode.png.",
     )
     add_config_arguments(p, RunConfig, choices={"policy": sorted(POLICIES) + list(LEARNED)})

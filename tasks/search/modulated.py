@@ -44,8 +44,8 @@ not AICON's (0.693 against 0.702 on seeds 100–119, drone at 0.6 m/s). At 100 i
 0: 0.754 against AICON's 0.755, drone at 2 m/s)."""
 STEEPEST_PRIOR = 5.0
 """``β0`` of the selector's steepest-path prior (:class:`wtfg.modulator.SelectorGainHead`): a
-gradient twice another's gets ``5 log 2 ≈ 3.5`` more logit. 5 and 50 gave the same greedy
-efficiency untrained (0.693 on seeds 100–119)."""
+gradient twice another's gets ``5 log 2 ≈ 3.5`` more logit; the target goals' norms differ by
+10–100 % (0.03–0.08), so the untrained selector makes AICON's choice (:data:`GRADIENT_CLIP`)."""
 
 
 def modulator(kappa_base: float = PolicyConfig().ground_gain, steepest_prior: float | None = STEEPEST_PRIOR

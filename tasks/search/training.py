@@ -11,9 +11,9 @@ weights, 12 PPO iterations of 800 team steps (about 10k steps, 3.5 min on one co
 * ``ld``: the same PPO with the TSP expert's bonus added to the reward
   (:class:`wtfg.supervised.ExpertBonus`, ``bonus`` per step the ground robot's choice agrees
   with the expert's), the paper's LD: 0.753. DAgger on the same expert (8 rounds, 32 episodes;
-  :func:`wtfg.dagger.train_dagger`, the pressure plate's LD) reached 0.738–0.746 over five
-  variants (more rounds, fewer epochs, a step-wise replanning expert, a memory of the last
-  choice): imitation misses the expert's switch when a new target is sighted, and each miss
+  :func:`wtfg.dagger.train_dagger`, the pressure plate's LD) reached 0.698–0.746 over nine
+  runs (more rounds, fewer epochs, a step-wise replanning expert, a memory of the last choice):
+  imitation misses the expert's switch when a new target is sighted, and each miss
   costs a detour;
 * end-to-end baselines: :class:`SearchDirectEnv`, both robots' flat observations concatenated
   (the charted and target grids, positions, velocities, LiDAR, sensor noise) in, both
