@@ -246,3 +246,32 @@ def test_the_quadrotor_explores_along_the_map_goals_steepest_path_and_the_modula
     for k, goal in enumerate(names.goals):
         g = steepest_step(result.paths.for_action(names.ground_action), goal=goal).numpy() * 100.0 / env.ground_speed
         assert np.allclose(inp.paths[0, 0, k, :2].numpy(), np.clip(g[:2], -GRADIENT_CLIP, GRADIENT_CLIP), atol=1e-5)
+
+
+def test_with_a_strong_steepest_prior_the_untrained_selector_makes_aicons_choice():
+    # the gradient features must keep the norms AICON ranks by (a tight clip flattened the largest)
+    from wtfg.tasks.search.graph import build_search_graph
+    from wtfg.tasks.search.modulated import features, modulator
+
+    from wtfg.rules import steepest_step
+
+    env = SearchConfig(targets=4, max_steps=80)
+    names = build_search_graph(env)[1]
+    tr = run_episode("aicon", 4, env, keep=True)
+    torch.manual_seed(0)
+    policy = modulator(steepest_prior=200.0).eval()
+    compared = 0
+    for result in tr.results:
+        live = [k for k, g in enumerate(names.goals) if result.goal_available[g]]
+        if len(live) < 2:
+            continue
+        paths = result.paths.for_action(names.ground_action)
+        norms = {k: float(steepest_step(paths, goal=names.goals[k]).norm()) for k in live}
+        first, second = sorted(norms.values())[-2:][::-1]
+        if first < 1.05 * second:  # near ties are the random network's to break
+            continue
+        with torch.no_grad():
+            d = policy(features(result, names, env, np.zeros(2), 0, policy.head.kappa_base), greedy=True)
+        assert int(d.selection[0, 0]) == max(norms, key=norms.get)
+        compared += 1
+    assert compared > 10
