@@ -3,8 +3,9 @@
 * ``rl``: PPO with per-robot GAE against the central critic on
   :class:`~wtfg.tasks.pressure_plate.modulated.PressurePlateModulatorEnv` (N ∈ {2, 3, 4} robots
   per episode, the team reward with the hold budget of :mod:`wtfg.tasks.pressure_plate.stage`).
-  From fresh weights PPO learned nothing here: 13 iterations (11.5k team steps) of the bounded
-  reward left the mean return between −11 and +15, no episode solved (with the paper's unbounded
+  From fresh weights PPO learned nothing here: 40 iterations (35k team steps, 39 min) of the
+  bounded reward raised the mean return from about −10 to 10–30, and the greedy policy reached
+  no stage in 10 held-out episodes (with the paper's unbounded
   reward, 8 iterations ended parked on the left plate). The shipped ``models/rl.pt`` is PPO
   *started from the LD modulator* (``wtfg train pressure-plate --method rl --init
   tasks/pressure_plate/models/ld.pt --iterations 16``: 14.7k team steps, 12 min): RL fine-tuning
