@@ -66,9 +66,9 @@ def test_search_ld_is_ppo_on_the_reward_plus_the_tsp_experts_bonus(tmp_path):
     plain, bonus = SearchModulatorEnv(targets=(2,)), ExpertBonus(SearchModulatorEnv(targets=(2,)), 0.3)
     plain.reset(5), bonus.reset(5)
     seen = set()
-    for _ in range(60):  # the same decisions in both: the expert's, then a wrong one every third step
+    for i in range(60):  # the same decisions in both: the expert's, then a wrong one every third step
         label = plain.expert()
-        if _ % 3 == 2 and label >= 0:
+        if i % 3 == 2 and label >= 0:
             other = [k for k, g in enumerate(plain.names.goals) if plain.result.goal_available[g] and k != label]
             label = torch.tensor(other[:1] or [int(label)])
         agree = bool(label == bonus.env.expert())
