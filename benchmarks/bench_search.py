@@ -91,7 +91,7 @@ def graph_costs(target_counts, steps: int, seed: int, repeat: int):
 
 
 def map_layouts(blocks, steps: int, seed: int):
-    from wtfg.tasks.search import builders
+    from wtfg.tasks.planar import builders
     from wtfg.tasks.search.env import SearchConfig
     from wtfg.tasks.search.experiment import run_episode
 

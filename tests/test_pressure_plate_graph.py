@@ -1,16 +1,16 @@
-"""The pressure-plate graph: built from the search sub-builders unchanged plus new components; its cost and paths."""
+"""The pressure-plate graph: built from the shared sub-builders unchanged plus new components; its cost and paths."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 import torch
+from wtfg.tasks.planar import builders
 from wtfg.tasks.pressure_plate.driver import PressurePlateDriver
 from wtfg.tasks.pressure_plate.env import PressurePlateConfig, PressurePlateEnv
 from wtfg.tasks.pressure_plate.expert import PressurePlateExpert
 from wtfg.tasks.pressure_plate.graph import TARGETS, build_pressure_plate_graph, target_cost
 from wtfg.tasks.pressure_plate.policies import Expert
-from wtfg.tasks.search import builders
 
 from wtfg import Graph, RecursiveEstimator
 from wtfg.belief import Belief
@@ -66,7 +66,7 @@ def test_the_graph_calls_the_search_sub_builders_and_their_components_are_identi
     rest = set(graph._components) - set(by_builders)
     new = {"door_open_seen", "door_state", "door_state_fix"} | {g for gs in names.goals for g in gs} | {
         g for gs in names.clearance_goals for g in gs}
-    assert rest == new  # everything else the pressure-plate graph holds came from the search sub-builders
+    assert rest == new  # everything else the pressure-plate graph holds came from the shared sub-builders
     assert names.map_goal in by_builders and names.occupancy[0] in by_builders
     assert {r for rs in names.relatives for r in rs} <= set(by_builders)
 

@@ -7,11 +7,11 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
+from wtfg.tasks.planar.grid import GridSpec, seen_cells
+from wtfg.tasks.planar.lidar import Lidar
+from wtfg.tasks.planar.world import Arena, PlanarWorld
 from wtfg.tasks.search.env import GROUND, QUADROTOR, SearchConfig, SearchEnv, sample_layout
-from wtfg.tasks.search.grid import GridSpec, seen_cells
 from wtfg.tasks.search.layout import max_separated, place_points
-from wtfg.tasks.search.lidar import Lidar
-from wtfg.tasks.search.world import Arena, PlanarWorld
 
 
 @pytest.fixture(autouse=True)

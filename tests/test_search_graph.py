@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 from wtfg.factors.occupancy import GridCell, MaskedGridObservation, bernoulli_entropy, expected_map_entropy
-from wtfg.tasks.search import builders
+from wtfg.tasks.planar import builders
 from wtfg.tasks.search.driver import SearchDriver
 from wtfg.tasks.search.env import SearchConfig, SearchEnv
 from wtfg.tasks.search.experiment import run_episode

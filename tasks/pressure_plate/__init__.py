@@ -4,9 +4,10 @@ Module map:
 
 * :mod:`~wtfg.tasks.pressure_plate.layout` — the two rooms, the door gap, a seeded layout.
 * :mod:`~wtfg.tasks.pressure_plate.stage` — the internal stage machine and the team reward (D.3).
-* :mod:`~wtfg.tasks.pressure_plate.env` — the PettingZoo ``ParallelEnv`` on the search task's
-  pymunk world, LiDAR and grid sensor; the door open exactly while a plate is pressed.
-* :mod:`~wtfg.tasks.pressure_plate.graph` — the AICON graph: the search sub-builders, unchanged,
+* :mod:`~wtfg.tasks.pressure_plate.env` — the PettingZoo ``ParallelEnv`` on the shared planar
+  pymunk world, LiDAR and grid sensor (:mod:`wtfg.tasks.planar`); the door open exactly while a
+  plate is pressed.
+* :mod:`~wtfg.tasks.pressure_plate.graph` — the AICON graph: the shared sub-builders, unchanged,
   plus the door state and four D.3 goals per ground robot.
 * :mod:`~wtfg.tasks.pressure_plate.driver` — the environment's readings under the graph's names.
 * :mod:`~wtfg.tasks.pressure_plate.expert` — the E.3 assignment rules, a path labeller.

@@ -1,9 +1,10 @@
 """The pressure-plate environment (paper appendix D.3): two rooms, a door held open by plates.
 
-A PettingZoo ``ParallelEnv`` on pymunk (the search task's :class:`PlanarWorld`, LiDAR and grid
-sensor, reused). Agents ``robot_0 … robot_{N-1}`` (colliding discs, radius 0.1 m, holonomic,
-12-ray LiDAR of range 0.6 m whose hit IDs tell the two plates from walls) and ``quadrotor``
-(non-colliding, a ``G × G`` grid sensor over the arena and plate sightings within 1 m).
+A PettingZoo ``ParallelEnv`` on pymunk (the 2-D tasks' shared :class:`PlanarWorld`, LiDAR and
+grid sensor, :mod:`wtfg.tasks.planar`). Agents ``robot_0 … robot_{N-1}`` (colliding discs,
+radius 0.1 m, holonomic, 12-ray LiDAR of range 0.6 m whose hit IDs tell the two plates from
+walls) and ``quadrotor`` (non-colliding, a ``G × G`` grid sensor over the arena and plate
+sightings within 1 m).
 
 The door (a solid segment across the gap, see :mod:`wtfg.tasks.pressure_plate.layout`) is open
 exactly while some ground robot's centre lies on either plate (within ``plate_radius``),
@@ -18,11 +19,19 @@ from dataclasses import dataclass
 
 import numpy as np
 from pettingzoo import ParallelEnv
+from wtfg.tasks.planar.grid import GridSpec, grid_reading, occupancy_of
+from wtfg.tasks.planar.lidar import Lidar
+from wtfg.tasks.planar.world import Arena, PlanarWorld
 from wtfg.tasks.pressure_plate.layout import HIGH, LOW, Layout, on_right, sample_layout
-from wtfg.tasks.pressure_plate.stage import STAGES, UNLIMITED, StageMachine, StepFacts, pressing, team_reward
-from wtfg.tasks.search.grid import GridSpec, grid_reading, occupancy_of
-from wtfg.tasks.search.lidar import Lidar
-from wtfg.tasks.search.world import Arena, PlanarWorld
+from wtfg.tasks.pressure_plate.stage import (
+    STAGES,
+    UNLIMITED,
+    StageMachine,
+    StepFacts,
+    pressing,
+    robots_at_goal,
+    team_reward,
+)
 
 from wtfg.config import option
 
@@ -222,12 +231,16 @@ class PressurePlateEnv(ParallelEnv):
         """``(N, 2)`` true ground-robot positions."""
         return np.array([self.world.position(a) for a in self.robot_agents])
 
+    def all_at_goal(self) -> bool:
+        """Whether every ground robot is in the goal zone now (the episode's termination and success)."""
+        return bool(robots_at_goal(self.robot_positions(), self.layout.goal, self.config.goal_reach).all())
+
     def _facts(self) -> StepFacts:
         c, lay = self.config, self.layout
         p = self.robot_positions()
         on_l = np.linalg.norm(p - lay.plate_left, axis=1) <= c.plate_radius
         on_r = np.linalg.norm(p - lay.plate_right, axis=1) <= c.plate_radius
-        at_goal = np.linalg.norm(p - lay.goal, axis=1) <= c.goal_reach
+        at_goal = robots_at_goal(p, lay.goal, c.goal_reach)
         return StepFacts(on_l, on_r, on_right(p), at_goal)
 
     def _set_door(self, open_: bool) -> None:

@@ -93,7 +93,7 @@ def run_episode(policy_name: str, seed: int, env: PressurePlateConfig | None = N
             break
         frame = driver.step({k: v.detach().numpy() for k, v in actions.items()})
     e = driver.env
-    success = bool(np.linalg.norm(e.robot_positions() - e.layout.goal, axis=1).max() <= env.goal_reach)
+    success = e.all_at_goal()
     m = episode_metrics(env.robots, e.stages.stage, e.stages.entered_at, success, e.steps, driver.episode_return)
     return EpisodeTrace(m, np.array(robots), np.array(quad), frame.ground_truth, stages, doors, choices, secs,
                         results, frames)

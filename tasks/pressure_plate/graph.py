@@ -1,6 +1,6 @@
-"""The pressure-plate AICON graph (appendix F, fig. ``aicon_graph_pp``): the search modules plus new ones.
+"""The pressure-plate AICON graph (appendix F, fig. ``aicon_graph_pp``): the shared modules plus new ones.
 
-Reused unchanged from :mod:`wtfg.tasks.search.builders` (the paper's compositionality test):
+Reused unchanged from :mod:`wtfg.tasks.planar.builders` (the paper's compositionality test):
 
 * the quadrotor's self-localisation (:func:`add_localisation`) and occupancy mapping with the
   "minimise map uncertainty" goal (:func:`add_occupancy_mapping`), over the ``[-2, 2]²`` arena;
@@ -19,7 +19,8 @@ Added for this task (new components only; no reused one is changed):
   gap into the right room. A plate goal is available once the drone has charted that plate, the
   door goal while the robot is in the left room, the goal goal once the goal is located;
 * with obstacles (Q4): drone-side and relative obstacle estimates from the same sub-builders and
-  the search task's "keep clear" goal per robot and obstacle.
+  the search task's "keep clear" goal (:func:`~wtfg.tasks.planar.builders.clearance_cost`) per robot and
+  obstacle.
 """
 
 from __future__ import annotations
@@ -29,9 +30,8 @@ from dataclasses import dataclass
 
 import torch
 from wtfg.factors import DirectMeasurement
+from wtfg.tasks.planar import builders
 from wtfg.tasks.pressure_plate.env import PressurePlateConfig
-from wtfg.tasks.search import builders
-from wtfg.tasks.search.graph import clearance_cost
 
 from wtfg.components import Goal, RecursiveEstimator, Sensor
 from wtfg.config import option
@@ -160,7 +160,7 @@ def build_pressure_plate_graph(env: PressurePlateConfig | None = None, config: G
             orel = builders.add_abs2rel_framing(g, obstacles, robot=robot, action=action, dt=env.dt, prefix=robot)
             for o in obstacles:
                 clear.append(f"{robot}_clear_of_{o}")
-                g.add(Goal(clear[-1], (orel[o], o), clearance_cost(config.clearance), located))
+                g.add(Goal(clear[-1], (orel[o], o), builders.clearance_cost(config.clearance), located))
         robots.append(robot)
         actions.append(action)
         relatives.append(tuple(rel[e] for e in TARGETS))

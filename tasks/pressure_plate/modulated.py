@@ -28,11 +28,11 @@ import dataclasses
 
 import numpy as np
 import torch
+from wtfg.tasks.planar.control import clip_norm
 from wtfg.tasks.pressure_plate.env import PressurePlateConfig, PressurePlateEnv
 from wtfg.tasks.pressure_plate.expert import PressurePlateExpert
 from wtfg.tasks.pressure_plate.graph import GraphConfig
 from wtfg.tasks.pressure_plate.policies import PolicyConfig, PressurePlatePolicy
-from wtfg.tasks.search.policies import clip_norm
 
 from wtfg.modulator import Decision, ModulatorInput, PathModulator, robot_ids
 
@@ -155,11 +155,6 @@ class Modulated(PressurePlatePolicy):
         return out
 
 
-def at_goal(env: PressurePlateEnv) -> bool:
-    """Every robot within ``goal_reach`` of the goal (the episode's success, as the evaluation reads it)."""
-    return bool(np.linalg.norm(env.robot_positions() - env.layout.goal, axis=1).max() <= env.config.goal_reach)
-
-
 class PressurePlateModulatorEnv:
     """The pressure plate seen by the task factor (:class:`wtfg.ppo.ModulatorEnv`)."""
 
@@ -220,7 +215,7 @@ class PressurePlateModulatorEnv:
             from wtfg.tasks.pressure_plate.metrics import episode_metrics
 
             e = self.driver.env
-            m = episode_metrics(e.config.robots, e.stages.stage, e.stages.entered_at, at_goal(e), e.steps,
+            m = episode_metrics(e.config.robots, e.stages.stage, e.stages.entered_at, e.all_at_goal(), e.steps,
                                 self.driver.episode_return)
             info = {"stage": int(e.stages.stage), "steps": int(e.steps), "stage_fraction": m.stage_fraction,
                     "success": float(m.success)}

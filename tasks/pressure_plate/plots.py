@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+from wtfg.tasks.pressure_plate.stage import robots_at_goal
 
 
 def representative(traces) -> int:
@@ -61,7 +62,7 @@ def plot_episode(trace, path: Path, env, *, title: str = "") -> None:
     bx.step(np.arange(steps), trace.stages, where="post", color="C0", label="stage")
     bx.fill_between(np.arange(steps), 0, np.asarray(trace.door_open, dtype=float) * 0.3, step="post",
                     color="orange", alpha=0.4, label="door open")
-    at_goal = (np.linalg.norm(trace.robots - np.asarray(t["goal"]), axis=2) <= env.goal_reach).sum(1)
+    at_goal = robots_at_goal(trace.robots, np.asarray(t["goal"]), env.goal_reach).sum(1)
     bx.plot(at_goal, color="gold", lw=1.2, label="robots at the goal")
     bx.set_xlabel("step")
     bx.set_ylim(-0.1, max(3.2, trace.robots.shape[1] + 0.2))

@@ -19,11 +19,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
+from wtfg.tasks.planar.control import clip_norm
 from wtfg.tasks.pressure_plate.env import PressurePlateConfig
 from wtfg.tasks.pressure_plate.expert import PressurePlateExpert
 from wtfg.tasks.pressure_plate.graph import PressurePlateNames
 from wtfg.tasks.pressure_plate.knn import KnnClassifier, robot_features
-from wtfg.tasks.search.policies import clip_norm
 
 from wtfg.config import option
 from wtfg.graph import StepResult

@@ -39,6 +39,19 @@ STAGES = 3
 """Stages to complete: ``0 → 1``, ``1 → 2`` and ``2 → done``; the metric divides by it."""
 
 
+def robots_at_goal(positions: np.ndarray, goal: np.ndarray, reach: float) -> np.ndarray:
+    """``(..., N)`` whether each robot is in the goal zone: its centre within ``reach`` of the goal centre.
+
+    ``positions`` is ``(N, 2)`` (one step) or ``(T, N, 2)`` (a trajectory).
+
+    The one definition of the goal rule: the env's :attr:`StepFacts.at_goal`, its termination and
+    the episode's success (all robots at once,
+    :meth:`~wtfg.tasks.pressure_plate.env.PressurePlateEnv.all_at_goal`) and the episode figure's
+    count of robots at the goal all read it.
+    """
+    return np.linalg.norm(np.asarray(positions) - goal, axis=-1) <= reach
+
+
 @dataclass(frozen=True)
 class StepFacts:
     """What the stage machine reads each step (all from the true state).
@@ -47,7 +60,7 @@ class StepFacts:
         on_left: ``(N,)`` whether each robot stands on the left plate.
         on_right_plate: ``(N,)`` whether each robot stands on the right plate.
         crossed: ``(N,)`` whether each robot is in the right room.
-        at_goal: ``(N,)`` whether each robot is in the goal zone.
+        at_goal: ``(N,)`` whether each robot is in the goal zone (:func:`robots_at_goal`).
     """
 
     on_left: np.ndarray

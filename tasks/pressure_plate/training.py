@@ -40,7 +40,6 @@ from wtfg.tasks.pressure_plate.modulated import (
     PATH_FEATURES,
     ROBOT_FEATURES,
     PressurePlateModulatorEnv,
-    at_goal,
     modulator,
 )
 
@@ -153,7 +152,7 @@ class PressurePlateDirectEnv:
         term, trunc = bool(terms[QUADROTOR]), bool(truncs[QUADROTOR])
         info = {}
         if term or trunc:
-            success = at_goal(e)
+            success = e.all_at_goal()
             m = episode_metrics(c.robots, e.stages.stage, e.stages.entered_at, success, e.steps, self.episode_return)
             info = {"stage_fraction": m.stage_fraction, "success": m.success, "stage": m.stage, "steps": m.steps,
                     "return": m.episode_return}

@@ -3,11 +3,11 @@
 A PettingZoo ``ParallelEnv`` with two agents on pymunk:
 
 * ``quadrotor`` — non-colliding, holonomic, radius 0.05 m; a downward grid sensor
-  (:mod:`wtfg.tasks.search.grid`) sees the cells within ``drone_radius`` and sights the targets
+  (:mod:`wtfg.tasks.planar.grid`) sees the cells within ``drone_radius`` and sights the targets
   in that radius (their offset from the quadrotor, with Gaussian noise ``sensor_noise``);
   its position sensor has the same noise, which it observes as a scalar.
 * ``ground_robot`` — a colliding disc, radius 0.1 m, with a 12-ray LiDAR of range 0.3 m
-  (:mod:`wtfg.tasks.search.lidar`); the only one that can collect a target, by touching it.
+  (:mod:`wtfg.tasks.planar.lidar`); the only one that can collect a target, by touching it.
 
 Actions: a velocity ``(2,)`` [m/s] per agent, clipped to its speed. Reward (shared):
 ``+10`` per target collected, ``+100`` when all are, ``-0.1`` per step, plus optional potential
@@ -22,10 +22,10 @@ from dataclasses import dataclass
 
 import numpy as np
 from pettingzoo import ParallelEnv
-from wtfg.tasks.search.grid import GridSpec, grid_reading, occupancy_of
+from wtfg.tasks.planar.grid import GridSpec, grid_reading, occupancy_of
+from wtfg.tasks.planar.lidar import Lidar
+from wtfg.tasks.planar.world import Arena, PlanarWorld
 from wtfg.tasks.search.layout import place_points
-from wtfg.tasks.search.lidar import Lidar
-from wtfg.tasks.search.world import Arena, PlanarWorld
 
 from wtfg.config import option
 

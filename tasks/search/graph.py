@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import torch
 from wtfg.factors import DirectMeasurement
-from wtfg.tasks.search import builders
+from wtfg.tasks.planar import builders
 from wtfg.tasks.search.env import SearchConfig
 
 from wtfg.components import Goal, RecursiveEstimator, Sensor
@@ -61,16 +61,6 @@ def _not_collected(belief, k: int) -> bool:
     return float(belief.mean[k]) < 0.5
 
 
-def clearance_cost(clearance: float):
-    """``g(x_rel) = ½ max(0, d_c - ‖x_rel‖)²``: zero beyond the clearance ``d_c``."""
-
-    def cost(rel, *_):
-        r = torch.sqrt((rel.mean * rel.mean).sum() + 1e-12)
-        return 0.5 * torch.clamp(clearance - r, min=0.0) ** 2
-
-    return cost
-
-
 def build_search_graph(env: SearchConfig | None = None, config: GraphConfig | None = None
                        ) -> tuple[Graph, SearchNames]:
     """The search graph for ``env.targets`` targets and ``env.obstacles`` obstacles (a builder)."""
@@ -101,7 +91,7 @@ def build_search_graph(env: SearchConfig | None = None, config: GraphConfig | No
         builders.add_cross_robot_targets(g, obstacles, observer="drone", sighting_std=env.sensor_noise)
         orel = builders.add_abs2rel_framing(g, obstacles, robot="ground", action=GROUND_ACTION, dt=env.dt,
                                             prefix="rel")
-        cost = clearance_cost(config.clearance)
+        cost = builders.clearance_cost(config.clearance)
         for o, r in orel.items():
             clear[o] = f"keep_clear_{o}"
             g.add(Goal(clear[o], (r, o), cost,

@@ -27,9 +27,10 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+from wtfg.tasks.planar.control import clip_norm
 from wtfg.tasks.search.env import SearchConfig, SearchEnv
 from wtfg.tasks.search.graph import GraphConfig, build_search_graph
-from wtfg.tasks.search.policies import PolicyConfig, SearchPolicy, TspExpert, clip_norm
+from wtfg.tasks.search.policies import PolicyConfig, SearchPolicy, TspExpert
 
 from wtfg.modulator import Decision, ModulatorInput, PathModulator
 from wtfg.rules import steepest_step

@@ -29,6 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from wtfg.tasks.planar.control import clip_norm
 from wtfg.tasks.search.env import SearchConfig
 from wtfg.tasks.search.graph import SearchNames
 from wtfg.tasks.search.tsp import shortest_open_path
@@ -47,12 +48,6 @@ class PolicyConfig:
     ground_gain: float = option(50.0, "gain w on the ground robot's gradient")
     clearance_gain: float = option(50.0, "gain on the obstacles' keep-clear gradients")
     checkpoint: str = option("", "model.pt of a trained task factor for --policy rl/ld (default: the shipped one)")
-
-
-def clip_norm(v: torch.Tensor, limit: float) -> torch.Tensor:
-    """``v`` scaled down to norm ``limit`` if longer."""
-    n = float(v.norm())
-    return v * (limit / n) if n > limit else v
 
 
 class SearchPolicy:

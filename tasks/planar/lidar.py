@@ -12,7 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from wtfg.tasks.search.world import MARKER, SOLID, PlanarWorld
+from wtfg.tasks.planar.world import MARKER, SOLID, PlanarWorld
 
 
 @dataclass(frozen=True)

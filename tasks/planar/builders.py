@@ -17,6 +17,9 @@ the pressure-plate graph reuses them unchanged:
   through which what the drone saw reaches the ground robot as a gradient.
 * :func:`add_lidar_fixes` — LiDAR sightings of entities read into those relative estimates.
 * :func:`add_fixed_distance_goals` — one "fixed distance to target" goal per relative estimate.
+
+Two goal costs go with them: :func:`fixed_distance_cost` (the target goals') and
+:func:`clearance_cost` (the obstacles' "keep clear" goals).
 """
 
 from __future__ import annotations
@@ -166,6 +169,16 @@ def fixed_distance_cost(distance: float, eps: float) -> Callable:
     def cost(rel, *_):
         r = torch.sqrt((rel.mean * rel.mean).sum() + 1e-12)
         return 0.5 * torch.log(eps**2 + (r - distance) ** 2)
+
+    return cost
+
+
+def clearance_cost(clearance: float) -> Callable:
+    """``g(x_rel) = ½ max(0, d_c - ‖x_rel‖)²``: zero beyond the clearance ``d_c``."""
+
+    def cost(rel, *_):
+        r = torch.sqrt((rel.mean * rel.mean).sum() + 1e-12)
+        return 0.5 * torch.clamp(clearance - r, min=0.0) ** 2
 
     return cost
 
