@@ -35,7 +35,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
 
-    from wtfg.demo import DemoConfig, PointRobotWorld, build_graph
+    from wtfg.tasks.demo.point_robot import DemoConfig, PointRobotWorld, build_graph
     from wtfg.rules import Steepest
 
     config = DemoConfig(steps=args.steps + 1, seed=args.seed)

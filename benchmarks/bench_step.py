@@ -4,7 +4,7 @@ Run ``python benchmarks/bench_step.py`` (about 2 minutes on a 2-core machine) or
 
 What is benchmarked
 -------------------
-*demo*: the size and settings of ``wtfg demo`` (:mod:`wtfg.demo`: 20 Hz, its priors and noises,
+*demo*: the size and settings of ``wtfg demo`` (:mod:`wtfg.tasks.demo.point_robot`: 20 Hz, its priors and noises,
 steepest rule with gain 60, goal ``½‖x_t − x_r‖²``) — a 2-D point robot ``x`` driven by a
 velocity action through :class:`wtfg.factors.Velocity`, with a noisy position sensor on every
 step; a static 2-D target ``t`` estimated one-directionally from a relative measurement

@@ -24,3 +24,24 @@ def handover_env(request):
     e = HandoverEnv(EnvConfig(horizon=getattr(request.module, "HANDOVER_HORIZON", 30)))
     yield e
     e.close()
+
+
+@pytest.fixture
+def search_episode():
+    """``search_episode(policy, seed, env=None, graph=None, policy_config=None, checkpoint=None)``: one search
+    episode on the task's runner; returns its trace with the rollout's ``frames`` and ``results`` attached."""
+    pytest.importorskip("pymunk")
+
+    def play_search(policy, seed, env=None, graph=None, policy_config=None, checkpoint=None):
+        from wtfg.episodes import play
+        from wtfg.tasks.search.task import TASK
+
+        given = {"env": env, "graph": graph, "policy": policy_config}
+        configs = {**TASK.default_configs(), **{k: v for k, v in given.items() if v is not None}}
+        with TASK.episodes(configs) as eps:
+            ep = play(eps, eps.policy(policy, checkpoint), seed)
+        trace = ep.trace
+        trace.frames, trace.results = ep.rollout.frames, ep.rollout.results
+        return trace
+
+    return play_search

@@ -398,7 +398,7 @@ def test_goal_reading_an_estimator_twice_is_not_counted_twice():
 
 def test_path_gradients_are_the_same_inside_no_grad():
     """A training loop collects rollouts under torch.no_grad(); the graph's gradients must not vanish there."""
-    from wtfg.demo import DemoConfig, build_graph
+    from wtfg.tasks.demo.point_robot import DemoConfig, build_graph
 
     def gradients(ctx):
         g = build_graph(DemoConfig()).build()

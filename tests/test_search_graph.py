@@ -11,7 +11,6 @@ from wtfg.factors.occupancy import GridCell, MaskedGridObservation, bernoulli_en
 from wtfg.tasks.planar import builders
 from wtfg.tasks.search.driver import SearchDriver
 from wtfg.tasks.search.env import SearchConfig, SearchEnv
-from wtfg.tasks.search.experiment import run_episode
 from wtfg.tasks.search.graph import build_search_graph
 
 from wtfg import Graph, RecursiveEstimator
@@ -170,9 +169,9 @@ def test_path_gradients_sum_to_the_full_gradient_on_the_search_graph():
     assert float(totals[(names.map_goal, names.drone_action)].norm()) > 0
 
 
-def test_relative_estimates_converge_to_truth_once_seen_and_map_entropy_falls():
+def test_relative_estimates_converge_to_truth_once_seen_and_map_entropy_falls(search_episode):
     """Tolerance: 3 cm (sighting and position noise 1 cm each) from 5 steps after the first sighting."""
-    tr = run_episode("max-grad", 2, SearchConfig(targets=3, max_steps=120), keep=True)
+    tr = search_episode("max-grad", 2, SearchConfig(targets=3, max_steps=120))
     names = build_search_graph(SearchConfig(targets=3))[1]
     disc = np.array([f.ground_truth["discovered"] for f in tr.frames])
     coll = np.array([f.ground_truth["collected"] for f in tr.frames])
@@ -197,11 +196,11 @@ def test_relative_estimates_converge_to_truth_once_seen_and_map_entropy_falls():
     assert coll[-1].all() and tr.metrics.found == 3
 
 
-def test_same_seed_same_episode_through_the_graph():
+def test_same_seed_same_episode_through_the_graph(search_episode):
     env = SearchConfig(targets=2, max_steps=40)
-    a, b = run_episode("aicon", 11, env), run_episode("aicon", 11, env)
+    a, b = search_episode("aicon", 11, env), search_episode("aicon", 11, env)
     np.testing.assert_array_equal(a.ground, b.ground)
     np.testing.assert_array_equal(a.quadrotor, b.quadrotor)
     assert a.map_entropy == b.map_entropy and a.metrics == b.metrics
-    c = run_episode("aicon", 12, dataclasses.replace(env))
+    c = search_episode("aicon", 12, dataclasses.replace(env))
     assert not np.array_equal(a.ground, c.ground)

@@ -33,31 +33,29 @@ def test_following_the_tsp_expert_through_the_modulator_env_collects_every_targe
     assert reward.shape == (1,)
 
 
-def test_a_trained_model_runs_as_a_search_policy(tmp_path):
-    from wtfg.tasks.search.experiment import run_episode
+def test_a_trained_model_runs_as_a_search_policy(tmp_path, search_episode):
     from wtfg.tasks.search.policies import PolicyConfig
 
     torch.manual_seed(0)
     path = save_checkpoint(tmp_path / "model.pt", {"task": "search", "method": "rl", "spec": {"kind": "modulator"},
                                                    "state_dict": modulator().state_dict()})
-    trace = run_episode("rl", 3, SearchConfig(targets=2, max_steps=60), policy=PolicyConfig(checkpoint=str(path)))
+    trace = search_episode("rl", 3, SearchConfig(targets=2, max_steps=60), checkpoint=str(path))
     assert trace.metrics.steps <= 60 and len(trace.choices) == trace.metrics.steps + 1
     assert any(c is not None for c in trace.choices)  # the modulator chose target goals once they were seen
     save_checkpoint(tmp_path / "other.pt", {"task": "handover", "method": "rl", "spec": {"kind": "modulator"},
                                             "state_dict": {}})
     with pytest.raises(ValueError, match="not a search task-factor model"):
-        run_episode("rl", 3, SearchConfig(targets=2, max_steps=5),
-                    policy=PolicyConfig(checkpoint=str(tmp_path / "other.pt")))
+        search_episode("rl", 3, SearchConfig(targets=2, max_steps=5),
+                    checkpoint=str(tmp_path / "other.pt"))
     # a model saved without the steepest-path prior does not load silently into one that has it
     save_checkpoint(tmp_path / "plain.pt", {"task": "search", "method": "rl", "spec": {"kind": "modulator"},
                                             "state_dict": modulator(steepest_prior=None).state_dict()})
     with pytest.raises(ValueError, match="another architecture.*log_beta"):
-        run_episode("rl", 3, SearchConfig(targets=2, max_steps=5),
-                    policy=PolicyConfig(checkpoint=str(tmp_path / "plain.pt")))
+        search_episode("rl", 3, SearchConfig(targets=2, max_steps=5),
+                    checkpoint=str(tmp_path / "plain.pt"))
 
 
-def test_search_ld_is_ppo_on_the_reward_plus_the_tsp_experts_bonus(tmp_path):
-    from wtfg.tasks.search.experiment import run_episode
+def test_search_ld_is_ppo_on_the_reward_plus_the_tsp_experts_bonus(tmp_path, search_episode):
     from wtfg.tasks.search.policies import PolicyConfig
 
     from wtfg.learning import task_training, train_task
@@ -83,6 +81,6 @@ def test_search_ld_is_ppo_on_the_reward_plus_the_tsp_experts_bonus(tmp_path):
     assert task_training("search").ld is None
     record = train_task("search", "ld", seed=0, out=tmp_path, iterations=1, frames_per_batch=60)
     assert record["iterations"] == 1 and record["frames"] >= 60
-    trace = run_episode("ld", 3, SearchConfig(targets=2, max_steps=20),
-                        policy=PolicyConfig(checkpoint=str(tmp_path / "model.pt")))
+    trace = search_episode("ld", 3, SearchConfig(targets=2, max_steps=20),
+                        checkpoint=str(tmp_path / "model.pt"))
     assert trace.metrics.steps <= 20

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 import torch
 from wtfg.tasks.search.env import SearchConfig
-from wtfg.tasks.search.experiment import RunConfig, run_episode, run_search
+from wtfg.episodes import run_episodes
+from wtfg.tasks.search.task import TASK
 from wtfg.tasks.search.metrics import episode_metrics, task_efficiency
 from wtfg.tasks.search.policies import TspExpert
 from wtfg.tasks.search.tsp import enumerate_open_paths, path_length, shortest_open_path
@@ -47,9 +48,9 @@ def test_tsp_on_a_line_and_degenerate_inputs():
         shortest_open_path([0, 0], np.zeros((17, 2)))
 
 
-def test_tsp_optimum_follows_the_optimal_tour_and_collects_in_its_order():
+def test_tsp_optimum_follows_the_optimal_tour_and_collects_in_its_order(search_episode):
     env = SearchConfig(targets=4, max_steps=400)
-    tr = run_episode("tsp-optimum", 3, env, keep=True)
+    tr = search_episode("tsp-optimum", 3, env)
     first = tr.frames[0].ground_truth
     order, _ = enumerate_open_paths(first["ground_robot"], first["targets"])
     at = np.array(tr.metrics.collected_at)
@@ -60,9 +61,9 @@ def test_tsp_optimum_follows_the_optimal_tour_and_collects_in_its_order():
     assert tr.metrics.all_found_at == pytest.approx(length / (env.ground_speed * env.dt), rel=0.1)
 
 
-def test_seen_oracle_chooses_only_seen_targets_in_the_optimal_order():
+def test_seen_oracle_chooses_only_seen_targets_in_the_optimal_order(search_episode):
     env = SearchConfig(targets=4, max_steps=400)
-    tr = run_episode("seen-oracle", 3, env, keep=True)
+    tr = search_episode("seen-oracle", 3, env)
     first = tr.frames[0].ground_truth
     order, _ = enumerate_open_paths(first["ground_robot"], first["targets"])
     from wtfg.tasks.search.graph import build_search_graph
@@ -76,8 +77,8 @@ def test_seen_oracle_chooses_only_seen_targets_in_the_optimal_order():
     assert chose > 10 and (np.array(tr.metrics.collected_at) >= 0).all()
 
 
-def test_expert_labels_the_first_target_of_the_shortest_path_over_the_discovered_ones():
-    tr = run_episode("tsp-planner", 1, SearchConfig(targets=4, max_steps=120), keep=True)
+def test_expert_labels_the_first_target_of_the_shortest_path_over_the_discovered_ones(search_episode):
+    tr = search_episode("tsp-planner", 1, SearchConfig(targets=4, max_steps=120))
     from wtfg.tasks.search.graph import build_search_graph
 
     names = build_search_graph(SearchConfig(targets=4))[1]
@@ -121,6 +122,7 @@ def test_wtfg_run_search_writes_summary_logs_and_plot(tmp_path, capsys):
     assert rc == 0
     s = json.loads((out / "summary.json").read_text())
     assert s["policy"] == "max-grad" and s["options"]["env"]["targets"] == 2 and s["options"]["run"]["seed"] == 4
+    assert s["metric"] == "efficiency"
     assert [e["seed"] for e in s["episodes"]] == [4, 5]
     effs = [e["efficiency"] for e in s["episodes"]]
     assert s["aggregate"]["efficiency"]["mean"] == pytest.approx(np.mean(effs))
@@ -133,14 +135,14 @@ def test_wtfg_run_search_writes_summary_logs_and_plot(tmp_path, capsys):
     assert "/paths/ground_velocity" in reader.topics() and "/beliefs/rel_target_0" in reader.topics()
     steps = {r.step for r in reader.records(["/goals/minimise_map_uncertainty"])}
     assert len(steps) == s["episodes"][0]["steps"] + 1
-    assert "task efficiency" in capsys.readouterr().out
+    assert "efficiency" in capsys.readouterr().out
     assert main(["replay", str(logs[0]), "--quiet"]) == 0  # the log names its graph: estimation replays exactly
     assert "identical" in capsys.readouterr().out
 
 
 @pytest.mark.parametrize("argv,what", [
     (["--targets", "0"], "--targets must be >= 1"), (["--targets", "300"], "do not fit"),
-    (["--obstacles", "-2"], "--obstacles must be >= 0"), (["--episodes", "0"], "--episodes must be >= 1"),
+    (["--obstacles", "-2"], "--obstacles must be >= 0"), (["--episodes", "0"], "--episodes must be at least 1"),
 ])
 def test_wtfg_run_search_rejects_impossible_options(tmp_path, capsys, argv, what):
     assert main(["run", "search", "--out", str(tmp_path), "--quiet", *argv]) == 2
@@ -150,13 +152,13 @@ def test_wtfg_run_search_rejects_impossible_options(tmp_path, capsys, argv, what
 def test_unknown_policy_is_an_error(tmp_path):
     with pytest.raises(SystemExit):
         main(["run", "search", "--policy", "greedy", "--out", str(tmp_path)])
-    with pytest.raises(ValueError, match="unknown search policy"):
-        run_search(RunConfig(policy="greedy", episodes=1))
+    with pytest.raises(ValueError, match="has no policy 'greedy'"):
+        run_episodes(TASK, "greedy", episodes=1)
 
 
-def test_obstacle_episode_runs_and_keeps_the_robot_out_of_obstacles():
+def test_obstacle_episode_runs_and_keeps_the_robot_out_of_obstacles(search_episode):
     env = SearchConfig(targets=3, obstacles=3, max_steps=200)
-    tr = run_episode("max-grad", 0, env)
+    tr = search_episode("max-grad", 0, env)
     d = np.linalg.norm(tr.ground[:, None] - tr.obstacles[None], axis=2)
     assert d.min() >= env.ground_radius + env.obstacle_radius - 0.02  # pymunk contacts, a little slop
     assert tr.metrics.found >= 2
@@ -170,17 +172,18 @@ def test_twenty_episodes_informed_methods_near_the_optimum():
     tsp-planner 0.701 ± 0.089 (20/20), max-grad 0.686 ± 0.108 (20/20): the informed methods cluster 0.08-0.10
     below the optimum, as in the paper."""
     env = SearchConfig(targets=5)
-    res = {p: run_search(RunConfig(policy=p, episodes=20, seed=100, log=False, plot=False), env)["aggregate"]
+    configs = {**TASK.default_configs(), "env": env}
+    res = {p: run_episodes(TASK, p, configs, episodes=20, seed=100)["aggregate"]
            for p in ("tsp-optimum", "max-grad", "tsp-planner", "aicon")}
     eff = {p: r["efficiency"]["mean"] for p, r in res.items()}
-    assert res["tsp-optimum"]["all_found_rate"] >= 0.95
-    assert res["max-grad"]["all_found_rate"] >= 0.9
+    assert res["tsp-optimum"]["all_found"]["mean"] >= 0.95
+    assert res["max-grad"]["all_found"]["mean"] >= 0.9
     assert eff["tsp-optimum"] >= max(eff["max-grad"], eff["tsp-planner"], eff["aicon"])
     for p in ("max-grad", "tsp-planner"):
         assert eff[p] >= 0.75 * eff["tsp-optimum"]
 
 
-def test_wtfg_demos_search_records_the_experts_labels(tmp_path):
+def test_wtfg_demos_search_records_the_experts_labels(tmp_path, search_episode):
     out = tmp_path / "demos"
     assert main(["demos", "search", "--episodes", "1", "--targets", "3", "--max-steps", "50", "--seed", "2",
                  "--out", str(out), "--quiet"]) == 0
@@ -195,7 +198,7 @@ def test_wtfg_demos_search_records_the_experts_labels(tmp_path):
     assert np.all(avail[has, lab[has]])  # the expert only assigns available goals
     assert np.all(~avail[~has].any(axis=1))  # and assigns one whenever some goal is available
     assert np.all(a["gradients"][~avail] == 0)
-    tr = run_episode("tsp-planner", 2, SearchConfig(targets=3, max_steps=50))
+    tr = search_episode("tsp-planner", 2, SearchConfig(targets=3, max_steps=50))
     goals = [f"reach_target_{i}" for i in range(3)]
     assert [goals[i] if i >= 0 else None for i in lab] == tr.choices
 
@@ -203,24 +206,22 @@ def test_wtfg_demos_search_records_the_experts_labels(tmp_path):
 def test_search_runs_under_the_evaluation_protocol(tmp_path):
     import dataclasses
 
-    from wtfg.tasks.search.evaluation import EVALUATION
-
     from wtfg.evaluation import evaluate
 
-    small = dataclasses.replace(EVALUATION, sweeps=(dataclasses.replace(EVALUATION.sweeps[0], values=(2,)),))
+    small = dataclasses.replace(TASK, sweeps=(dataclasses.replace(TASK.sweeps[0], values=(2,)),))
     rows = evaluate(small, ["tsp-optimum"], seeds=1, episodes=1, out=tmp_path, backend="serial")
     assert {r["condition"] for r in rows} == {"in_distribution", "targets"}
     assert all(0 < float(r["efficiency"]) < 1 and float(r["all_found"]) == 1.0 for r in rows)
 
 
-def test_the_quadrotor_explores_along_the_map_goals_steepest_path_and_the_modulator_sees_each_goals():
+def test_the_quadrotor_explores_along_the_map_goals_steepest_path_and_the_modulator_sees_each_goals(search_episode):
     from wtfg.tasks.search.modulated import GRADIENT_CLIP, features
     from wtfg.tasks.search.policies import PolicyConfig, make_policy
 
     from wtfg.rules import steepest_step
 
     env = SearchConfig(targets=3, max_steps=60)
-    tr = run_episode("max-grad", 2, env, keep=True)
+    tr = search_episode("max-grad", 2, env)
     from wtfg.tasks.search.graph import build_search_graph
 
     names = build_search_graph(env)[1]
@@ -248,7 +249,7 @@ def test_the_quadrotor_explores_along_the_map_goals_steepest_path_and_the_modula
         assert np.allclose(inp.paths[0, 0, k, :2].numpy(), np.clip(g[:2], -GRADIENT_CLIP, GRADIENT_CLIP), atol=1e-5)
 
 
-def test_with_a_strong_steepest_prior_the_untrained_selector_makes_aicons_choice():
+def test_with_a_strong_steepest_prior_the_untrained_selector_makes_aicons_choice(search_episode):
     # the gradient features must keep the norms AICON ranks by (a tight clip flattened the largest)
     from wtfg.tasks.search.graph import build_search_graph
     from wtfg.tasks.search.modulated import features, modulator
@@ -257,7 +258,7 @@ def test_with_a_strong_steepest_prior_the_untrained_selector_makes_aicons_choice
 
     env = SearchConfig(targets=4, max_steps=80)
     names = build_search_graph(env)[1]
-    tr = run_episode("aicon", 4, env, keep=True)
+    tr = search_episode("aicon", 4, env)
     torch.manual_seed(0)
     policy = modulator(steepest_prior=200.0).eval()
     compared = 0

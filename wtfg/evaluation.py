@@ -1,9 +1,9 @@
 """The evaluation protocol: every method on the same seeded episodes, sweeps, a tidy table, resume.
 
-A task offers a :class:`TaskEvaluation`: its methods, a function that runs one episode from an
-:class:`EpisodeSpec` and returns its metrics, its main metric, and its sweeps (the paper's Q3
-generalisation beyond the training range and Q4 out-of-distribution conditions). :func:`evaluate`
-runs the grid methods × seeds × episodes × (in distribution + sweep values):
+Everything comes from the task's :class:`wtfg.task.Task`: its methods (policies and shipped
+end-to-end baselines), its episodes (one :func:`run_spec` per :class:`EpisodeSpec`, on the
+task's one episode runner), its main metric, and its sweeps (the paper's Q3 generalisation
+beyond the training range and Q4 out-of-distribution conditions). :func:`evaluate` runs the grid methods × seeds × episodes × (in distribution + sweep values):
 
 * the episode's environment seed depends on (seed, episode) only, so every method and every
   condition meets the same episodes; it is ``ENV_SEED_BASE + 100 003·seed + episode``, far from
@@ -23,24 +23,21 @@ runs the grid methods × seeds × episodes × (in distribution + sweep values):
 from __future__ import annotations
 
 import csv
-import importlib
 import json
 import math
 import os
 import time
-from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
-IN_DISTRIBUTION = "in_distribution"
+from wtfg.task import IN_DISTRIBUTION, Sweep, Task, get_task
+
+__all__ = ["IN_DISTRIBUTION", "KEY", "EpisodeSpec", "Sweep", "evaluate", "plan", "read_rows", "run_spec",
+           "select_sweeps", "summarize", "write_table"]
+
 KEY = ("task", "method", "seed", "episode", "condition", "value")
 ENV_SEED_BASE, ENV_SEED_STRIDE = 1_000_000_000, 100_003
 """Evaluation episodes play env seed ``ENV_SEED_BASE + ENV_SEED_STRIDE·seed + episode``."""
-
-# Tasks with an evaluation: name → "module:attribute" of their TaskEvaluation (imported when used).
-TASKS = {"demo": "wtfg.demo_evaluation:EVALUATION", "search": "wtfg.tasks.search.evaluation:EVALUATION",
-         "handover": "wtfg.tasks.handover.evaluation:EVALUATION",
-         "pressure-plate": "wtfg.tasks.pressure_plate.evaluation:EVALUATION"}
 
 
 @dataclass(frozen=True)
@@ -64,38 +61,27 @@ class EpisodeSpec:
                 "" if self.value is None else _fmt(self.value))
 
 
-@dataclass(frozen=True)
-class Sweep:
-    """A condition varied one value at a time; ``training`` is the range seen in training (shaded in plots)."""
+def run_spec(task: Task | str, spec: EpisodeSpec) -> dict[str, float]:
+    """The metrics of one protocol episode: the task's episode runner (or its flat env for an end-to-end
+    baseline) under the configs of ``spec``'s condition, on ``spec.env_seed``."""
+    from wtfg.episodes import play
 
-    condition: str
-    values: tuple
-    kind: str = "generalisation"  # or "ood"
-    training: tuple | None = None
-    label: str = ""
+    task = get_task(task)
+    with task.episodes(task.configs_for(spec.condition, spec.value)) as eps:
+        if spec.method in task.end_to_end:
+            from wtfg.learning import run_direct_episode
 
-
-@dataclass(frozen=True)
-class TaskEvaluation:
-    """What :func:`evaluate` needs from a task. ``run_episode`` must be a module-level function."""
-
-    name: str
-    methods: tuple
-    run_episode: Callable[[EpisodeSpec], dict]
-    metric: str
-    sweeps: tuple = ()
-    quick: dict = field(default_factory=lambda: {"seeds": 2, "episodes": 2, "values": 2})
+            env = eps.direct_env()
+            try:
+                info = run_direct_episode(task, spec.method, spec.env_seed, env=env)
+            finally:
+                if hasattr(env, "close"):
+                    env.close()
+            return eps.direct_metrics(info)
+        return play(eps, spec.method, spec.env_seed, keep=False).metrics
 
 
-def task_evaluation(name: str) -> TaskEvaluation:
-    """The registered evaluation of task ``name``."""
-    if name not in TASKS:
-        raise ValueError(f"no evaluation for task {name!r}; tasks with one: {', '.join(sorted(TASKS))}")
-    module, attr = TASKS[name].split(":")
-    return getattr(importlib.import_module(module), attr)
-
-
-def select_sweeps(task: TaskEvaluation, selection) -> dict:
+def select_sweeps(task: Task, selection) -> dict:
     """``{condition: values or None}`` from ``"CONDITION"`` / ``"CONDITION=V1,V2"`` strings, checked against ``task``.
 
     ``None`` means every value of that sweep; a value is matched by its printed form (``2``, ``wrench``).
@@ -122,7 +108,7 @@ def select_sweeps(task: TaskEvaluation, selection) -> dict:
     return chosen
 
 
-def plan(task: TaskEvaluation, methods, seeds: int, episodes: int, *, sweeps: bool = True,
+def plan(task: Task, methods, seeds: int, episodes: int, *, sweeps: bool = True,
          values: int | None = None, sweep_methods=None, sweep_episodes: int | None = None,
          only_sweeps: dict | None = None, grid: bool = True) -> list[EpisodeSpec]:
     """The episodes of the protocol, in a fixed order.
@@ -164,25 +150,27 @@ def _fmt(v) -> str:
     return v if isinstance(v, str) else f"{float(v):g}"
 
 
-def _run_one(task: TaskEvaluation, spec: EpisodeSpec) -> dict:
+def _run_one(task: Task | str, spec: EpisodeSpec) -> dict:
     import torch
 
     torch.set_num_threads(1)  # one episode per core: intra-op threads would only contend
-    metrics = task.run_episode(spec)
+    metrics = run_spec(task, spec)
     bad = [k for k, v in metrics.items() if isinstance(v, float) and not math.isfinite(v)]
     if bad:
         raise ValueError(f"{spec}: metric(s) {', '.join(bad)} are not finite")
     return {**asdict(spec), "value": spec.key()[-1], **metrics}
 
 
-def evaluate(task: TaskEvaluation | str, methods=None, *, seeds: int = 5, episodes: int = 100, out,
+def evaluate(task: Task | str, methods=None, *, seeds: int = 5, episodes: int = 100, out,
              sweeps: bool = True, values: int | None = None, sweep_methods=None, sweep_episodes: int | None = None,
              backend: str = "process", workers: int | None = None, progress: bool = False,
              only_sweeps: dict | None = None, grid: bool = True) -> list[dict]:
     """Run (or resume) the protocol into ``out``; returns the sorted table rows (see :func:`plan` for the grid)."""
     from tqdm import tqdm
 
-    task = task_evaluation(task) if isinstance(task, str) else task
+    task = get_task(task)
+    if task.episodes is None:
+        raise ValueError(f"task {task.name!r} runs no episodes, so it has nothing to evaluate")
     methods = tuple(methods or task.methods)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -228,7 +216,11 @@ def evaluate(task: TaskEvaluation | str, methods=None, *, seeds: int = 5, episod
     return rows
 
 
-def _execute(task: TaskEvaluation, todo: list[EpisodeSpec], backend: str, workers: int):
+def _execute(task: Task, todo: list[EpisodeSpec], backend: str, workers: int):
+    from wtfg.task import tasks
+
+    if tasks().get(task.name) is task:
+        task = task.name  # workers find a registered task themselves: nothing to pickle
     if backend == "serial" or (backend == "process" and workers == 1):
         for s in todo:
             yield _run_one(task, s)

@@ -21,7 +21,6 @@ Everything goes to ``out``: ``curve.csv``/``curve.png``, ``checkpoint.pt`` (resu
 
 from __future__ import annotations
 
-import importlib
 import json
 import time
 from collections.abc import Callable
@@ -38,10 +37,6 @@ from wtfg.training import read_curve, train
 
 METHODS = ("rl", "ld") + KINDS
 
-# Tasks that can be trained: name → "module:attribute" of their TaskTraining (imported when used).
-TRAINABLE = {"demo": "wtfg.demo_learning:TRAINING", "search": "wtfg.tasks.search.training:TRAINING",
-             "handover": "wtfg.tasks.handover.training:TRAINING",
-             "pressure-plate": "wtfg.tasks.pressure_plate.training:TRAINING"}
 
 
 @dataclass(frozen=True)
@@ -77,12 +72,14 @@ class TaskTraining:
     unavailable: dict = field(default_factory=dict)
 
 
-def task_training(name: str) -> TaskTraining:
-    """The registered training of task ``name``."""
-    if name not in TRAINABLE:
-        raise ValueError(f"task {name!r} cannot be trained; trainable tasks: {', '.join(sorted(TRAINABLE))}")
-    module, attr = TRAINABLE[name].split(":")
-    return getattr(importlib.import_module(module), attr)
+def task_training(name) -> TaskTraining:
+    """The training of task ``name`` (a registered :class:`wtfg.task.Task` or its name; see ``Task.training``)."""
+    from wtfg.task import get_task, tasks_with
+
+    task = get_task(name)
+    if task.training is None:
+        raise ValueError(f"task {task.name!r} cannot be trained; trainable tasks: {', '.join(tasks_with('training'))}")
+    return task.training()
 
 
 def train_task(task: TaskTraining | str, method: str, *, seed: int = 0, out, iterations: int | None = None,
@@ -97,7 +94,7 @@ def train_task(task: TaskTraining | str, method: str, *, seed: int = 0, out, ite
     ``workers``: episode processes, for a task whose own RL trainer plays episodes in parallel (the
     handover's; default: every core); the other trainers play in this process.
     """
-    task = task_training(task) if isinstance(task, str) else task
+    task = task if isinstance(task, TaskTraining) else task_training(task)
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
     own_rl = method == "rl" and task.rl is not None
@@ -176,7 +173,7 @@ def run_direct_episode(task: TaskTraining | str, method: str, seed: int, *, chec
     from wtfg.end_to_end import History
     from wtfg.models import load_direct
 
-    task = task_training(task) if isinstance(task, str) else task
+    task = task if isinstance(task, TaskTraining) else task_training(task)
     policy = load_direct(task.name, method, checkpoint)
     ppo, env = DirectPPO(policy), env if env is not None else task.direct_env()
     history = History(policy.window)

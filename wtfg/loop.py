@@ -67,6 +67,7 @@ def run(
     writer=None,
     progress: bool = False,
     stop: Callable[[Frame, StepResult], bool] | None = None,
+    on_reset: Callable[[Frame], None] | None = None,
 ) -> Rollout:
     """Run the control loop for at most ``steps`` steps.
 
@@ -83,10 +84,14 @@ def run(
         writer: optional :class:`wtfg.runlog.RunLogWriter`; every step is flushed to it.
         progress: show a progress bar (tqdm).
         stop: optional ``(frame, result) -> bool``; ``True`` ends the loop after that step.
+        on_reset: optional ``(first frame) -> None``, called once the driver has reset (e.g. a
+            policy's ``reset``).
     """
     graph.reset()
     out = Rollout()
     frame = driver.reset(seed)
+    if on_reset is not None:
+        on_reset(frame)
     actions = {n: a.zero() for n, a in graph.actions.items()}
     bar = None
     if progress:

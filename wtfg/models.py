@@ -1,12 +1,11 @@
 """The trained task factors the project ships, and loading any ``model.pt`` that ``wtfg train`` wrote.
 
-Shipped models live beside their task, ``tasks/<task>/models/<method>.pt`` (installed as package
-data); ``wtfg run TASK --policy rl`` uses them unless ``--checkpoint PATH`` names another.
+Shipped models live in the folder their task declares (:attr:`wtfg.task.Task.models`; the built-in
+tasks' ``tasks/<task>/models/<method>.pt``, installed as package data); ``wtfg run TASK --policy rl`` uses them unless ``--checkpoint PATH`` names another.
 """
 
 from __future__ import annotations
 
-import importlib
 from pathlib import Path
 
 from wtfg.checkpoint import load_checkpoint
@@ -14,8 +13,9 @@ from wtfg.checkpoint import load_checkpoint
 
 def shipped_model(task: str, method: str) -> Path:
     """Where the shipped ``method`` model of ``task`` lies (it may not exist)."""
-    package = importlib.import_module(f"wtfg.tasks.{task.replace('-', '_')}")
-    return Path(package.__file__).parent / "models" / f"{method}.pt"
+    from wtfg.task import get_task
+
+    return get_task(task).shipped_model(method)
 
 
 def load_policy(factory, task: str, method: str, checkpoint: str | Path | None = None):

@@ -1,13 +1,13 @@
 """Re-run estimation from a run log and compare with the beliefs it recorded.
 
-The log's metadata names the graph factory (``"graph": "module:function"``, called with the
-metadata) so a log is self-describing; the :class:`wtfg.drivers.ReplayDriver` feeds its sensor
+The log's metadata names the task that recorded it (``"task"``); that task's
+:attr:`wtfg.task.Task.replay_graph` rebuilds the graph from the rest of the metadata, so a log is
+self-describing; the :class:`wtfg.drivers.ReplayDriver` feeds its sensor
 and action topics back into that graph. Estimation on recorded data is this, with a driver.
 """
 
 from __future__ import annotations
 
-import importlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -35,19 +35,19 @@ class ReplayReport:
 
 
 def graph_of_log(metadata: dict[str, str]) -> Graph:
-    """The graph builder a log names in its metadata."""
-    spec = metadata.get("graph")
-    if not spec or ":" not in spec:
+    """The graph a log was recorded with, rebuilt by the task its metadata names."""
+    from wtfg.task import get_task
+
+    name = metadata.get("task")
+    if not name:
         raise ValueError(
-            "this log does not say which graph produced it (metadata 'graph' = 'module:function'); "
+            "this log does not say which task recorded it (metadata 'task'); "
             "replay it from Python with ReplayDriver and your own graph instead"
         )
-    module, func = spec.split(":", 1)
-    try:
-        factory = getattr(importlib.import_module(module), func)
-    except (ImportError, AttributeError) as err:
-        raise ValueError(f"the log's graph factory '{spec}' cannot be imported: {err}") from err
-    return factory(metadata)
+    task = get_task(name)
+    if task.replay_graph is None:
+        raise ValueError(f"task {name!r} cannot rebuild the graph of its logs (it declares no replay_graph)")
+    return task.replay_graph(metadata)
 
 
 def replay_log(path: str | Path, *, progress: bool = False) -> ReplayReport:

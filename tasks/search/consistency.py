@@ -68,10 +68,12 @@ def sensor_noise(env: SearchConfig, names: SearchNames) -> dict[str, float]:
 def record_runs(out: str | Path, *, episodes: int = 3, seed: int = 0, policy: str = "aicon",
                 env: SearchConfig | None = None, progress: bool = False) -> list[Path]:
     """Run ``episodes`` seeded episodes (``wtfg run search``) and return their MCAP logs."""
-    from wtfg.tasks.search.experiment import RunConfig, run_search
+    from wtfg.episodes import run_episodes
+    from wtfg.tasks.search.task import TASK
 
-    s = run_search(RunConfig(policy=policy, episodes=episodes, seed=seed, log=True, plot=False), env,
-                   out=Path(out), progress=progress)
+    configs = {**TASK.default_configs(), **({"env": env} if env is not None else {})}
+    s = run_episodes(TASK, policy, configs, Path(out), episodes=episodes, seed=seed, log=True, plot=False,
+                     progress=progress)
     return [Path(p) for p in s["outputs"]["logs"]]
 
 

@@ -21,6 +21,7 @@ class SearchDriver:
     Attributes:
         episode_return: the team reward summed since the last reset.
         collected_at: the step at which each target was collected (``-1``: not yet).
+        frame: the last frame returned (the privileged policies read its ground truth).
     """
 
     def __init__(self, env: SearchEnv, names: SearchNames):
@@ -63,4 +64,5 @@ class SearchDriver:
         for k, v in r["obstacle_sightings"].items():
             z[f"{n.obstacles[k]}_sighting"] = v
         truth = self.env.ground_truth()
-        return Frame(self.env.steps, self.env.steps * self.env.config.dt, z, actions, truth)
+        self.frame = Frame(self.env.steps, self.env.steps * self.env.config.dt, z, actions, truth)
+        return self.frame

@@ -27,67 +27,9 @@ from wtfg.tasks.planar.lidar import Lidar
 from wtfg.tasks.planar.world import Arena, PlanarWorld
 from wtfg.tasks.search.layout import place_points
 
-from wtfg.config import option
+from wtfg.tasks.search.config import SearchConfig  # noqa: F401  (re-exported: the env's options)
 
 QUADROTOR, GROUND = "quadrotor", "ground_robot"
-
-
-@dataclass(frozen=True)
-class SearchConfig:
-    """The search world (each one a ``wtfg run search`` option)."""
-
-    targets: int = option(5, "number of targets M (>= 1)")
-    obstacles: int = option(0, "number of static obstacles (out-of-distribution sweeps)")
-    max_steps: int = option(400, "episode length limit [steps]")
-    dt: float = option(0.1, "control period [s]")
-    separation: float = option(0.2, "minimum separation between entities [m]")
-    target_radius: float = option(0.05, "target radius [m]")
-    ground_radius: float = option(0.1, "ground robot radius [m]")
-    ground_speed: float = option(0.3, "ground robot speed limit [m/s]")
-    drone_speed: float = option(2.0, "quadrotor speed limit [m/s]")
-    """The paper gives no speeds. At 2 m/s the drone has seen the last target ~15 steps into an
-    episode whose optimal tour takes ~90, so the comparison measures target selection, the regime
-    of the paper's "all informed methods cluster near the optimum". At 0.6 m/s (the earlier default)
-    the last sighting came at step ~64 and no selector, not even the privileged seen-oracle, got
-    within 5 % of the TSP optimum: it measured the drone (results/README.md)."""
-    drone_radius: float = option(0.5, "quadrotor sensing radius [m]")
-    grid: int = option(10, "grid cells per side G")
-    lidar_rays: int = option(12, "LiDAR rays")
-    lidar_range: float = option(0.3, "LiDAR range [m]")
-    obstacle_radius: float = option(0.1, "obstacle radius [m]")
-    sensor_noise: float = option(0.01, "std of the quadrotor's position and target sightings [m]")
-    ground_noise: float = option(0.01, "std of the ground robot's position sensor [m]")
-    grid_flip: float = option(0.0, "probability that the grid sensor misreads a seen cell")
-    shaping: float = option(0.0, "weight of the TSP potential shaping (0: off)")
-
-    def check(self) -> None:
-        """Raise ``ValueError`` naming any impossible option."""
-        problems = []
-        if self.targets < 1:
-            problems.append(f"--targets must be >= 1, got {self.targets}")
-        for name in ("obstacles", "shaping", "sensor_noise", "ground_noise", "grid_flip"):
-            if getattr(self, name) < 0:
-                problems.append(f"--{name.replace('_', '-')} must be >= 0, got {getattr(self, name)}")
-        for name in ("max_steps", "dt", "target_radius", "ground_radius", "ground_speed", "drone_speed",
-                     "drone_radius", "grid", "lidar_rays", "lidar_range", "obstacle_radius"):
-            if getattr(self, name) <= 0:
-                problems.append(f"--{name.replace('_', '-')} must be > 0, got {getattr(self, name)}")
-        if self.targets >= 1 and self.separation > 0:
-            from wtfg.tasks.search.layout import max_separated
-
-            bound = max_separated(2.0, self.separation) - 1  # the ground robot keeps the separation too
-            if self.targets > bound:
-                problems.append(f"--targets {self.targets} do not fit: at most {bound} targets (and the ground "
-                                f"robot) keep --separation {self.separation} m apart in the 2 m arena")
-        if self.grid_flip > 0.5:
-            problems.append(f"--grid-flip must be <= 0.5, got {self.grid_flip}")
-        if problems:
-            raise ValueError("invalid search options: " + "; ".join(problems))
-
-    @property
-    def collect_distance(self) -> float:
-        """A target is collected when the ground robot's centre comes this close (they touch)."""
-        return self.ground_radius + self.target_radius
 
 
 @dataclass(frozen=True)

@@ -18,25 +18,13 @@ from dataclasses import dataclass
 import torch
 from wtfg.factors import DirectMeasurement
 from wtfg.tasks.planar import builders
-from wtfg.tasks.search.env import SearchConfig
+from wtfg.tasks.search.config import GraphConfig, SearchConfig  # noqa: F401  (GraphConfig re-exported)
 
 from wtfg.components import Goal, RecursiveEstimator, Sensor
-from wtfg.config import option
 from wtfg.graph import Graph
 
 DRONE_ACTION, GROUND_ACTION = "drone_velocity", "ground_velocity"
 MAP_GOAL = "minimise_map_uncertainty"
-
-
-@dataclass(frozen=True)
-class GraphConfig:
-    """Parameters of the search graph (each one a ``wtfg run search`` option)."""
-
-    approach_distance: float = option(0.0, "d*, the fixed distance to a target the goals ask for [m]")
-    goal_eps: float = option(0.05, "smoothing of the fixed-distance cost [m]")
-    seen_std: float = option(0.1, "a target's goal turns available once its drone-side std is below this [m]")
-    lidar_std: float = option(0.05, "std of a LiDAR fix of a target (12 rays: 30 degree bins) [m]")
-    clearance: float = option(0.25, "keep-clear distance from an obstacle's centre [m]")
 
 
 @dataclass(frozen=True)

@@ -80,15 +80,15 @@ class Modulated(SearchPolicy):
 
     name = "modulated"
 
-    def __init__(self, names, env, config=None, *, policy: PathModulator):
-        super().__init__(names, env, config)
+    def __init__(self, names, env, config=None, driver=None, *, policy: PathModulator):
+        super().__init__(names, env, config, driver)
         self.policy, self.steps, self.velocity = policy.eval(), 0, np.zeros(2)
 
     def reset(self, frame):
         super().reset(frame)
         self.steps, self.velocity = 0, np.zeros(2)
 
-    def __call__(self, frame, result):
+    def command(self, result):
         n = self.names
         drone = self.explore(result)
         inp = features(result, n, self.env, self.velocity, self.steps, self.policy.head.kappa_base)

@@ -30,24 +30,14 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 from wtfg.tasks.planar.control import clip_norm
-from wtfg.tasks.search.env import SearchConfig
+from wtfg.tasks.search.config import PolicyConfig, SearchConfig  # noqa: F401  (PolicyConfig re-exported)
 from wtfg.tasks.search.graph import SearchNames
 from wtfg.tasks.search.tsp import shortest_open_path
 
-from wtfg.config import option
 from wtfg.drivers import Frame
 from wtfg.graph import StepResult
 from wtfg.rules import steepest, steepest_step
 
-
-@dataclass(frozen=True)
-class PolicyConfig:
-    """Gains of the analytical policies (each one a ``wtfg run search`` option)."""
-
-    drone_gain: float = option(2000.0, "gain w on the quadrotor's gradient [m/s per unit gradient]")
-    ground_gain: float = option(50.0, "gain w on the ground robot's gradient")
-    clearance_gain: float = option(50.0, "gain on the obstacles' keep-clear gradients")
-    checkpoint: str = option("", "model.pt of a trained task factor for --policy rl/ld (default: the shipped one)")
 
 
 class SearchPolicy:
@@ -59,13 +49,21 @@ class SearchPolicy:
 
     name = "base"
 
-    def __init__(self, names: SearchNames, env: SearchConfig, config: PolicyConfig | None = None):
-        self.names, self.env, self.config = names, env, config or PolicyConfig()
+    def __init__(self, names: SearchNames, env: SearchConfig, config: PolicyConfig | None = None, driver=None):
+        self.names, self.env, self.config, self.driver = names, env, config or PolicyConfig(), driver
         self.choice: str | None = None
+        self.choices: list[str | None] = []
+
+    @property
+    def frame(self) -> Frame:
+        """The frame the driver observed last (what the privileged policies read their ground truth from)."""
+        if self.driver is None:
+            raise ValueError(f"policy {self.name!r} reads the simulator's ground truth: build it with driver=")
+        return self.driver.frame
 
     def reset(self, frame: Frame) -> None:
         """Start an episode."""
-        self.choice = None
+        self.choice, self.choices = None, []
 
     def follow(self, result: StepResult, goal: str, action: str, gain: float) -> torch.Tensor:
         """``-w ∇_a g`` for ``goal`` (zero where it is unavailable)."""
@@ -94,10 +92,17 @@ class SearchPolicy:
         """The target goal the ground robot follows this step (``None``: stand still)."""
         raise NotImplementedError
 
-    def __call__(self, frame: Frame, result: StepResult) -> dict[str, torch.Tensor]:
+    def __call__(self, graph, result: StepResult, previous=None) -> dict[str, torch.Tensor]:
+        """The velocities (a :data:`wtfg.loop.ActionRule`); the choice is kept in :attr:`choices`."""
+        out = self.command(result)
+        self.choices.append(self.choice)
+        return out
+
+    def command(self, result: StepResult) -> dict[str, torch.Tensor]:
+        """This step's velocities by action name (sets :attr:`choice`)."""
         n, c = self.names, self.config
         drone = self.explore(result)
-        self.choice = self.choose(frame, result)
+        self.choice = self.choose(self.frame if self.driver is not None else None, result)
         ground = torch.zeros(2, dtype=torch.float64)
         if self.choice is not None:
             ground = self.follow(result, self.choice, n.ground_action, c.ground_gain)
@@ -111,7 +116,7 @@ class Aicon(SearchPolicy):
 
     name = "aicon"
 
-    def __call__(self, frame, result):
+    def command(self, result):
         n, c = self.names, self.config
         out = {}
         for action, gain, speed in ((n.drone_action, c.drone_gain, self.env.drone_speed),
@@ -187,8 +192,8 @@ class TspPlanner(SearchPolicy):
 
     name = "tsp-planner"
 
-    def __init__(self, names, env, config=None):
-        super().__init__(names, env, config)
+    def __init__(self, names, env, config=None, driver=None):
+        super().__init__(names, env, config, driver)
         self.expert = TspExpert(names)
 
     def reset(self, frame):
@@ -209,9 +214,9 @@ class TspOptimum(SearchPolicy):
         t = frame.ground_truth
         self.order, _ = shortest_open_path(t["ground_robot"], t["targets"])
 
-    def __call__(self, frame, result):
-        out = super().__call__(frame, result)  # the quadrotor charts the map as in the others
-        t = frame.ground_truth
+    def command(self, result):
+        out = super().command(result)  # the quadrotor charts the map as in the others
+        t = self.frame.ground_truth
         todo = [i for i in self.order if t["collected"][i] < 0.5]
         v = torch.zeros(2, dtype=torch.float64)
         if todo:
@@ -236,7 +241,7 @@ class SeenOracle(TspOptimum):
     """
 
     name = "seen-oracle"
-    __call__ = SearchPolicy.__call__  # follow the chosen goal's gradient, as every selector does
+    command = SearchPolicy.command  # follow the chosen goal's gradient, as every selector does
 
     def choose(self, frame, result):
         collected = frame.ground_truth["collected"]
@@ -253,16 +258,21 @@ LEARNED = ("rl", "ld")
 """The learned task factors (trained by ``wtfg train search``; the shipped models by default)."""
 
 
-def make_policy(name: str, names: SearchNames, env: SearchConfig, config: PolicyConfig | None = None):
-    """The policy called ``name`` (one of :data:`POLICIES` or :data:`LEARNED`)."""
+def make_policy(name: str, names: SearchNames, env: SearchConfig, config: PolicyConfig | None = None, *,
+                driver=None, checkpoint=None):
+    """The policy called ``name`` (one of :data:`POLICIES` or :data:`LEARNED`).
+
+    ``driver``: the :class:`~wtfg.tasks.search.driver.SearchDriver` the privileged policies read the
+    ground truth from; ``checkpoint``: a trained task factor's ``model.pt`` (default: the shipped one).
+    """
     if name in LEARNED:
         from wtfg.tasks.search.modulated import Modulated, modulator
 
         from wtfg.models import load_policy
 
         config = config or PolicyConfig()
-        policy = load_policy(lambda: modulator(config.ground_gain), "search", name, config.checkpoint or None)
-        return Modulated(names, env, config, policy=policy)
+        policy = load_policy(lambda: modulator(config.ground_gain), "search", name, checkpoint or None)
+        return Modulated(names, env, config, driver, policy=policy)
     if name not in POLICIES:
         raise ValueError(f"unknown search policy '{name}': choose one of {sorted(POLICIES) + list(LEARNED)}")
-    return POLICIES[name](names, env, config)
+    return POLICIES[name](names, env, config, driver)

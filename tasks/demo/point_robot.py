@@ -127,7 +127,7 @@ def run_demo(config: DemoConfig, out: Path, *, progress: bool = True) -> DemoSum
     graph = build_graph(config).build()
     world = PointRobotWorld(config)
     log_path, plot_path = out / "demo.mcap", out / "demo.png"
-    meta = {"graph": "wtfg.demo:graph_from_metadata", "wtfg": __version__, "config": _json(config)}
+    meta = {"task": "demo", "wtfg": __version__, "config": _json(config)}
 
     def reached(frame, _result=None):
         return float(np.hypot(*(frame.ground_truth["target"] - frame.ground_truth["robot"]))) < config.reach_radius

@@ -1,4 +1,4 @@
-"""The demo as a training task (``wtfg train demo``): small enough to train in seconds, a check of the pipeline.
+"""The demo's training (``wtfg train demo``): small enough to train in seconds, a check of the pipeline.
 
 The task factor sees the demo's two gradient paths to the velocity (``reach → robot`` and
 ``reach → target → robot``) and chooses one per step with a gain; the end-to-end baselines see
@@ -22,7 +22,7 @@ GAIN = 60.0  # κ_base: the demo's gain
 
 
 def _config(seed: int):
-    from wtfg.demo import DemoConfig
+    from wtfg.tasks.demo.point_robot import DemoConfig
 
     return DemoConfig(steps=STEPS, seed=seed, gain=GAIN)
 
@@ -36,7 +36,7 @@ class DemoModulatorEnv:
     """The demo behind the task factor's interface (one robot, two paths)."""
 
     def reset(self, seed: int) -> ModulatorInput:
-        from wtfg.demo import PointRobotWorld, build_graph
+        from wtfg.tasks.demo.point_robot import PointRobotWorld, build_graph
 
         self.config = _config(seed)
         self.world = PointRobotWorld(self.config)
@@ -76,7 +76,7 @@ class DemoDirectEnv:
     """
 
     def reset(self, seed=None):
-        from wtfg.demo import PointRobotWorld
+        from wtfg.tasks.demo.point_robot import PointRobotWorld
 
         self.config = _config(0 if seed is None else seed)
         self.world = PointRobotWorld(self.config)

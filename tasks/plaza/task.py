@@ -1,0 +1,68 @@
+"""The CMU Plaza range-only datasets as a :class:`wtfg.task.Task` that only estimates (``wtfg estimate plaza``).
+
+A real wheeled robot's odometry and ultra-wideband ranges to four beacons (shipped in the gtsam
+wheel), fed to a planar pose estimator through :class:`~wtfg.tasks.plaza.driver.PlazaDriver`;
+see :mod:`wtfg.tasks.plaza.experiment`.
+"""
+
+from __future__ import annotations
+
+from wtfg.task import Estimation, Task
+
+
+def _add_arguments(p) -> None:
+    from wtfg.cli.options import add_config_arguments
+    from wtfg.tasks.plaza.experiment import RunConfig
+    from wtfg.tasks.plaza.graphs import GRAPHS, PlazaConfig
+
+    p.add_argument("--dataset", default="Plaza1",
+                   help="Plaza1, Plaza2 or a path to a Plaza .mat file (default: %(default)s)")
+    p.add_argument("--graph", choices=GRAPHS, default="localisation",
+                   help="localisation (known beacons) or slam (beacons estimated) (default: %(default)s)")
+    p.add_argument("--bias", action="store_true", help="estimate the range bias with its own estimator")
+    add_config_arguments(p, PlazaConfig)
+    add_config_arguments(p, RunConfig)
+
+
+def _run(args, out, progress):
+    from wtfg.cli.options import config_from_args
+    from wtfg.tasks.plaza.experiment import RunConfig, run_plaza
+    from wtfg.tasks.plaza.graphs import PlazaConfig
+
+    return run_plaza(args.dataset, args.graph, bias=args.bias, out=out, config=config_from_args(PlazaConfig, args),
+                     run=config_from_args(RunConfig, args), progress=progress)
+
+
+def _report(s, args) -> list[str]:
+    r = s["rmse"]
+    lines = [f"wtfg estimate plaza: {s['dataset']}, graph {s['graph']}{' + bias estimator' if s['bias'] else ''}, "
+             f"{s['seconds_of_data']:.0f} s of data, {s['odometry']} odometry readings + {s['ranges']} ranges",
+             "  position RMSE vs ground truth [m]:",
+             f"    recursive estimate     {r['recursive']:8.3f}",
+             f"    dead reckoning (model) {r['dead_reckoning']:8.3f}    dataset's own DRp {r['dataset_DRp']:8.3f}"]
+    if "batch" in r:
+        ratio = s["rmse_ratio_recursive_over_batch"]
+        lines.append(f"    GTSAM batch (bound)    {r['batch']:8.3f}    recursive / batch {ratio:.2f}")
+    n = s["nees"]
+    lines.append(f"  position NEES: mean {n['mean']:.2f} (2 if consistent), {100 * n['fraction_inside_95']:.1f} % "
+                 f"inside the 95 % chi-square bounds [{n['bounds_95'][0]:.3f}, {n['bounds_95'][1]:.2f}]")
+    if "bias_estimate" in s:
+        lines.append(f"  range bias estimate: {s['bias_estimate']:.3f} m")
+    if "beacon_error" in s:
+        lines.append("  beacon errors [m]: " + ", ".join(f"{k}: {v:.2f}" for k, v in s["beacon_error"].items()))
+    lines.append(f"  run time {s['run_time_s']:.1f} s; {s['frames_per_s']:.0f} frames/s, "
+                 f"{s['measurements_per_s']:.0f} measurements/s ({s['estimators']} estimators)")
+    lines += [f"  {k}: {v}" for k, v in s.get("outputs", {}).items()]
+    return lines
+
+
+TASK = Task(
+    name="plaza",
+    summary="the CMU Plaza range-only datasets shipped in the gtsam wheel",
+    estimate=Estimation(
+        run=_run, add_arguments=_add_arguments, report=_report, out="runs/plaza",
+        help="the CMU Plaza range-only datasets shipped in the gtsam wheel",
+        description="Odometry and ultra-wideband ranges to four beacons of a real wheeled robot. Reports position "
+        "RMSE against ground truth, dead reckoning and GTSAM batch smoothing of the same models, and NEES; writes "
+        "summary.json, beliefs.mcap (Foxglove) and plaza.png to --out."),
+)

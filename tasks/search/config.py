@@ -1,0 +1,88 @@
+"""The search task's options: the world, the graph and the policies' gains (each field a ``wtfg run search`` option).
+
+Plain dataclasses with no simulator behind them, so ``wtfg --help`` reads them without pymunk.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from wtfg.config import option
+
+
+@dataclass(frozen=True)
+class SearchConfig:
+    """The search world (each one a ``wtfg run search`` option)."""
+
+    targets: int = option(5, "number of targets M (>= 1)")
+    obstacles: int = option(0, "number of static obstacles (out-of-distribution sweeps)")
+    max_steps: int = option(400, "episode length limit [steps]")
+    dt: float = option(0.1, "control period [s]")
+    separation: float = option(0.2, "minimum separation between entities [m]")
+    target_radius: float = option(0.05, "target radius [m]")
+    ground_radius: float = option(0.1, "ground robot radius [m]")
+    ground_speed: float = option(0.3, "ground robot speed limit [m/s]")
+    drone_speed: float = option(2.0, "quadrotor speed limit [m/s]")
+    """The paper gives no speeds. At 2 m/s the drone has seen the last target ~15 steps into an
+    episode whose optimal tour takes ~90, so the comparison measures target selection, the regime
+    of the paper's "all informed methods cluster near the optimum". At 0.6 m/s (the earlier default)
+    the last sighting came at step ~64 and no selector, not even the privileged seen-oracle, got
+    within 5 % of the TSP optimum: it measured the drone (results/README.md)."""
+    drone_radius: float = option(0.5, "quadrotor sensing radius [m]")
+    grid: int = option(10, "grid cells per side G")
+    lidar_rays: int = option(12, "LiDAR rays")
+    lidar_range: float = option(0.3, "LiDAR range [m]")
+    obstacle_radius: float = option(0.1, "obstacle radius [m]")
+    sensor_noise: float = option(0.01, "std of the quadrotor's position and target sightings [m]")
+    ground_noise: float = option(0.01, "std of the ground robot's position sensor [m]")
+    grid_flip: float = option(0.0, "probability that the grid sensor misreads a seen cell")
+    shaping: float = option(0.0, "weight of the TSP potential shaping (0: off)")
+
+    def check(self) -> None:
+        """Raise ``ValueError`` naming any impossible option."""
+        problems = []
+        if self.targets < 1:
+            problems.append(f"--targets must be >= 1, got {self.targets}")
+        for name in ("obstacles", "shaping", "sensor_noise", "ground_noise", "grid_flip"):
+            if getattr(self, name) < 0:
+                problems.append(f"--{name.replace('_', '-')} must be >= 0, got {getattr(self, name)}")
+        for name in ("max_steps", "dt", "target_radius", "ground_radius", "ground_speed", "drone_speed",
+                     "drone_radius", "grid", "lidar_rays", "lidar_range", "obstacle_radius"):
+            if getattr(self, name) <= 0:
+                problems.append(f"--{name.replace('_', '-')} must be > 0, got {getattr(self, name)}")
+        if self.targets >= 1 and self.separation > 0:
+            from wtfg.tasks.search.layout import max_separated
+
+            bound = max_separated(2.0, self.separation) - 1  # the ground robot keeps the separation too
+            if self.targets > bound:
+                problems.append(f"--targets {self.targets} do not fit: at most {bound} targets (and the ground "
+                                f"robot) keep --separation {self.separation} m apart in the 2 m arena")
+        if self.grid_flip > 0.5:
+            problems.append(f"--grid-flip must be <= 0.5, got {self.grid_flip}")
+        if problems:
+            raise ValueError("invalid search options: " + "; ".join(problems))
+
+    @property
+    def collect_distance(self) -> float:
+        """A target is collected when the ground robot's centre comes this close (they touch)."""
+        return self.ground_radius + self.target_radius
+
+
+@dataclass(frozen=True)
+class GraphConfig:
+    """Parameters of the search graph (each one a ``wtfg run search`` option)."""
+
+    approach_distance: float = option(0.0, "d*, the fixed distance to a target the goals ask for [m]")
+    goal_eps: float = option(0.05, "smoothing of the fixed-distance cost [m]")
+    seen_std: float = option(0.1, "a target's goal turns available once its drone-side std is below this [m]")
+    lidar_std: float = option(0.05, "std of a LiDAR fix of a target (12 rays: 30 degree bins) [m]")
+    clearance: float = option(0.25, "keep-clear distance from an obstacle's centre [m]")
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    """Gains of the analytical policies (each one a ``wtfg run search`` option)."""
+
+    drone_gain: float = option(2000.0, "gain w on the quadrotor's gradient [m/s per unit gradient]")
+    ground_gain: float = option(50.0, "gain w on the ground robot's gradient")
+    clearance_gain: float = option(50.0, "gain on the obstacles' keep-clear gradients")

@@ -1,0 +1,7 @@
+"""``python -m wtfg``: the ``wtfg`` command line."""
+
+import sys
+
+from wtfg.cli import main
+
+sys.exit(main())

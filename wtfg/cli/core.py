@@ -1,0 +1,89 @@
+"""The core's own commands: ``wtfg demo``, ``wtfg replay``, ``wtfg figures``."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from wtfg.cli.options import add_config_arguments, config_from_args
+
+
+def _demo(args) -> int:
+    from wtfg.tasks.demo.point_robot import DemoConfig, run_demo
+
+    config = config_from_args(DemoConfig, args)
+    s = run_demo(config, Path(args.out), progress=not args.quiet)
+    reached = f"reached at step {s.reached_at}" if s.reached_at is not None else "NOT reached"
+    print(f"wtfg demo: point robot → target, {s.steps} steps at {1 / config.dt:.0f} Hz, target {reached}")
+    print(f"  final distance robot–target (true): {s.final_distance:.4f} m")
+    print(f"  final error of the target estimate:  {s.target_error:.4f} m")
+    print(f"  final error of the robot estimate:   {s.robot_error:.4f} m")
+    print(f"  control steps/s (median step, GTSAM + gradient paths + rule): {s.steps_per_second:.0f}")
+    print(f"  log:  {s.log}  (MCAP, opens in Foxglove; `wtfg replay {s.log}` re-runs its estimation)")
+    print(f"  plot: {s.plot}")
+    return 0 if s.reached_at is not None else 1
+
+
+def add_demo(sub) -> None:
+    from wtfg.tasks.demo.point_robot import DemoConfig
+
+    demo = sub.add_parser(
+        "demo", help="run a small self-contained AICON graph (point robot reaches a target)",
+        description="A 2-D point robot with a noisy position sensor reaches a target it sees through a noisy "
+        "range-bearing sensor, driven by AICON's steepest gradient path. Writes an MCAP log and a PNG plot. "
+        "(The same world is the task `demo` of `wtfg run/eval/train`.)",
+    )
+    add_config_arguments(demo, DemoConfig)
+    demo.add_argument("--out", default="runs/demo", help="output folder (default: %(default)s)")
+    demo.add_argument("--quiet", action="store_true", help="no progress bar")
+    demo.set_defaults(func=_demo)
+
+
+def _replay(args) -> int:
+    from wtfg.replay import replay_log
+
+    r = replay_log(args.log, progress=not args.quiet)
+    print(f"wtfg replay: {r.log}, {r.steps} steps re-estimated from the logged sensors and actions")
+    width = max(map(len, r.mean_diff), default=9)
+    print(f"  {'estimator':<{width}}  max |Δ mean|   max |Δ cov|")
+    for n in r.mean_diff:
+        print(f"  {n:<{width}}  {r.mean_diff[n]:.3e}     {r.cov_diff[n]:.3e}")
+    ok = r.max_mean_diff <= args.tolerance and r.max_cov_diff <= args.tolerance
+    print(f"  {'identical' if ok else 'DIFFERENT'} within tolerance {args.tolerance:g}")
+    return 0 if ok else 1
+
+
+def add_replay(sub) -> None:
+    replay = sub.add_parser(
+        "replay", help="re-run estimation from a run log and report the difference to the logged beliefs",
+        description="Feeds the sensor and action topics of an MCAP run log back into the graph of the task the "
+        "log names and compares the re-estimated beliefs with the logged ones.",
+    )
+    replay.add_argument("log", help="an MCAP run log written by wtfg")
+    replay.add_argument("--tolerance", type=float, default=1e-9,
+                        help="largest accepted difference (default: %(default)s)")
+    replay.add_argument("--quiet", action="store_true", help="no progress bar")
+    replay.set_defaults(func=_replay)
+
+
+def _figures(args) -> int:
+    from wtfg.figures import draw_figures
+
+    try:
+        made = draw_figures(args.dir, args.out)
+    except (FileNotFoundError, ValueError) as err:
+        print(f"wtfg figures: {err}", file=sys.stderr)
+        return 2
+    print(f"wtfg figures: {len(made['figures'])} files; results page {made['page']}")
+    return 0
+
+
+def add_figures(sub) -> None:
+    fig = sub.add_parser(
+        "figures", help="draw the result panels (performance, training, generalisation, OOD) and a results page",
+        description="Reads the tables `wtfg eval` wrote (and any training curve.csv) under DIR; writes PNG and PDF "
+        "panels and results.md.",
+    )
+    fig.add_argument("dir", help="a folder written by `wtfg eval` (or a parent of several)")
+    fig.add_argument("--out", default=None, help="where to write (default: DIR/figures)")
+    fig.set_defaults(func=_figures)
