@@ -1,4 +1,4 @@
-"""The handover environment: two opposed Pandas in robosuite 1.5.2, box obstacles, a Gymnasium API.
+"""The handover environment: two opposed Pandas in robosuite 1.5.2, box obstacles, a ``gymnasium.Env``.
 
 :class:`HandoverEnv` wraps a subclass of robosuite's ``TwoArmHandover`` whose model is rebuilt at every
 reset from a :class:`~wtfg.tasks.handover.conditions.Scenario` (boxes, object, base yaws; see
@@ -6,9 +6,9 @@ reset from a :class:`~wtfg.tasks.handover.conditions.Scenario` (boxes, object, b
 end-effector displacement commands and a binary ``GRIP`` gripper, at 20 Hz, for at most 500 steps.
 
 Action ``(8,)`` in ``[-1, 1]``: giver ``(dx, dy, dz, grip)`` then receiver ``(dx, dy, dz, grip)``;
-a unit displacement asks for 5 cm, ``grip > 0`` closes. Observation: a dict (see
-:meth:`HandoverEnv.observation_space`). Reward: 1 on the success step, else 0 (a sparse flag; the
-policies here need no reward). Termination: success; truncation: the 500-step horizon.
+a unit displacement asks for 5 cm, ``grip > 0`` closes. Observation: a dict of float64 arrays and
+int8 flags (see :attr:`HandoverEnv.observation_space`). Reward: 1 on the success step, else 0 (a
+sparse flag; the policies here need no reward). Termination: success; truncation: the 500-step horizon.
 
 Success (:meth:`HandoverEnv.success`) is robosuite's ``TwoArmHandover`` check generalised to every
 object type: the receiver's fingers touch the object (for the hammer: its handle, as robosuite
@@ -23,8 +23,10 @@ picks on Linux; on the headless development machine EGL works and OSMesa does no
 
 from __future__ import annotations
 
+import operator
 from dataclasses import dataclass
 
+import gymnasium as gym
 import numpy as np
 from wtfg.tasks.handover.conditions import Scenario, sample_scenario
 from wtfg.tasks.handover.layout import (
@@ -177,21 +179,26 @@ def _select_offscreen_gl() -> None:
             f"MUJOCO_GL={os.environ.get('MUJOCO_GL')!r}: set MUJOCO_GL=egl in the environment before starting Python")
 
 
-class HandoverEnv:
-    """Gymnasium environment of the bimanual handover (``gymnasium.Env`` interface).
+class HandoverEnv(gym.Env):
+    """Gymnasium environment of the bimanual handover.
 
     Args:
         config: :class:`EnvConfig`.
 
-    ``reset(seed=s)`` draws the episode's scenario from ``config.condition`` with generator seed
-    ``s`` (or takes ``options={"scenario": Scenario}``) and rebuilds the robosuite model.
+    ``reset(seed=s)`` seeds :attr:`np_random` with ``s`` (``super().reset``), draws the episode's
+    scenario from ``config.condition`` with it (the same draws as ``np.random.default_rng(s)``) and
+    rebuilds the robosuite model; ``reset()`` draws the next scenario of the stream (the first one
+    from fresh entropy), and ``options={"scenario": Scenario}`` takes the given one.
+
+    Spaces: ``action_space`` ``Box(-1, 1, (8,), float64)`` (an action outside is clipped);
+    ``observation_space`` a ``Dict`` of float64 ``Box`` entries and the int8 ``MultiBinary`` flags
+    ``obstacle_mask`` and ``grasping``. ``render_mode`` is ``"rgb_array"`` with
+    ``config.render_offscreen``, else ``None``.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": CONTROL_HZ}
 
     def __init__(self, config: EnvConfig | None = None):
-        import gymnasium as gym
-
         config = config or EnvConfig()
         if not 1 <= config.obstacles <= MAX_OBSTACLES:
             raise ValueError(f"--obstacles must be 1..{MAX_OBSTACLES}, got {config.obstacles}")
@@ -201,6 +208,7 @@ class HandoverEnv:
         self.config = config
         if config.render_offscreen:
             _select_offscreen_gl()
+        self.render_mode = "rgb_array" if config.render_offscreen else None
         box = gym.spaces.Box
         inf = np.inf
         self.action_space = box(-1.0, 1.0, (8,), np.float64)
@@ -230,11 +238,12 @@ class HandoverEnv:
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         """Start an episode. Returns ``(observation, info)``; ``info["scenario"]`` is the :class:`Scenario`."""
+        # Gymnasium's seeding takes Python ints only; a NumPy integer seed draws the same generator.
+        super().reset(seed=None if seed is None else operator.index(seed))
         options = options or {}
         scenario = options.get("scenario")
         if scenario is None:
-            rng = np.random.default_rng(seed)
-            scenario = sample_scenario(rng, self.config.condition, self.config.obstacles)
+            scenario = sample_scenario(self.np_random, self.config.condition, self.config.obstacles)
         self.scenario = scenario
         if self.suite is None:
             self._build(scenario)
