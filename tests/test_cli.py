@@ -28,13 +28,13 @@ def test_demo_reaches_the_target_and_replay_reproduces_it(tmp_path, capsys):
     assert "identical within tolerance" in out and "120 steps" in out
 
 
-def test_replay_of_a_log_without_graph_metadata_fails_clearly(tmp_path):
+def test_replay_of_a_log_without_task_metadata_fails_clearly(tmp_path):
     from wtfg.runlog import RunLogWriter
 
     path = tmp_path / "bare.mcap"
     with RunLogWriter(path) as w:
         w.write("/sensors/x", 0, {"value": [1.0]})
-    with pytest.raises(ValueError, match="does not say which graph"):
+    with pytest.raises(ValueError, match="does not say which task recorded it"):
         main(["replay", str(path), "--quiet"])
 
 

@@ -8,7 +8,8 @@ import pytest
 
 import wtfg
 
-MODULES = sorted(m.name for m in pkgutil.iter_modules(wtfg.__path__, "wtfg.") if not m.ispkg)
+MODULES = sorted(m.name for m in pkgutil.iter_modules(wtfg.__path__, "wtfg.") if not m.ispkg
+                 and m.name != "wtfg.__main__")  # importing it runs the command line
 
 
 @pytest.mark.parametrize("name", MODULES)

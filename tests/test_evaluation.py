@@ -6,19 +6,46 @@ import json
 
 import pytest
 
-from wtfg.evaluation import EpisodeSpec, Sweep, TaskEvaluation, evaluate, plan, read_rows, summarize, task_evaluation
+from wtfg.evaluation import EpisodeSpec, Sweep, evaluate, plan, read_rows, summarize
+from wtfg.task import Task, get_task
+from wtfg.tasks.demo.task import TASK as DEMO
+from wtfg.tasks.demo.task import DemoEpisodes
 
-CALLS: list[EpisodeSpec] = []
-
-
-def _count_episode(spec: EpisodeSpec) -> dict:
-    CALLS.append(spec)
-    score = float(spec.env_seed % 7) + (1.0 if spec.method == "b" else 0.0)
-    return {"score": score, "value_seen": float(spec.value or 0)}
+CALLS: list[int] = []
 
 
-COUNTING = TaskEvaluation("counting", ("a", "b"), _count_episode, "score",
-                          sweeps=(Sweep("size", (1, 2, 3), training=(1, 2)),))
+class _Scored(DemoEpisodes):
+    """A one-step demo episode whose metrics come from ``score(env_seed, method, sweep value)``."""
+
+    horizon = 1
+    score = None
+
+    def policy(self, name, checkpoint=None):
+        self.method = name
+        return super().policy("aicon")
+
+    def graph(self, seed):
+        self.seed = seed
+        CALLS.append(seed)
+        return super().graph(seed)
+
+    def metrics(self, rollout):
+        return type(self).score(self.seed, self.method, self.configs.get("sweep"))
+
+
+def _task(name, methods, score, sweeps=()) -> Task:
+    """A task on the demo's world whose episodes score by ``score(env_seed, method, value)``."""
+    episodes = type(f"{name}Episodes", (_Scored,), {"score": staticmethod(score)})
+    return Task(name=name, summary="a test task", configs=DEMO.configs, episodes=episodes, policies=methods,
+                metric="score", sweeps=sweeps, condition=lambda configs, c, v: {**configs, "sweep": v})
+
+
+def _count(env_seed, method, value):
+    return {"score": float(env_seed % 7) + (1.0 if method == "b" else 0.0),
+            "value_seen": float(value if isinstance(value, (int, float)) else 0)}
+
+
+COUNTING = _task("counting", ("a", "b"), _count, sweeps=(Sweep("size", (1, 2, 3), training=(1, 2)),))
 
 
 def test_every_method_and_condition_meets_the_same_episodes():
@@ -31,8 +58,8 @@ def test_every_method_and_condition_meets_the_same_episodes():
     assert len(set(next(iter(seeds_by.values())))) == 6  # distinct episodes within a method
     with pytest.raises(ValueError, match="no method c"):
         plan(COUNTING, ("a", "c"), 1, 1)
-    with pytest.raises(ValueError, match="no evaluation for task"):
-        task_evaluation("nonsense")
+    with pytest.raises(ValueError, match="no task 'nonsense'; the registered tasks are"):
+        get_task("nonsense")
 
 
 def test_sweeps_can_run_fewer_methods_and_episodes_than_the_main_grid():
@@ -49,8 +76,7 @@ def test_sweeps_can_run_fewer_methods_and_episodes_than_the_main_grid():
         plan(COUNTING, ("a",), 1, 1, sweep_episodes=0)
 
 
-TWO_SWEEPS = TaskEvaluation("two", ("a", "b"), _count_episode, "score",
-                            sweeps=(Sweep("size", (1, 2, 3)), Sweep("ood", ("wet", "dark"), "ood")))
+TWO_SWEEPS = _task("two", ("a", "b"), _count, sweeps=(Sweep("size", (1, 2, 3)), Sweep("ood", ("wet", "dark"), "ood")))
 
 
 def test_one_sweep_or_some_of_its_values_can_run_alone():
@@ -75,7 +101,7 @@ def test_cli_eval_runs_a_single_sweep_value(tmp_path, capsys):
     out = tmp_path / "one"
     assert main(["eval", "demo", "--quick", "--sweep", "ood=wrench", "--out", str(out), "--quiet"]) == 2
     assert "no sweep 'ood'" in capsys.readouterr().err
-    sweep = task_evaluation("demo").sweeps[0]
+    sweep = get_task("demo").sweeps[0]
     value = f"{float(sweep.values[-1]):g}" if not isinstance(sweep.values[-1], str) else sweep.values[-1]
     assert main(["eval", "demo", "--seeds", "1", "--episodes", "1", "--sweep", f"{sweep.condition}={value}",
                  "--sweeps-only", "--out", str(out), "--quiet", "--workers", "1"]) == 0
@@ -117,7 +143,7 @@ def test_evaluation_episodes_never_replay_a_training_seed(tmp_path):
 
 
 def test_the_process_pool_and_ray_give_the_same_table(tmp_path):
-    demo = task_evaluation("demo")
+    demo = get_task("demo")
     kw = dict(seeds=2, episodes=1, values=1, workers=2)
     serial = evaluate(demo, ("aicon",), out=tmp_path / "s", backend="serial", **kw)
     pool = evaluate(demo, ("aicon",), out=tmp_path / "p", backend="process", **kw)
@@ -142,13 +168,9 @@ def test_summary_gives_the_t_interval_over_per_seed_means():
 
 
 def test_nan_metrics_are_refused(tmp_path):
-    bad = TaskEvaluation("bad", ("a",), _nan_episode, "score")
+    bad = _task("bad", ("a",), lambda seed, method, value: {"score": float("nan")})
     with pytest.raises(ValueError, match="not finite"):
         evaluate(bad, seeds=1, episodes=1, out=tmp_path, backend="serial")
-
-
-def _nan_episode(spec):
-    return {"score": float("nan")}
 
 
 def test_cli_eval_and_figures_write_tables_panels_and_a_page(tmp_path):
@@ -173,16 +195,15 @@ def test_cli_eval_and_figures_write_tables_panels_and_a_page(tmp_path):
 def test_named_conditions_get_grouped_bars(tmp_path):
     from wtfg.figures import draw_figures
 
-    named = TaskEvaluation("named", ("a", "b"), _nan_free_episode, "score",
-                           sweeps=(Sweep("object", ("cylinder", "wrench"), "ood"),))
+    named = _task("named", ("a", "b"), _named_score, sweeps=(Sweep("object", ("cylinder", "wrench"), "ood"),))
     rows = evaluate(named, seeds=2, episodes=1, out=tmp_path, backend="serial")
     assert {r["value"] for r in rows} == {"", "cylinder", "wrench"}
     made = draw_figures(tmp_path)
     assert any(p.endswith("named_e_object.png") for p in made["figures"])
 
 
-def _nan_free_episode(spec):
-    return {"score": float(spec.env_seed % 5) + (0.5 if spec.value == "wrench" else 0.0)}
+def _named_score(env_seed, method, value):
+    return {"score": float(env_seed % 5) + (0.5 if value == "wrench" else 0.0)}
 
 
 def test_training_curves_get_one_panel_per_task(tmp_path):

@@ -61,13 +61,16 @@ class EpisodeSpec:
                 "" if self.value is None else _fmt(self.value))
 
 
-def run_spec(task: Task | str, spec: EpisodeSpec) -> dict[str, float]:
+def run_spec(task: Task | str, spec: EpisodeSpec, configs=None) -> dict[str, float]:
     """The metrics of one protocol episode: the task's episode runner (or its flat env for an end-to-end
-    baseline) under the configs of ``spec``'s condition, on ``spec.env_seed``."""
+    baseline) under the configs of ``spec``'s condition, on ``spec.env_seed``.
+
+    ``configs``: the base configuration the conditions vary (default: the task's defaults).
+    """
     from wtfg.episodes import play
 
     task = get_task(task)
-    with task.episodes(task.configs_for(spec.condition, spec.value)) as eps:
+    with task.episodes(task.configs_for(spec.condition, spec.value, configs)) as eps:
         if spec.method in task.end_to_end:
             from wtfg.learning import run_direct_episode
 
@@ -150,11 +153,11 @@ def _fmt(v) -> str:
     return v if isinstance(v, str) else f"{float(v):g}"
 
 
-def _run_one(task: Task | str, spec: EpisodeSpec) -> dict:
+def _run_one(task: Task | str, spec: EpisodeSpec, configs=None) -> dict:
     import torch
 
     torch.set_num_threads(1)  # one episode per core: intra-op threads would only contend
-    metrics = run_spec(task, spec)
+    metrics = run_spec(task, spec, configs)
     bad = [k for k, v in metrics.items() if isinstance(v, float) and not math.isfinite(v)]
     if bad:
         raise ValueError(f"{spec}: metric(s) {', '.join(bad)} are not finite")
@@ -164,8 +167,11 @@ def _run_one(task: Task | str, spec: EpisodeSpec) -> dict:
 def evaluate(task: Task | str, methods=None, *, seeds: int = 5, episodes: int = 100, out,
              sweeps: bool = True, values: int | None = None, sweep_methods=None, sweep_episodes: int | None = None,
              backend: str = "process", workers: int | None = None, progress: bool = False,
-             only_sweeps: dict | None = None, grid: bool = True) -> list[dict]:
-    """Run (or resume) the protocol into ``out``; returns the sorted table rows (see :func:`plan` for the grid)."""
+             only_sweeps: dict | None = None, grid: bool = True, configs=None) -> list[dict]:
+    """Run (or resume) the protocol into ``out``; returns the sorted table rows (see :func:`plan` for the grid).
+
+    ``configs``: the task's configuration the episodes play (default: its defaults); the sweeps vary it.
+    """
     from tqdm import tqdm
 
     task = get_task(task)
@@ -193,7 +199,7 @@ def evaluate(task: Task | str, methods=None, *, seeds: int = 5, episodes: int = 
     bar = tqdm(total=len(specs), initial=len(specs) - len(todo), desc=f"eval {task.name}", disable=not progress)
     t0 = time.perf_counter()
     with _Appender(log) as append:
-        for row in _execute(task, todo, backend, workers):
+        for row in _execute(task, todo, backend, workers, configs):
             append(row)
             bar.update()
     bar.close()
@@ -212,25 +218,26 @@ def evaluate(task: Task | str, methods=None, *, seeds: int = 5, episodes: int = 
         timing = meta["last_run"]
     meta_path.write_text(json.dumps(
         {"task": task.name, "metric": task.metric, "env_seeds": seeding, "sweeps": [asdict(s) for s in task.sweeps],
+         "configs": None if configs is None else {g: asdict(c) for g, c in configs.items()},
          "last_run": timing}, indent=2, default=list))
     return rows
 
 
-def _execute(task: Task, todo: list[EpisodeSpec], backend: str, workers: int):
+def _execute(task: Task, todo: list[EpisodeSpec], backend: str, workers: int, configs=None):
     from wtfg.task import tasks
 
     if tasks().get(task.name) is task:
         task = task.name  # workers find a registered task themselves: nothing to pickle
     if backend == "serial" or (backend == "process" and workers == 1):
         for s in todo:
-            yield _run_one(task, s)
+            yield _run_one(task, s, configs)
     elif backend == "process":
         from concurrent.futures import as_completed
 
         from wtfg.workers import process_pool
 
         with process_pool(workers) as pool:
-            futures = [pool.submit(_run_one, task, s) for s in todo]
+            futures = [pool.submit(_run_one, task, s, configs) for s in todo]
             for f in as_completed(futures):
                 yield f.result()
     elif backend == "ray":
@@ -242,7 +249,7 @@ def _execute(task: Task, todo: list[EpisodeSpec], backend: str, workers: int):
         if started:
             ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
         remote = ray.remote(_run_one)
-        pending = [remote.remote(task, s) for s in todo]
+        pending = [remote.remote(task, s, configs) for s in todo]
         try:
             while pending:
                 ready, pending = ray.wait(pending, num_returns=1)

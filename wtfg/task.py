@@ -113,6 +113,9 @@ class Task:
         models: the folder of the task's shipped trained models (``<method>.pt`` + ``.json``).
         replay_graph: ``(log metadata) → wtfg.Graph``: the graph a run log of this task was
             recorded with (``wtfg replay``).
+        smoke: group → ``{field: value}``: a small, fast configuration (few steps, few robots) for
+            smoke tests and notebooks (:meth:`smoke_configs`); the test suite runs every policy,
+            the demonstrations, every training method and the evaluation of every task on it.
     """
 
     name: str
@@ -133,6 +136,7 @@ class Task:
     estimate: Estimation | None = None
     models: Path | None = None
     replay_graph: Callable | None = None
+    smoke: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
 
     def __post_init__(self):
         if self.episodes is not None and not self.policies:
@@ -144,10 +148,21 @@ class Task:
             raise ValueError(f"task {self.name!r}: learned policies {unknown} are not among its policies")
         if self.demos is not None and self.demos.policy not in self.policies:
             raise ValueError(f"task {self.name!r}: its demonstrator {self.demos.policy!r} is not one of its policies")
+        for group, values in self.smoke.items():
+            if group not in self.configs:
+                raise ValueError(f"task {self.name!r}: smoke group {group!r} is not one of its configs")
+            names = {f.name for f in dataclasses.fields(self.configs[group])}
+            if set(values) - names:
+                raise ValueError(f"task {self.name!r}: smoke fields {sorted(set(values) - names)} are not fields of "
+                                 f"{self.configs[group].__name__}")
 
     def default_configs(self) -> dict[str, Any]:
         """One default instance of every config group."""
         return {group: cls() for group, cls in self.configs.items()}
+
+    def smoke_configs(self) -> dict[str, Any]:
+        """The defaults with :attr:`smoke`'s small values: a fast episode of this task."""
+        return {group: dataclasses.replace(cls(), **self.smoke.get(group, {})) for group, cls in self.configs.items()}
 
     def configs_for(self, condition: str = IN_DISTRIBUTION, value=None, configs: Mapping | None = None) -> dict:
         """The configs of one evaluation condition (``IN_DISTRIBUTION``: the defaults)."""

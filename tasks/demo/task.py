@@ -126,4 +126,5 @@ TASK = Task(
     training=_training,
     models=Path(__file__).parent / "models",
     replay_graph=_replay_graph,
+    smoke={"demo": {"steps": 40}},
 )

@@ -132,4 +132,5 @@ TASK = Task(
         "scale (1: the graph keeps its nominal noise). Writes consistency.json, .csv and .png to --out."),
     models=Path(__file__).parent / "models",
     replay_graph=_replay_graph,
+    smoke={"env": {"targets": 2, "max_steps": 25}},
 )
