@@ -5,11 +5,11 @@ from __future__ import annotations
 import json
 
 import pytest
-
-from wtfg.evaluation import EpisodeSpec, Sweep, evaluate, plan, read_rows, summarize
-from wtfg.task import Task, get_task
 from wtfg.tasks.demo.task import TASK as DEMO
 from wtfg.tasks.demo.task import DemoEpisodes
+
+from wtfg.evaluation import Sweep, evaluate, plan, read_rows, summarize
+from wtfg.task import Task, get_task
 
 CALLS: list[int] = []
 

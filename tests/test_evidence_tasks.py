@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 import torch
-from wtfg.evidence.tasks import search_dataset
+from wtfg.tasks.search.evidence import search_dataset
 
 from wtfg.cli import main
 
@@ -78,7 +78,7 @@ def _fake_pp_demos(path, episodes=2, steps=8, robots=3, seed=0):
 
 
 def test_pressure_plate_demos_become_target_choices(tmp_path):
-    from wtfg.evidence.tasks import pressure_plate_dataset
+    from wtfg.tasks.pressure_plate.evidence import pressure_plate_dataset
 
     d = _fake_pp_demos(tmp_path)
     data = pressure_plate_dataset(tmp_path)
@@ -97,7 +97,7 @@ def test_pressure_plate_demos_become_target_choices(tmp_path):
 
 
 def test_pressure_plate_raw_observation_holds_the_teammates_positions(tmp_path):
-    from wtfg.evidence.tasks import pressure_plate_raw
+    from wtfg.tasks.pressure_plate.evidence import pressure_plate_raw
 
     d = _fake_pp_demos(tmp_path, robots=3)
     raw = pressure_plate_raw(d)
@@ -112,7 +112,7 @@ def test_pressure_plate_raw_observation_holds_the_teammates_positions(tmp_path):
 
 
 def test_pressure_plate_reader_rejects_bad_recordings(tmp_path):
-    from wtfg.evidence.tasks import pressure_plate_dataset
+    from wtfg.tasks.pressure_plate.evidence import pressure_plate_dataset
 
     with pytest.raises(FileNotFoundError, match="wtfg demos pressure-plate"):
         pressure_plate_dataset(tmp_path / "missing")
@@ -153,7 +153,7 @@ def _fake_handover_demos(path, n=30, seed=0):
 
 
 def test_handover_demos_become_candidate_choices(tmp_path):
-    from wtfg.evidence.tasks import handover_dataset
+    from wtfg.tasks.handover.evidence import handover_dataset
 
     d = _fake_handover_demos(tmp_path)
     data = handover_dataset(tmp_path)
@@ -170,7 +170,7 @@ def test_handover_demos_become_candidate_choices(tmp_path):
 
 
 def test_handover_reader_rejects_bad_recordings(tmp_path):
-    from wtfg.evidence.tasks import handover_dataset
+    from wtfg.tasks.handover.evidence import handover_dataset
 
     with pytest.raises(FileNotFoundError, match="wtfg demos handover"):
         handover_dataset(tmp_path / "missing")
@@ -215,7 +215,7 @@ def test_cli_evidence_on_pressure_plate_and_handover(task, tmp_path, capsys):
 
 @pytest.mark.slow
 def test_pressure_plate_reader_on_a_recorded_episode(tmp_path):
-    from wtfg.evidence.tasks import pressure_plate_dataset
+    from wtfg.tasks.pressure_plate.evidence import pressure_plate_dataset
 
     assert main(["demos", "pressure-plate", "--episodes", "1", "--max-steps", "40", "--out", str(tmp_path),
                  "--quiet"]) == 0
@@ -230,9 +230,9 @@ def test_pressure_plate_reader_on_a_recorded_episode(tmp_path):
 @pytest.mark.slow
 def test_handover_reader_on_a_recorded_episode(tmp_path):
     pytest.importorskip("robosuite")
-    from wtfg.evidence.tasks import handover_dataset
+    from wtfg.tasks.handover.evidence import handover_dataset
 
-    assert main(["demos", "handover", "--episodes", "1", "--horizon", "30", "--no-log", "--plots", "0", "--out",
+    assert main(["demos", "handover", "--episodes", "1", "--horizon", "30", "--out",
                  str(tmp_path), "--quiet"]) == 0
     with np.load(tmp_path / "demos.npz") as z:
         label, feats = z["label"], z["features"]

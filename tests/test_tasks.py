@@ -96,7 +96,8 @@ def test_a_tiny_evaluation(name, tmp_path):
     from wtfg.evaluation import evaluate
 
     task = _task(name)
-    small = dataclasses.replace(task, sweeps=tuple(dataclasses.replace(s, values=s.values[:1]) for s in task.sweeps[:1]))
+    small = dataclasses.replace(task, sweeps=tuple(dataclasses.replace(s, values=s.values[:1])
+                                                   for s in task.sweeps[:1]))
     rows = evaluate(small, task.policies[:1], seeds=1, episodes=1, out=tmp_path, backend="serial",
                     configs=task.smoke_configs())
     assert len(rows) == 1 + len(small.sweeps)

@@ -3,7 +3,8 @@
 Everything comes from the task's :class:`wtfg.task.Task`: its methods (policies and shipped
 end-to-end baselines), its episodes (one :func:`run_spec` per :class:`EpisodeSpec`, on the
 task's one episode runner), its main metric, and its sweeps (the paper's Q3 generalisation
-beyond the training range and Q4 out-of-distribution conditions). :func:`evaluate` runs the grid methods × seeds × episodes × (in distribution + sweep values):
+beyond the training range and Q4 out-of-distribution conditions). :func:`evaluate` runs the grid
+methods × seeds × episodes × (in distribution + sweep values):
 
 * the episode's environment seed depends on (seed, episode) only, so every method and every
   condition meets the same episodes; it is ``ENV_SEED_BASE + 100 003·seed + episode``, far from

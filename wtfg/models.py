@@ -1,7 +1,8 @@
 """The trained task factors the project ships, and loading any ``model.pt`` that ``wtfg train`` wrote.
 
 Shipped models live in the folder their task declares (:attr:`wtfg.task.Task.models`; the built-in
-tasks' ``tasks/<task>/models/<method>.pt``, installed as package data); ``wtfg run TASK --policy rl`` uses them unless ``--checkpoint PATH`` names another.
+tasks' ``tasks/<task>/models/<method>.pt``, installed as package data); ``wtfg run TASK --policy rl``
+uses them unless ``--checkpoint PATH`` names another.
 """
 
 from __future__ import annotations

@@ -108,11 +108,14 @@ class Task:
             :meth:`Episodes.direct_env`).
         training: ``() → wtfg.learning.TaskTraining`` (``wtfg train``), or ``None``.
         demos: what ``wtfg demos`` records, or ``None``.
-        evidence: ``(data folder, max_rows) → wtfg.evidence.DecisionDataset`` (``wtfg evidence``), or ``None``.
+        evidence: ``(data folder, max_rows) →`` the evidence module's ``PolicyDataset``
+            (``wtfg evidence``), or ``None``.
         estimate: ``wtfg estimate NAME``, or ``None``.
         models: the folder of the task's shipped trained models (``<method>.pt`` + ``.json``).
         replay_graph: ``(log metadata) → wtfg.Graph``: the graph a run log of this task was
             recorded with (``wtfg replay``).
+        commands: ``(subparsers) → None``: adds the task's own top-level commands to ``wtfg`` (the
+            demo adds ``wtfg demo``), or ``None``.
         smoke: group → ``{field: value}``: a small, fast configuration (few steps, few robots) for
             smoke tests and notebooks (:meth:`smoke_configs`); the test suite runs every policy,
             the demonstrations, every training method and the evaluation of every task on it.
@@ -136,6 +139,7 @@ class Task:
     estimate: Estimation | None = None
     models: Path | None = None
     replay_graph: Callable | None = None
+    commands: Callable | None = None
     smoke: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
 
     def __post_init__(self):
@@ -260,7 +264,7 @@ class Episodes(ABC):
         """The metrics of an end-to-end episode from its flat env's final ``info``."""
         raise NotImplementedError(f"{type(self).__name__} has no end-to-end environment")
 
-    def close(self) -> None:
+    def close(self) -> None:  # noqa: B027  (a hook with a default, not an abstract method)
         """Release the simulator (default: nothing to release)."""
 
     def __enter__(self):

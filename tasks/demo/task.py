@@ -1,5 +1,7 @@
 """The point-robot demo as a :class:`wtfg.task.Task`: small, fast, and a check of the machinery.
 
+It adds the command ``wtfg demo`` (the set-up's main job: one logged, plotted run of AICON).
+
 Policies: AICON's steepest rule at the demo's gain (``aicon``) and at a third of it
 (``aicon-slow``). Metrics: ``success`` (the target reached within the step budget),
 ``efficiency`` (the fraction of the budget left when it was reached, 0 if never), ``steps``,
@@ -15,9 +17,9 @@ import dataclasses
 from pathlib import Path
 
 import numpy as np
+from wtfg.tasks.demo.point_robot import DemoConfig
 
 from wtfg.task import Episodes, Sweep, Task
-from wtfg.tasks.demo.point_robot import DemoConfig
 
 GAINS = {"aicon": 60.0, "aicon-slow": 20.0}
 STEPS = 200
@@ -79,6 +81,40 @@ class DemoEpisodes(Episodes):
         return {k: float(v) for k, v in info.items()}
 
 
+def _demo_command(args) -> int:
+    from wtfg.tasks.demo.point_robot import run_demo
+
+    from wtfg.cli.options import config_from_args
+
+
+    config = config_from_args(DemoConfig, args)
+    s = run_demo(config, Path(args.out), progress=not args.quiet)
+    reached = f"reached at step {s.reached_at}" if s.reached_at is not None else "NOT reached"
+    print(f"wtfg demo: point robot → target, {s.steps} steps at {1 / config.dt:.0f} Hz, target {reached}")
+    print(f"  final distance robot–target (true): {s.final_distance:.4f} m")
+    print(f"  final error of the target estimate:  {s.target_error:.4f} m")
+    print(f"  final error of the robot estimate:   {s.robot_error:.4f} m")
+    print(f"  control steps/s (median step, GTSAM + gradient paths + rule): {s.steps_per_second:.0f}")
+    print(f"  log:  {s.log}  (MCAP, opens in Foxglove; `wtfg replay {s.log}` re-runs its estimation)")
+    print(f"  plot: {s.plot}")
+    return 0 if s.reached_at is not None else 1
+
+
+def _add_demo_command(sub) -> None:
+    from wtfg.cli.options import add_config_arguments
+
+    demo = sub.add_parser(
+        "demo", help="run a small self-contained AICON graph (point robot reaches a target)",
+        description="A 2-D point robot with a noisy position sensor reaches a target it sees through a noisy "
+        "range-bearing sensor, driven by AICON's steepest gradient path. Writes an MCAP log and a PNG plot. "
+        "(The same world is the task `demo` of `wtfg run/eval/train`.)",
+    )
+    add_config_arguments(demo, DemoConfig)
+    demo.add_argument("--out", default="runs/demo", help="output folder (default: %(default)s)")
+    demo.add_argument("--quiet", action="store_true", help="no progress bar")
+    demo.set_defaults(func=_demo_command)
+
+
 def _condition(configs, condition, value):
     demo = configs["demo"]
     if condition == "sighting_every":
@@ -126,5 +162,6 @@ TASK = Task(
     training=_training,
     models=Path(__file__).parent / "models",
     replay_graph=_replay_graph,
+    commands=_add_demo_command,
     smoke={"demo": {"steps": 40}},
 )

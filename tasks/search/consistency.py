@@ -68,8 +68,9 @@ def sensor_noise(env: SearchConfig, names: SearchNames) -> dict[str, float]:
 def record_runs(out: str | Path, *, episodes: int = 3, seed: int = 0, policy: str = "aicon",
                 env: SearchConfig | None = None, progress: bool = False) -> list[Path]:
     """Run ``episodes`` seeded episodes (``wtfg run search``) and return their MCAP logs."""
-    from wtfg.episodes import run_episodes
     from wtfg.tasks.search.task import TASK
+
+    from wtfg.episodes import run_episodes
 
     configs = {**TASK.default_configs(), **({"env": env} if env is not None else {})}
     s = run_episodes(TASK, policy, configs, Path(out), episodes=episodes, seed=seed, log=True, plot=False,

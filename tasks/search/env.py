@@ -25,9 +25,8 @@ from pettingzoo import ParallelEnv
 from wtfg.tasks.planar.grid import GridSpec, grid_reading, occupancy_of
 from wtfg.tasks.planar.lidar import Lidar
 from wtfg.tasks.planar.world import Arena, PlanarWorld
-from wtfg.tasks.search.layout import place_points
-
 from wtfg.tasks.search.config import SearchConfig  # noqa: F401  (re-exported: the env's options)
+from wtfg.tasks.search.layout import place_points
 
 QUADROTOR, GROUND = "quadrotor", "ground_robot"
 
@@ -71,8 +70,32 @@ class SearchEnv(ParallelEnv):
     velocity, the ground robot's position, the occupancy grid it has charted (0.5 unexplored,
     0 free, 1 occupied), the grid of discovered, uncollected targets, and the sensor noise;
     the ground robot sees its position and velocity, the LiDAR distances and the hit target IDs
-    (index + 1, 0 for none). ``infos[agent]["measurements"]`` carries the raw sensor readings
-    the AICON graph's sensors take (see :class:`wtfg.tasks.search.driver.SearchDriver`).
+    (index + 1, 0 for none).
+
+    Infos: string keys, fixed-shape arrays (what ``torchrl``'s ``PettingZooWrapper`` stacks into
+    specs; the same keys at reset and at every step). They carry the raw sensor readings that the
+    AICON graph's sensors take, the variable sets as an ``(N, 2)`` array and its boolean ``(N,)``
+    ``_mask`` (rows where the mask is off are zero); ``M`` targets, ``K`` obstacles, ``G²`` cells:
+
+    * ``quadrotor``: ``drone_position`` ``(2,)``, ``grid_seen`` / ``grid_values`` ``(G²,)``,
+      ``sightings`` ``(M, 2)`` with ``sightings_mask`` (the targets in view), ``obstacle_sightings``
+      ``(K, 2)`` with ``obstacle_sightings_mask``;
+    * ``ground_robot``: ``ground_position`` ``(2,)``, ``lidar_targets`` ``(M, 2)`` with
+      ``lidar_targets_mask``, ``collected`` ``(M,)`` (0/1), ``collected_now`` ``(M,)`` bool (the
+      targets collected by this step; all ``False`` at reset).
+
+    :attr:`readings` holds the same readings with the variable sets as ``{index: offset}`` dicts
+    (what :class:`wtfg.tasks.search.driver.SearchDriver` feeds the graph).
+
+    Global state (:meth:`state`, :attr:`state_space`, for a centralised critic, e.g. MAPPO's): a
+    flat ``float32`` vector, in this order: the quadrotor's observation, the ground robot's
+    observation, the true target positions ``(M, 2)`` row by row, the collected and the discovered
+    flags ``(M,)`` each (0/1), the true obstacle positions ``(K, 2)``, and the elapsed fraction of
+    the episode ``steps / max_steps``. The two observations give the critic the team's joint
+    belief (the charted map, the discovered targets, the LiDAR), so it is at least as informed as
+    either actor; the privileged rest is what the return depends on but no robot sees (where the
+    undiscovered targets lie, which are done, the obstacles), and the time fraction makes the
+    truncation at ``max_steps`` predictable. Its length is :meth:`state_size`.
     """
 
     metadata = {"name": "wtfg_search_v0", "render_modes": []}
@@ -97,6 +120,7 @@ class SearchEnv(ParallelEnv):
             QUADROTOR: spaces.Box(-config.drone_speed, config.drone_speed, (2,), np.float64),
             GROUND: spaces.Box(-config.ground_speed, config.ground_speed, (2,), np.float64),
         }
+        self.state_space = spaces.Box(-np.inf, np.inf, (self.state_size(),), np.float32)
         self._rng = np.random.default_rng(0)
 
     def observation_space(self, agent: str):
@@ -106,6 +130,24 @@ class SearchEnv(ParallelEnv):
     def action_space(self, agent: str):
         """The agent's velocity box ``[-speed, speed]²`` [m/s]."""
         return self._act_spaces[agent]
+
+    def state_size(self) -> int:
+        """Length of :meth:`state`: both observations, ``4 M`` target entries, ``2 K`` obstacle entries, 1."""
+        c = self.config
+        obs = sum(self._obs_spaces[a].shape[0] for a in self.possible_agents)
+        return obs + 4 * c.targets + 2 * c.obstacles + 1
+
+    def state(self) -> np.ndarray:
+        """The global state (see the class docstring): a fresh ``float32`` ``(state_size(),)`` vector.
+
+        Defined from :meth:`reset` on, also once the episode is over (the final state).
+        """
+        if not hasattr(self, "world"):
+            raise RuntimeError("no state before the first reset()")
+        obs = self._all_observations()
+        s = np.concatenate([obs[QUADROTOR], obs[GROUND], self.layout.targets.ravel(), self.collected,
+                            self.discovered, self.layout.obstacles.ravel(), [self.steps / self.config.max_steps]])
+        return s.astype(np.float32)
 
     # -- episode ---------------------------------------------------------------------------
 
@@ -158,9 +200,7 @@ class SearchEnv(ParallelEnv):
             reward += c.shaping * (phi - self._potential)
             self._potential = phi
         truncated = not done and self.steps >= c.max_steps
-        obs, infos = self._observations(), self._infos()
-        for i in new:
-            infos[GROUND]["collected_now"] = infos[GROUND].get("collected_now", []) + [int(i)]
+        obs, infos = self._observations(), self._infos(new)
         rewards = {a: reward for a in self.agents}
         terms = {a: done for a in self.agents}
         truncs = {a: truncated for a in self.agents}
@@ -230,6 +270,10 @@ class SearchEnv(ParallelEnv):
         return -shortest_open_path(self.world.position(GROUND), todo)[1]
 
     def _observations(self) -> dict[str, np.ndarray]:
+        obs = self._all_observations()
+        return {a: obs[a] for a in self.agents}
+
+    def _all_observations(self) -> dict[str, np.ndarray]:
         c = self.config
         quad, ground = self.world.position(QUADROTOR), self.world.position(GROUND)
         target_grid = np.zeros(self.spec.cells)
@@ -237,14 +281,28 @@ class SearchEnv(ParallelEnv):
         target_grid[self.spec.index_of(self.layout.targets[live])] = 1.0
         q = np.concatenate([quad, self.world.velocity(QUADROTOR), ground, self.charted, target_grid, [c.sensor_noise]])
         g = np.concatenate([ground, self.world.velocity(GROUND), self.scan.distances, self.scan.hits + 1.0])
-        obs = {QUADROTOR: q.astype(np.float32), GROUND: g.astype(np.float32)}
-        return {a: obs[a] for a in self.agents}
+        return {QUADROTOR: q.astype(np.float32), GROUND: g.astype(np.float32)}
 
-    def _infos(self) -> dict[str, dict]:
-        r = self._readings
-        quad = {"measurements": {k: r[k] for k in ("drone_position", "grid_seen", "grid_values", "sightings",
-                                                   "obstacle_sightings")}}
-        ground = {"measurements": {k: r[k] for k in ("ground_position", "lidar_targets", "collected")}}
+    def _infos(self, collected_now=()) -> dict[str, dict[str, np.ndarray]]:
+        """Fresh fixed-shape arrays under string keys (see the class docstring); ``collected_now``: indices."""
+        r, c = self._readings, self.config
+
+        def masked(readings: dict, n: int) -> tuple[np.ndarray, np.ndarray]:
+            values, mask = np.zeros((n, 2)), np.zeros(n, dtype=bool)
+            for i, v in readings.items():
+                values[i], mask[i] = v, True
+            return values, mask
+
+        sightings, sightings_mask = masked(r["sightings"], c.targets)
+        obstacles, obstacles_mask = masked(r["obstacle_sightings"], c.obstacles)
+        lidar, lidar_mask = masked(r["lidar_targets"], c.targets)
+        now = np.zeros(c.targets, dtype=bool)
+        now[list(collected_now)] = True
+        quad = {"drone_position": r["drone_position"].copy(), "grid_seen": r["grid_seen"].copy(),
+                "grid_values": r["grid_values"].copy(), "sightings": sightings, "sightings_mask": sightings_mask,
+                "obstacle_sightings": obstacles, "obstacle_sightings_mask": obstacles_mask}
+        ground = {"ground_position": r["ground_position"].copy(), "lidar_targets": lidar,
+                  "lidar_targets_mask": lidar_mask, "collected": r["collected"].copy(), "collected_now": now}
         infos = {QUADROTOR: quad, GROUND: ground}
         return {a: infos[a] for a in self.agents}
 

@@ -12,10 +12,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
-
-from wtfg.task import Episodes
 from wtfg.tasks.search.config import GraphConfig, PolicyConfig, SearchConfig
 from wtfg.tasks.search.task import DEMO_FIELDS
+
+from wtfg.task import Episodes
+
 
 @dataclass
 class EpisodeTrace:

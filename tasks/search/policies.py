@@ -25,8 +25,6 @@ Obstacles' "keep clear" goals are added to the ground robot's command by every p
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 import torch
 from wtfg.tasks.planar.control import clip_norm
@@ -37,7 +35,6 @@ from wtfg.tasks.search.tsp import shortest_open_path
 from wtfg.drivers import Frame
 from wtfg.graph import StepResult
 from wtfg.rules import steepest, steepest_step
-
 
 
 class SearchPolicy:

@@ -13,8 +13,9 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
-from wtfg.task import Demonstrations, Estimation, Sweep, Task
 from wtfg.tasks.search.config import GraphConfig, PolicyConfig, SearchConfig
+
+from wtfg.task import Demonstrations, Estimation, Sweep, Task
 
 POLICIES = ("aicon", "max-grad", "tsp-planner", "tsp-optimum", "seen-oracle", "rl", "ld")
 END_TO_END = ("mlp", "rnn", "mamba", "transformer")
@@ -132,5 +133,5 @@ TASK = Task(
         "scale (1: the graph keeps its nominal noise). Writes consistency.json, .csv and .png to --out."),
     models=Path(__file__).parent / "models",
     replay_graph=_replay_graph,
-    smoke={"env": {"targets": 2, "max_steps": 25}},
+    smoke={"env": {"targets": 2, "max_steps": 40}},
 )

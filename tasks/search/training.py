@@ -22,7 +22,9 @@ weights, 12 PPO iterations of 800 team steps (about 10k steps, 3.5 min on one co
 
 from __future__ import annotations
 
+import gymnasium
 import numpy as np
+from gymnasium import spaces
 from wtfg.tasks.search.env import GROUND, QUADROTOR, SearchConfig, SearchEnv
 from wtfg.tasks.search.modulated import CONTEXT_FEATURES, PATH_FEATURES, ROBOT_FEATURES, SearchModulatorEnv, modulator
 
@@ -30,8 +32,18 @@ from wtfg.learning import TaskTraining
 from wtfg.ppo import CentralCritic, PPOConfig
 
 
-class SearchDirectEnv:
-    """Gymnasium-style single-agent view of the search env for the end-to-end baselines."""
+class SearchDirectEnv(gymnasium.Env):
+    """The search env as one ``gymnasium.Env`` for the end-to-end baselines.
+
+    Observation: both robots' flat observations concatenated (quadrotor first), a ``float32`` box
+    of :attr:`observation_size` (the same for every target count). Action: both velocities in units
+    of each robot's speed, ``[-1, 1]⁴`` (quadrotor, then ground robot). Each reset draws the target
+    count from ``targets`` with :attr:`np_random` (seeded by ``reset(seed=s)``: the draw of
+    ``np.random.default_rng(s)``) and resets that count's :class:`SearchEnv` with ``s`` (unseeded:
+    with a seed drawn from :attr:`np_random`).
+    """
+
+    metadata = {"render_modes": []}
 
     def __init__(self, targets=(2, 3, 4, 5), env: SearchConfig | None = None):
         import dataclasses
@@ -39,16 +51,20 @@ class SearchDirectEnv:
         base = env or SearchConfig()
         self.targets = tuple(targets)
         self.envs = {m: SearchEnv(dataclasses.replace(base, targets=m)) for m in self.targets}
+        self.observation_space = spaces.Box(-np.inf, np.inf, (self.observation_size,), np.float32)
+        self.action_space = spaces.Box(-1.0, 1.0, (4,), np.float32)
 
     @property
     def observation_size(self) -> int:
         e = next(iter(self.envs.values()))
         return e.observation_space(QUADROTOR).shape[0] + e.observation_space(GROUND).shape[0]
 
-    def reset(self, seed=None):
-        m = self.targets[np.random.default_rng(seed).integers(len(self.targets))]
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        """Start an episode; returns ``(observation, {})``."""
+        super().reset(seed=seed)
+        m = self.targets[self.np_random.integers(len(self.targets))]
         self.env = self.envs[m]
-        obs, _ = self.env.reset(seed=seed)
+        obs, _ = self.env.reset(seed=seed if seed is not None else int(self.np_random.integers(2**63)))
         self.last = np.concatenate([obs[QUADROTOR], obs[GROUND]])
         self.collected_at, self.episode_return = np.full(m, -1), 0.0
         return self.last, {}
@@ -63,8 +79,7 @@ class SearchDirectEnv:
                                                             GROUND: a[2:] * c.ground_speed})
         if obs:
             self.last = np.concatenate([obs[QUADROTOR], obs[GROUND]])
-        for i in infos.get(GROUND, {}).get("collected_now", []):
-            self.collected_at[i] = self.env.steps
+        self.collected_at[infos[GROUND]["collected_now"]] = self.env.steps
         reward = float(rewards[GROUND])
         self.episode_return += reward
         term, trunc = bool(terms[GROUND]), bool(truncs[GROUND])

@@ -2,7 +2,8 @@
 
 The commands that take a task (``run``, ``demos``, ``train``, ``eval``, ``evidence``,
 ``estimate``) are generated from the registered :class:`wtfg.task.Task` s (:mod:`wtfg.cli.tasks`);
-``demo``, ``replay`` and ``figures`` are the core's own (:mod:`wtfg.cli.core`). Building the
+``replay`` and ``figures`` are the core's own (:mod:`wtfg.cli.core`); a task may add commands
+of its own (:attr:`wtfg.task.Task.commands`: the demo's ``wtfg demo``). Building the
 parser reads the task declarations only: no simulator is imported until a command runs.
 """
 
@@ -28,7 +29,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"wtfg {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    core.add_demo(sub)
+    from wtfg.task import tasks_with
+
+    for task in tasks_with("commands").values():  # a task's own commands (the demo's `wtfg demo`)
+        task.commands(sub)
     core.add_replay(sub)
     tasks.add_estimate(sub)
     tasks.add_run(sub)

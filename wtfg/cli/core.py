@@ -1,42 +1,8 @@
-"""The core's own commands: ``wtfg demo``, ``wtfg replay``, ``wtfg figures``."""
+"""The core's own commands: ``wtfg replay``, ``wtfg figures``."""
 
 from __future__ import annotations
 
 import sys
-from pathlib import Path
-
-from wtfg.cli.options import add_config_arguments, config_from_args
-
-
-def _demo(args) -> int:
-    from wtfg.tasks.demo.point_robot import DemoConfig, run_demo
-
-    config = config_from_args(DemoConfig, args)
-    s = run_demo(config, Path(args.out), progress=not args.quiet)
-    reached = f"reached at step {s.reached_at}" if s.reached_at is not None else "NOT reached"
-    print(f"wtfg demo: point robot → target, {s.steps} steps at {1 / config.dt:.0f} Hz, target {reached}")
-    print(f"  final distance robot–target (true): {s.final_distance:.4f} m")
-    print(f"  final error of the target estimate:  {s.target_error:.4f} m")
-    print(f"  final error of the robot estimate:   {s.robot_error:.4f} m")
-    print(f"  control steps/s (median step, GTSAM + gradient paths + rule): {s.steps_per_second:.0f}")
-    print(f"  log:  {s.log}  (MCAP, opens in Foxglove; `wtfg replay {s.log}` re-runs its estimation)")
-    print(f"  plot: {s.plot}")
-    return 0 if s.reached_at is not None else 1
-
-
-def add_demo(sub) -> None:
-    from wtfg.tasks.demo.point_robot import DemoConfig
-
-    demo = sub.add_parser(
-        "demo", help="run a small self-contained AICON graph (point robot reaches a target)",
-        description="A 2-D point robot with a noisy position sensor reaches a target it sees through a noisy "
-        "range-bearing sensor, driven by AICON's steepest gradient path. Writes an MCAP log and a PNG plot. "
-        "(The same world is the task `demo` of `wtfg run/eval/train`.)",
-    )
-    add_config_arguments(demo, DemoConfig)
-    demo.add_argument("--out", default="runs/demo", help="output folder (default: %(default)s)")
-    demo.add_argument("--quiet", action="store_true", help="no progress bar")
-    demo.set_defaults(func=_demo)
 
 
 def _replay(args) -> int:

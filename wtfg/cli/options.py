@@ -38,7 +38,8 @@ def add_config_arguments(parser: argparse.ArgumentParser, config_cls, choices: d
 
 def config_from_args(config_cls, args: argparse.Namespace):
     """The config whose fields the parsed ``args`` hold (fields the command left out keep their defaults)."""
-    return config_cls(**{f.name: getattr(args, f.name) for f in dataclasses.fields(config_cls) if hasattr(args, f.name)})
+    return config_cls(**{f.name: getattr(args, f.name) for f in dataclasses.fields(config_cls)
+                         if hasattr(args, f.name)})
 
 
 def add_config_groups(parser: argparse.ArgumentParser, configs: Mapping[str, type], skip: Iterable[str] = ()) -> None:

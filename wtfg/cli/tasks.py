@@ -303,6 +303,7 @@ def add_estimate(sub) -> None:
     for name, task in tasks_with("estimate").items():
         p = per_task.add_parser(name, help=task.estimate.help, description=task.estimate.description)
         task.estimate.add_arguments(p)
-        p.add_argument("--out", default=task.estimate.out or f"runs/{name}_estimate", help="output folder (default: %(default)s)")
+        p.add_argument("--out", default=task.estimate.out or f"runs/{name}_estimate",
+                       help="output folder (default: %(default)s)")
         p.add_argument("--quiet", action="store_true", help="no progress bar")
         p.set_defaults(func=_estimate)
