@@ -175,7 +175,7 @@ def test_rewards_collection_termination_and_truncation():
         obs, rew, term, trunc, info = env.step({GROUND: 0.3 * d / np.linalg.norm(d), QUADROTOR: np.zeros(2)})
         total += rew[GROUND]
         assert rew[GROUND] == rew[QUADROTOR]
-        if "collected_now" in info[GROUND]:
+        if info[GROUND]["collected_now"].any():
             events.append((env.steps, rew[GROUND]))
         if term[GROUND]:
             break
