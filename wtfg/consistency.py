@@ -14,9 +14,8 @@ The time average of ``N`` such terms of ``d_k`` degrees of freedom each is ``χ�
 the terms are independent, which gives the two-sided acceptance interval of
 :func:`chi_square_check`. The innovations of a consistent filter are white, so the NIS interval
 holds. Successive estimation errors are correlated, so the time-averaged NEES spreads wider than
-that interval (on the constant-velocity model with position fixes of ``tests/test_consistency.py``,
-a consistent filter's time-averaged NEES over 6 runs of 100 steps fell inside it in only 39–53 %
-of 300 seeds). The NEES check that holds is the Monte-Carlo one: at each step, the NEES
+that interval (``tests/test_consistency.py`` shows it on a consistent constant-velocity filter).
+The NEES check that holds is the Monte-Carlo one: at each step, the NEES
 averaged over ``R`` independent runs is ``χ²(R d) / R``; :func:`run_averaged_nees` gives the
 fraction of steps where it lies inside its 95 % bounds.
 

@@ -23,11 +23,9 @@ class SearchConfig:
     ground_radius: float = option(0.1, "ground robot radius [m]")
     ground_speed: float = option(0.3, "ground robot speed limit [m/s]")
     drone_speed: float = option(2.0, "quadrotor speed limit [m/s]")
-    """The paper gives no speeds. At 2 m/s the drone has seen the last target ~15 steps into an
-    episode whose optimal tour takes ~90, so the comparison measures target selection, the regime
-    of the paper's "all informed methods cluster near the optimum". At 0.6 m/s (the earlier default)
-    the last sighting came at step ~64 and no selector, not even the privileged seen-oracle, got
-    within 5 % of the TSP optimum: it measured the drone (results/README.md)."""
+    """The paper gives no speeds. Fast enough that the drone sees every target early in an episode,
+    so the comparison measures target selection rather than the drone's discovery time (the
+    measured sensitivity to this speed is in results/README.md)."""
     drone_radius: float = option(0.5, "quadrotor sensing radius [m]")
     grid: int = option(10, "grid cells per side G")
     lidar_rays: int = option(12, "LiDAR rays")

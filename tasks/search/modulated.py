@@ -38,15 +38,14 @@ from wtfg.rules import steepest_step
 ROBOT_FEATURES, CONTEXT_FEATURES, PATH_FEATURES = 5, 5, 4
 WARMUP = 5
 GRADIENT_CLIP = 100.0
-"""Bound on the scaled gradient features. A target goal's gradient is 5–15 here (0.03–0.08 raw
-into the velocity, times ``κ_base / speed``). The earlier bound, 10, flattened the largest ones
-to one norm, so the steepest-path prior could not tell them apart: the untrained selector was
-not AICON's (0.693 against 0.702 on seeds 100–119, drone at 0.6 m/s). At 100 it is (torch seed
-0: 0.754 against AICON's 0.755, drone at 2 m/s)."""
+"""Bound on the scaled gradient features (``∇ · κ_base / speed``). It must lie above the target
+goals' scaled gradients, so that the steepest-path prior can still rank them: a tighter bound
+flattens the largest to one norm and the untrained selector stops making AICON's choice
+(measured in results/README.md)."""
 STEEPEST_PRIOR = 5.0
 """``β0`` of the selector's steepest-path prior (:class:`wtfg.modulator.SelectorGainHead`): a
-gradient twice another's gets ``5 log 2 ≈ 3.5`` more logit; the target goals' norms differ by
-10–100 % (0.03–0.08), so the untrained selector makes AICON's choice (:data:`GRADIENT_CLIP`)."""
+gradient twice another's gets ``5 log 2 ≈ 3.5`` more logit, enough for the untrained selector to
+make AICON's choice between target goals of clearly different norms (:data:`GRADIENT_CLIP`)."""
 
 
 def modulator(kappa_base: float = PolicyConfig().ground_gain, steepest_prior: float | None = STEEPEST_PRIOR

@@ -71,9 +71,8 @@ class SearchPolicy:
     def explore(self, result: StepResult) -> torch.Tensor:
         """The quadrotor's command: ``-w ∇^{p*}`` of the map goal's steepest available path into its action.
 
-        AICON's law for the quadrotor without the target goals' paths. (Following the sum of the map
-        goal's paths instead explores more slowly: max-grad 0.680 against 0.686 efficiency on seeds
-        100–119.)
+        AICON's law for the quadrotor without the target goals' paths (following the sum of the map
+        goal's paths instead explored more slowly; see results/README.md).
         """
         paths = result.paths.for_action(self.names.drone_action)
         return -steepest_step(paths, self.config.drone_gain, goal=self.names.map_goal)

@@ -1,20 +1,16 @@
-"""The search task for ``wtfg train search`` (registered in :data:`wtfg.learning.TRAINABLE`).
+"""The search task's training (``wtfg train search``; :attr:`wtfg.tasks.search.task.TASK`'s ``training``).
 
 The search modulator carries the steepest-path prior (:data:`~wtfg.tasks.search.modulated.STEEPEST_PRIOR`):
-its selector's logits add ``β log ‖∇^p‖``, so before any learning it follows AICON's choice
-(torch seed 0: 0.754 efficiency on seeds 100–119, AICON 0.755, with the drone at 2 m/s), and
+its selector's logits add ``β log ‖∇^p‖``, so before any learning it follows AICON's choice, and
 training changes the choice where that pays. Both task factors train on
 :class:`~wtfg.tasks.search.modulated.SearchModulatorEnv` (2–5 targets per episode) from fresh
-weights, 12 PPO iterations of 800 team steps (about 10k steps, 3.5 min on one core):
+weights, 12 PPO iterations of 800 team steps (about 10k steps):
 
-* ``rl``: PPO on the env's reward, the paper's RL: 0.758 on seeds 100–119;
+* ``rl``: PPO on the env's reward, the paper's RL;
 * ``ld``: the same PPO with the TSP expert's bonus added to the reward
   (:class:`wtfg.supervised.ExpertBonus`, ``bonus`` per step the ground robot's choice agrees
-  with the expert's), the paper's LD: 0.753. DAgger on the same expert (8 rounds, 32 episodes;
-  :func:`wtfg.dagger.train_dagger`, the pressure plate's LD) reached 0.698–0.746 over nine
-  runs (more rounds, fewer epochs, a step-wise replanning expert, a memory of the last choice):
-  imitation misses the expert's switch when a new target is sighted, and each miss
-  costs a detour;
+  with the expert's), the paper's LD (DAgger on the same expert, :func:`wtfg.dagger.train_dagger`,
+  did worse: results/README.md);
 * end-to-end baselines: :class:`SearchDirectEnv`, both robots' flat observations concatenated
   (the charted and target grids, positions, velocities, LiDAR, sensor noise) in, both
   velocities out (a 4-vector in units of each robot's speed), the env's own rewards.
