@@ -47,8 +47,8 @@ def main(argv=None) -> int:
     env = HandoverEnv(EnvConfig(obstacles=args.obstacles))
     driver = HandoverDriver(env)
     expert = ExpertPolicy(driver)
-    driver.on_reset = expert.reset
     frame = driver.reset(0)
+    expert.reset(frame)
     build_env = time.perf_counter() - t0
     t0 = time.perf_counter()
     graph = build_graph().build()
@@ -72,6 +72,7 @@ def main(argv=None) -> int:
         times["sensors"].append(time.perf_counter() - t - times["env step"][-1])
         if driver.done:
             frame = driver.reset(1)
+            expert.reset(frame)
     env.close()
     print(f"handover benchmark: {args.steps} control steps, {args.obstacles} obstacle(s); torch threads 1; "
           "shared 2-core machine")

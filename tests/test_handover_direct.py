@@ -110,15 +110,16 @@ def test_train_and_run_an_end_to_end_baseline(handover_env, tmp_path):
 
 
 def test_shipped_baselines_are_offered_to_the_evaluation():
-    from wtfg.tasks.handover.evaluation import EVALUATION, SHIPPED
+    from wtfg.tasks.handover.task import TASK
 
     from wtfg.end_to_end import KINDS
     from wtfg.models import load_direct
 
-    assert set(SHIPPED) == set(KINDS), "a handover end-to-end model is not shipped"
-    for kind in SHIPPED:
-        assert kind in EVALUATION.methods
-        policy = load_direct("handover", kind)
+    shipped = [m for m in TASK.end_to_end if TASK.shipped_model(m).is_file()]
+    assert set(shipped) == set(KINDS), "a handover end-to-end model is not shipped"
+    for kind in shipped:
+        assert kind in TASK.methods
+        policy = load_direct("handover", kind, TASK.shipped_model(kind))
         with torch.no_grad():
             mean = policy.distribution(torch.zeros(1, policy.window, 69)).mean
         assert mean.shape == (1, 8) and torch.isfinite(mean).all()

@@ -175,13 +175,15 @@ def env(handover_env):
     return handover_env  # HANDOVER_HORIZON: the default 30 steps
 
 
-def test_shipped_selector_loads_and_runs_a_short_episode(env, tmp_path):
-    from wtfg.tasks.handover.experiment import RunConfig, run_handover
+def test_shipped_selector_loads_and_runs_a_short_episode(env):
+    from wtfg.tasks.handover.episodes import HandoverEpisodes
 
-    s = run_handover("ld", env.config, RunConfig(episodes=1, seed=100, plots=0, log=False), tmp_path, env=env)
-    r = s["per_episode"][0]
-    assert r["steps"] == 30 and np.isfinite(r["final_receiver_grasp_distance"])
-    assert sum(r["choices"]["giver"].values()) > 0  # it moved the giver along candidates
+    from wtfg.episodes import play
+
+    with HandoverEpisodes({"env": env.config}, env=env) as eps:
+        ep = play(eps, "ld", 100)
+    assert ep.metrics["steps"] == 30 and np.isfinite(ep.metrics["receiver_distance"])
+    assert sum(ep.details["choices"]["giver"].values()) > 0  # it moved the giver along candidates
 
 
 @pytest.mark.slow
@@ -215,10 +217,11 @@ def test_collected_rows_train_a_selector_that_beats_uniform(env, tmp_path):
 def test_shipped_selector_completes_held_out_handovers(tmp_path):
     """Seeds 100-102, none used in training (0-41): measured 1/3 (10/20 on seeds 100-119; the selector
     trained offline on the scripted expert's demonstrations completed none)."""
-    from wtfg.tasks.handover.env import EnvConfig
-    from wtfg.tasks.handover.experiment import RunConfig, run_handover
+    from wtfg.tasks.handover.task import TASK
+
+    from wtfg.episodes import run_episodes
 
     torch.set_num_threads(1)
-    s = run_handover("ld", EnvConfig(), RunConfig(episodes=3, seed=100, plots=0, log=False), tmp_path)
-    outcome = [(r["seed"], r["success"], r["final_receiver_grasp_distance"]) for r in s["per_episode"]]
-    assert s["successes"] >= 1, outcome
+    s = run_episodes(TASK, "ld", None, tmp_path, episodes=3, seed=100, log=False, plot=False)
+    outcome = [(r["seed"], r["success"], r["receiver_distance"]) for r in s["episodes"]]
+    assert sum(r["success"] for r in s["episodes"]) >= 1, outcome

@@ -182,13 +182,15 @@ def short_env(handover_env):
 
 
 def test_sampled_episodes_are_seeded_and_their_rewards_come_from_the_frames(short_env):
+    from wtfg.tasks.handover.episodes import HandoverEpisodes
     from wtfg.tasks.handover.rl import play_episode
 
     torch.manual_seed(0)
     state = joint_selector().state_dict()
-    a = play_episode(state, 100, 7, env=short_env)
-    b = play_episode(state, 100, 7, env=short_env)
-    c = play_episode(state, 100, 8, env=short_env)
+    eps = HandoverEpisodes({"env": short_env.config}, env=short_env)
+    a = play_episode(state, 100, 7, episodes=eps)
+    b = play_episode(state, 100, 7, episodes=eps)
+    c = play_episode(state, 100, 8, episodes=eps)
     assert a["steps"] == 12 and a["features"].shape == (13, 2, FEATURES) and a["masks"].shape == (13, 2, CHOICES)
     assert torch.equal(a["actions"], b["actions"]) and torch.equal(a["rewards"], b["rewards"])
     assert not torch.equal(a["actions"], c["actions"])  # other sampling noise, other choices
@@ -280,17 +282,18 @@ def test_training_from_the_ld_selector_records_the_fit_and_resumes(tmp_path):
     assert resumed["iterations"] == 2 and resumed["fit_loss"] == first["fit_loss"]
 
 
-def test_shipped_rl_selector_runs_as_a_policy_and_logs_its_choices(short_env, tmp_path):
-    from wtfg.tasks.handover.experiment import RunConfig, run_handover
+def test_shipped_rl_selector_runs_as_a_policy_and_counts_its_choices(short_env, tmp_path):
+    from wtfg.tasks.handover.episodes import HandoverEpisodes
+    from wtfg.tasks.handover.task import TASK
 
-    from wtfg.runlog import RunLogReader
+    from wtfg.episodes import run_episodes
 
-    s = run_handover("rl", short_env.config, RunConfig(episodes=1, seed=100, plots=0), tmp_path, env=short_env)
-    r = s["per_episode"][0]
-    assert r["steps"] == 12 and np.isfinite(r["final_receiver_grasp_distance"])
+    task = replace(TASK, episodes=lambda configs: HandoverEpisodes(configs, env=short_env))
+    s = run_episodes(task, "rl", {"env": short_env.config}, tmp_path, episodes=1, seed=100, plot=False)
+    r = s["episodes"][0]
+    assert r["steps"] == 12 and np.isfinite(r["receiver_distance"]) and len(s["outputs"]["logs"]) == 1
     assert sum(r["choices"]["giver"].values()) > 0  # it moved the giver along candidates
-    choices = [m["choice"] for _, _, m in RunLogReader(s["files"]["logs"][0]).messages(prefix="/policy/")]
-    assert len(choices) == 2 * 12 and all(-1 <= c < CHOICES - 1 for c in choices)
+    assert all(sum(r["choices"][arm].values()) <= 12 for arm in ("giver", "receiver"))  # "stay" is no candidate
 
 
 @pytest.mark.slow

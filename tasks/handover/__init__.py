@@ -7,5 +7,8 @@ environment over robosuite), :mod:`.driver` (simulated sensors for the graph), :
 AICON graph of appendix F.2), :mod:`.candidates` (seven candidate directions per arm, validity mask,
 NNLS soft labels), :mod:`.controller` (direction → smoothed, scaled displacement; gripper logic),
 :mod:`.expert` (scripted state machine), :mod:`.policies` (steepest AICON and the expert),
-:mod:`.experiment` (``wtfg run handover`` / ``wtfg demos handover``), :mod:`.plots`, :mod:`.cli`.
+:mod:`.learned` and :mod:`.rl` (the LD and RL selectors), :mod:`.direct` (the end-to-end baselines'
+flat env), :mod:`.training`, :mod:`.episodes` (the episodes on wtfg's runner), :mod:`.plots`,
+:mod:`.evidence`, and :mod:`.task` (the :class:`wtfg.task.Task`: ``wtfg run/demos/train/eval handover``;
+its options in :mod:`.config`).
 """

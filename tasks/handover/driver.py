@@ -28,14 +28,16 @@ class HandoverDriver:
     Args:
         env: the environment (one shared across episodes: its robosuite model is rebuilt at reset).
         options: passed to ``env.reset`` (e.g. ``{"scenario": ...}``).
-        on_reset: called with ``(scenario, seed)`` after each reset.
+
+    A policy that needs the episode's scenario or seed at its ``reset(frame)`` reads them here
+    (``info["scenario"]``, :attr:`seed`).
     """
 
-    def __init__(self, env: HandoverEnv, options: dict | None = None, on_reset=None):
+    def __init__(self, env: HandoverEnv, options: dict | None = None):
         self.env = env
         self.options = options
-        self.on_reset = on_reset
-        """Optional ``(scenario, seed) -> None`` called after each reset (a policy's episode start)."""
+        self.seed: int | None = None
+        """The seed of the last reset."""
         self.obs: dict | None = None
         self.info: dict = {}
         self.kinematics = None
@@ -48,11 +50,10 @@ class HandoverDriver:
         from wtfg.factors.kinematics import PandaKinematics
 
         self.obs, self.info = self.env.reset(seed=seed, options=self.options)
+        self.seed = seed
         yaws = self.info["scenario"].yaw_offsets
         self.kinematics = [PandaKinematics(base_position(i), BASE_YAW[i] + yaws[i]) for i in range(2)]
         self._done, self.steps, self.sim_time = False, 0, 0.0
-        if self.on_reset is not None:
-            self.on_reset(self.info["scenario"], seed)
         return self._frame({})
 
     def step(self, actions: Mapping[str, np.ndarray]) -> Frame:

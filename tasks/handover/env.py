@@ -24,16 +24,15 @@ picks on Linux; on the headless development machine EGL works and OSMesa does no
 from __future__ import annotations
 
 import operator
-from dataclasses import dataclass
 
 import gymnasium as gym
 import numpy as np
 from wtfg.tasks.handover.conditions import Scenario, sample_scenario
+from wtfg.tasks.handover.config import EnvConfig  # noqa: F401
 from wtfg.tasks.handover.layout import (
     BASE_YAW,
     BASE_Z,
     CONTROL_HZ,
-    HORIZON,
     LIFT_HEIGHT,
     TABLE_FULL_SIZE,
     TABLE_TOP_Z,
@@ -42,20 +41,8 @@ from wtfg.tasks.handover.layout import (
 from wtfg.tasks.handover.objects import make_object, object_spec
 from wtfg.tasks.handover.obstacles import MAX_OBSTACLES, padded_aabbs
 
-from wtfg.config import option
-
 LYING = np.array([np.cos(np.pi / 4), np.sin(np.pi / 4), 0.0, 0.0])
 """``(w, x, y, z)``: the object's long (local z) axis turned onto the world y axis."""
-
-
-@dataclass(frozen=True)
-class EnvConfig:
-    """Environment options (each one a ``wtfg run handover`` flag)."""
-
-    condition: str = option("in_distribution", "evaluation condition (see wtfg.tasks.handover.conditions)")
-    obstacles: int = option(1, "number of active box obstacles, 1-4 (reference, right, left, overhead)")
-    horizon: int = option(HORIZON, "episode step limit at 20 Hz")
-    render_offscreen: bool = option(False, "allow off-screen pictures (MuJoCo renderer; needs EGL or OSMesa)")
 
 
 def ground_truth(obs: dict, success: bool) -> dict[str, np.ndarray]:

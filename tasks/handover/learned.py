@@ -115,8 +115,8 @@ class SelectorPolicy:
         self.controller = HandoverController(controller or ControllerConfig())
         self.records: list[StepRecord] = []
 
-    def reset(self, scenario=None, seed: int | None = None) -> None:
-        """Start an episode."""
+    def reset(self, frame=None) -> None:
+        """Start an episode (``frame``: its first frame, unused)."""
         self.controller.reset()
         self.records = []
 

@@ -9,14 +9,18 @@ import numpy as np
 
 def plot_episode(frames, scenario, path: Path, title: str = "") -> Path:
     """Top (x–y) and side (y–z) views of both end-effectors' and the object's true paths, with the boxes."""
+    return plot_paths(np.array([f.ground_truth["ee_pos"] for f in frames]),
+                      np.array([f.ground_truth["object_pos"] for f in frames]), scenario, path, title)
+
+
+def plot_paths(ee: np.ndarray, obj: np.ndarray, scenario, path: Path, title: str = "") -> Path:
+    """:func:`plot_episode` from the paths: end-effectors ``ee (T, 2, 3)`` and object ``obj (T, 3)``."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.patches import Rectangle
 
-    ee = np.array([f.ground_truth["ee_pos"] for f in frames])  # (T, 2, 3)
-    obj = np.array([f.ground_truth["object_pos"] for f in frames])
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.8))
     for ax, (i, j), labels in zip(axes, ((0, 1), (1, 2)), (("x [m]", "y [m]"), ("y [m]", "z [m]"))):
         for b in scenario.obstacles:

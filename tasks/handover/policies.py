@@ -1,8 +1,9 @@
 """Handover policies that need no learning: steepest-path AICON and the scripted expert.
 
-Both are action rules of :func:`wtfg.loop.run` (``(graph, result, previous) -> actions``) and keep a
-per-step record (``records``) of the candidates they saw and what they chose, which the experiment
-logs and ``wtfg demos handover`` stores.
+Both are action rules of :func:`wtfg.loop.run` (``(graph, result, previous) -> actions``, with a
+``reset(frame)`` the loop calls at each episode's start) and keep a per-step record (``records``)
+of the candidates they saw and what they chose, which the episode's choice counts and
+``wtfg demos handover`` read.
 
 * :class:`AiconPolicy`: per arm, the steepest valid real path (paper eq. ``aicon_og`` on the gated
   gradients), executed by the :class:`HandoverController`; nullspace candidates are never chosen.
@@ -41,8 +42,8 @@ class AiconPolicy:
         self.controller = HandoverController(controller or ControllerConfig())
         self.records: list[StepRecord] = []
 
-    def reset(self, scenario=None, seed: int | None = None) -> None:
-        """Start an episode."""
+    def reset(self, frame=None) -> None:
+        """Start an episode (``frame``: its first frame, unused)."""
         self.controller.reset()
         self.records = []
 
@@ -63,8 +64,9 @@ class ExpertPolicy:
     """The scripted expert as an action rule, labelling each arm's command with its soft label.
 
     Args:
-        driver: the :class:`HandoverDriver` whose latest observation the expert reads.
-        seed: seeds the expert's handover point.
+        driver: the :class:`HandoverDriver` whose latest observation the expert reads (and whose
+            scenario and seed start each episode).
+        seed: seeds the expert's handover point until the first reset.
     """
 
     def __init__(self, driver, seed: int = 0):
@@ -72,9 +74,9 @@ class ExpertPolicy:
         self.expert = ScriptedExpert(seed)
         self.records: list[StepRecord] = []
 
-    def reset(self, scenario, seed: int | None = None) -> None:
-        """Start an episode of ``scenario``."""
-        self.expert.reset(scenario, seed)
+    def reset(self, frame=None) -> None:
+        """Start an episode: the driver's scenario, the expert's handover point drawn from the driver's seed."""
+        self.expert.reset(self.driver.info["scenario"], self.driver.seed)
         self.records = []
 
     def __call__(self, graph, result, previous):

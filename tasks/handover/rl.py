@@ -220,8 +220,8 @@ class JointSelectorPolicy:
         self.controller = HandoverController(controller)
         self.reset()
 
-    def reset(self, scenario=None, seed: int | None = None) -> None:
-        """Start an episode."""
+    def reset(self, frame=None) -> None:
+        """Start an episode (``frame``: its first frame, unused)."""
         self.controller.reset()
         self.records, self.features, self.masks, self.actions = [], [], [], []
 
@@ -260,58 +260,46 @@ _WORKER: dict = {}
 
 
 def _worker_init(env_config=None) -> None:
-    import logging
-
-    from wtfg.tasks.handover.env import EnvConfig, HandoverEnv
+    """This process's :class:`~.episodes.HandoverEpisodes` (its env and graphs are built once, at first use)."""
+    from wtfg.tasks.handover.config import EnvConfig
+    from wtfg.tasks.handover.episodes import HandoverEpisodes
 
     torch.set_num_threads(1)
-    logging.getLogger("robosuite").setLevel(logging.ERROR)
-    _WORKER["env"] = HandoverEnv(env_config or EnvConfig())
+    _WORKER["episodes"] = HandoverEpisodes({"env": env_config or EnvConfig()})
 
 
-def _graph():
-    """This process's handover graph, built once (~1.4 s; ``run`` resets it at every episode)."""
-    if "graph" not in _WORKER:
-        from wtfg.tasks.handover.graph import build_graph
-
-        _WORKER["graph"] = build_graph().build()
-    return _WORKER["graph"]
-
-
-def play_episode(state_dict: dict, seed: int, sample_seed: int, *, env=None, gamma: float = HANDOVER_PPO.gamma,
-                 reward: RewardConfig = RewardConfig()) -> dict:
+def play_episode(state_dict: dict, seed: int, sample_seed: int, *, episodes=None,
+                 gamma: float = HANDOVER_PPO.gamma, reward: RewardConfig = RewardConfig()) -> dict:
     """One sampled episode of the selector with weights ``state_dict`` on scenario ``seed``.
 
+    ``episodes``: the :class:`~.episodes.HandoverEpisodes` to play on (default: this worker's).
     Returns ``features (T+1, 2, F)``, ``masks (T+1, 2, K)`` (the last: the state after the last
     action, for bootstrapping), ``actions (T, 2)``, ``rewards (T,)``, ``terminated``, ``success``,
     ``grasped`` (the giver held the object at some step), ``steps``.
     """
-    from wtfg.tasks.handover.driver import HandoverDriver
-    from wtfg.tasks.handover.experiment import run_episode
+    from wtfg.episodes import play
 
-    env = env if env is not None else _WORKER["env"]
-    graph = _graph()
+    eps = episodes if episodes is not None else _WORKER["episodes"]
     model = joint_selector()
     model.load_state_dict(state_dict)
     policy = JointSelectorPolicy(model, greedy=False, generator=torch.Generator().manual_seed(int(sample_seed)))
-    driver = HandoverDriver(env)
-    driver.on_reset = policy.reset
-    rollout, rec = run_episode(graph, driver, policy, int(seed))
+    ep = play(eps, policy, int(seed))
+    rollout, graph = ep.rollout, eps.graph(int(seed))
     frames = rollout.frames
     T = len(policy.actions)
     if len(frames) != T + 1:
         raise RuntimeError(f"handover RL episode: {len(frames)} frames for {T} actions; expected one more frame")
     last_x, last_m, _ = joint_inputs(graph, rollout.results[-1])
-    scenario = driver.info["scenario"]
+    scenario = eps.driver.info["scenario"]
     rest_z = float(frames[0].ground_truth["object_pos"][2])
     rewards = [step_reward(frames[t].ground_truth, frames[t + 1].ground_truth, scenario, rest_z, gamma, reward)
                for t in range(T)]
     if not all(math.isfinite(r) for r in rewards):
         raise FloatingPointError(f"handover RL episode {seed}: a non-finite reward")
+    success = bool(ep.metrics["success"])
     return {"features": torch.stack(policy.features + [last_x]), "masks": torch.stack(policy.masks + [last_m]),
             "actions": torch.stack(policy.actions), "rewards": torch.tensor(rewards, dtype=torch.float32),
-            "terminated": bool(rec["success"]), "success": bool(rec["success"]), "grasped": bool(rec["giver_grasped"]),
-            "steps": T}
+            "terminated": success, "success": success, "grasped": bool(ep.metrics["giver_grasped"]), "steps": T}
 
 
 def _play_in_worker(args) -> dict:
@@ -320,7 +308,8 @@ def _play_in_worker(args) -> dict:
 
 
 class SelectorEpisodes:
-    """Where :class:`JointPPO` plays its episodes: ``workers`` processes, each with its own environment.
+    """Where :class:`JointPPO` plays its episodes: ``workers`` processes, each with its own
+    :class:`~.episodes.HandoverEpisodes` (environment and graphs).
 
     ``env_config``: the environment (default: the training distribution, :class:`~.env.EnvConfig`).
     Use as a context manager (or call :meth:`close`) so the worker processes end.
@@ -331,7 +320,7 @@ class SelectorEpisodes:
         self.workers = max(1, int(workers or os.cpu_count() or 1))
         self.reward, self.env_config, self.gamma = reward, env_config, float(gamma)
         self._pool = None
-        self._env = None
+        self._local = None  # the HandoverEpisodes of this process (workers == 1)
 
     def play(self, state_dict: dict, seeds: list[int], sample_seeds: list[int]) -> list[dict]:
         """One sampled episode of the selector per seed, in seed order."""
@@ -339,12 +328,13 @@ class SelectorEpisodes:
                                           for s, z in zip(seeds, sample_seeds)])
 
     def map(self, fn, jobs: list) -> list:
-        """``[fn(job) for job in jobs]`` in the workers (``fn`` a module-level function; the env is ``_WORKER``)."""
+        """``[fn(job) for job in jobs]`` in the workers (``fn`` a module-level function playing on
+        ``_WORKER["episodes"]``; a job and its result must pickle)."""
         if self.workers == 1:
-            if self._env is None:
+            if self._local is None:
                 _worker_init(self.env_config)
-                self._env = _WORKER["env"]
-            _WORKER["env"] = self._env
+                self._local = _WORKER["episodes"]
+            _WORKER["episodes"] = self._local
             return [fn(job) for job in jobs]
         if self._pool is None:
             from wtfg.workers import process_pool
@@ -356,10 +346,10 @@ class SelectorEpisodes:
         if self._pool is not None:
             self._pool.shutdown()
             self._pool = None
-        if self._env is not None:
-            self._env.close()
-            self._env = None
-            _WORKER.pop("env", None)
+        if self._local is not None:
+            self._local.close()
+            self._local = None
+            _WORKER.pop("episodes", None)
 
     def __enter__(self):
         return self
@@ -384,8 +374,8 @@ class _DecisionRecorder:
     def records(self):
         return self.policy.records
 
-    def reset(self, scenario=None, seed: int | None = None) -> None:
-        self.policy.reset(scenario, seed)
+    def reset(self, frame=None) -> None:
+        self.policy.reset(frame)
 
     def __call__(self, graph, result, previous):
         x, m, _ = joint_inputs(graph, result)
@@ -399,19 +389,17 @@ class _DecisionRecorder:
 
 def _ld_in_worker(args) -> dict:
     """One greedy episode of the LD selector (weights ``state_dict``) on scenario ``seed``: its decisions."""
-    from wtfg.tasks.handover.driver import HandoverDriver
-    from wtfg.tasks.handover.experiment import run_episode
     from wtfg.tasks.handover.learned import SelectorPolicy, selector
+
+    from wtfg.episodes import play
 
     state_dict, seed = args
     model = selector()
     model.load_state_dict(state_dict)
     rec = _DecisionRecorder(SelectorPolicy(model))
-    driver = HandoverDriver(_WORKER["env"])
-    driver.on_reset = rec.reset
-    _, summary = run_episode(_graph(), driver, rec, int(seed))
+    ep = play(_WORKER["episodes"], rec, int(seed), keep=False)
     return {"features": torch.stack(rec.features), "masks": torch.stack(rec.masks), "labels": torch.stack(rec.labels),
-            "success": bool(summary["success"])}
+            "success": bool(ep.metrics["success"])}
 
 
 def fit_joint(model: JointSelector, features, masks, labels, *, epochs: int = 100, lr: float = 1e-3,

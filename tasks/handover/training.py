@@ -157,7 +157,8 @@ class Collector:
     """An action rule that labels every step by the :class:`StateExpert` and acts by a mix of expert and selector.
 
     Args:
-        driver: the :class:`HandoverDriver` (the expert reads its true state).
+        driver: the :class:`HandoverDriver` (the expert reads its true state, and its scenario and
+            seed at each episode's start).
         model: the selector, or ``None`` for pure expert rollouts.
         beta: probability that the expert's command replaces the selector's at a step (per arm).
         seed: seeds the mixing and the expert's jitter.
@@ -180,9 +181,10 @@ class Collector:
         self.records: list = []
         self.episode = 0
 
-    def reset(self, scenario, seed: int | None = None) -> None:
-        """Start an episode."""
-        self.expert.reset(scenario, seed)
+    def reset(self, frame=None) -> None:
+        """Start an episode (the driver's scenario; its seed seeds the expert and numbers the rows)."""
+        seed = self.driver.seed
+        self.expert.reset(self.driver.info["scenario"], seed)
         self.controller.reset()
         if self.learner is not None:
             self.learner.records = []
@@ -234,33 +236,32 @@ class Collector:
 
 
 def collect(seeds, model=None, beta: float = 1.0, *, env=None, progress: bool = False) -> tuple[dict, list[dict]]:
-    """Run one episode per seed with a :class:`Collector`; returns ``(rows, per-episode records)``."""
-    import logging
+    """Run one episode per seed with a :class:`Collector`; returns ``(rows, per-episode records)``.
 
-    from wtfg.tasks.handover.driver import HandoverDriver
-    from wtfg.tasks.handover.env import EnvConfig, HandoverEnv
-    from wtfg.tasks.handover.experiment import run_episode
-    from wtfg.tasks.handover.graph import build_graph
+    ``env``: a :class:`~.env.HandoverEnv` to play on (left open; default: one of the training
+    distribution, closed at the end). A record holds the episode's ``seed`` and its metrics
+    (:class:`~.episodes.HandoverEpisodes`: ``success``, ``steps``, ``giver_grasped``, ``receiver_distance``).
+    """
+    from wtfg.tasks.handover.config import EnvConfig
+    from wtfg.tasks.handover.episodes import HandoverEpisodes
 
-    logging.getLogger("robosuite").setLevel(logging.ERROR)
-    own = env is None
-    env = env or HandoverEnv(EnvConfig())
-    driver = HandoverDriver(env)
-    col = Collector(driver, model, beta, seed=int(seeds[0]) if len(seeds) else 0)
-    driver.on_reset = col.reset
-    graph = build_graph().build()
+    from wtfg.episodes import play
+
+    eps = HandoverEpisodes({"env": env.config if env is not None else EnvConfig()}, env=env)
+    col = Collector(eps.driver, model, beta, seed=int(seeds[0]) if len(seeds) else 0)
     records = []
     try:
         for s in seeds:
-            _, rec = run_episode(graph, driver, col, int(s))
+            m = play(eps, col, int(s), keep=False).metrics
+            rec = {"seed": int(s), "success": bool(m["success"]), "steps": int(m["steps"]),
+                   "giver_grasped": bool(m["giver_grasped"]), "receiver_distance": m["receiver_distance"]}
             records.append(rec)
             if progress:
                 print(f"  seed {s}: success {rec['success']}, {rec['steps']} steps, receiver "
-                      f"{rec['final_receiver_grasp_distance']:.3f} m from its grasp point, last expert phases "
+                      f"{rec['receiver_distance']:.3f} m from its grasp point, last expert phases "
                       f"{col.expert.state.giver}/{col.expert.state.receiver}", flush=True)
     finally:
-        if own:
-            env.close()
+        eps.close()
     return col.arrays(), records
 
 
