@@ -134,6 +134,9 @@ def test_short_aicon_run_end_to_end_is_reproducible_and_its_log_replays(env, tmp
     log = s1["outputs"]["logs"][0]
     topics = set(RunLogReader(log).topics())
     assert {"/beliefs/object", "/paths/disp_g", "/sensors/ee_pos_g", "/sensors/obstacles"} <= topics
+    # the policy's candidates and choices, one message per arm and policy call
+    msgs = [r.message for r in RunLogReader(log).records(["/policy/giver"])]
+    assert len(msgs) == SHORT and all(len(m["valid"]) == 7 and -1 <= m["choice"] < 7 for m in msgs)
     monkeypatch.setattr("wtfg.task.get_task", lambda name: TASK)  # the registry may list tasks not built here
     report = replay_log(log)  # the graph rebuilt from the log's metadata estimates what was logged
     assert report.steps == SHORT + 1 and report.max_mean_diff < 1e-9 and report.max_cov_diff < 1e-9

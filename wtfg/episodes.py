@@ -48,8 +48,13 @@ def play(episodes: Episodes, policy, seed: int, *, writer=None, keep: bool = Tru
     if isinstance(policy, str):
         policy = episodes.policy(policy)
     graph = episodes.graph(seed)
+    on_action = None
+    if writer is not None:
+        def on_action(result):
+            for topic, message in episodes.policy_messages(policy).items():
+                writer.write(topic, result.step, message)
     rollout = run(graph, episodes.driver, policy, steps=episodes.horizon, seed=seed, writer=writer,
-                  stop=episodes.stop, on_reset=getattr(policy, "reset", None))
+                  stop=episodes.stop, on_reset=getattr(policy, "reset", None), on_action=on_action)
     metrics = {k: float(v) for k, v in episodes.metrics(rollout).items()}
     bad = [k for k, v in metrics.items() if not math.isfinite(v)]
     if bad:

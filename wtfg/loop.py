@@ -68,6 +68,7 @@ def run(
     progress: bool = False,
     stop: Callable[[Frame, StepResult], bool] | None = None,
     on_reset: Callable[[Frame], None] | None = None,
+    on_action: Callable[[StepResult], None] | None = None,
 ) -> Rollout:
     """Run the control loop for at most ``steps`` steps.
 
@@ -86,6 +87,8 @@ def run(
         stop: optional ``(frame, result) -> bool``; ``True`` ends the loop after that step.
         on_reset: optional ``(first frame) -> None``, called once the driver has reset (e.g. a
             policy's ``reset``).
+        on_action: optional ``(result) -> None``, called after each call of ``rule`` (e.g. to log
+            what the policy decided at that step).
     """
     graph.reset()
     out = Rollout()
@@ -105,6 +108,8 @@ def run(
             result = graph.step(frame.measurements, frame.actions, gradients=rule is not None)
             if rule is not None and not driver.done:
                 actions = {n: v.detach() for n, v in rule(graph, result, actions).items()}
+                if on_action is not None:
+                    on_action(result)
             out.step_times.append(time.perf_counter() - ts)
             out.frames.append(frame)
             out.results.append(result)

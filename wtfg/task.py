@@ -232,6 +232,10 @@ class Episodes(ABC):
         """Whether to end the episode after this step (besides the driver's own end)."""
         return False
 
+    def policy_messages(self, policy) -> dict[str, dict]:
+        """Topic → message of what ``policy`` decided this step, for the run log (default: nothing)."""
+        return {}
+
     def details(self, rollout, policy) -> dict:
         """Extra JSON-ready facts of an episode for ``summary.json`` (default: none)."""
         return {}

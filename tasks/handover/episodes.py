@@ -58,9 +58,7 @@ def make_policy(kind: str, driver, checkpoint: str | Path | None = None):
 def policy_messages(record) -> dict:
     """The ``/policy/{arm}`` messages of one step's :class:`~.policies.StepRecord` (candidates, choice, label).
 
-    What the handover's own runner wrote to its run logs. :func:`wtfg.episodes.play` gives neither
-    the policy nor the :class:`HandoverEpisodes` the log writer, so ``wtfg run handover``'s logs do
-    not carry these topics until it does; the per-episode ``choices`` counts are in ``summary.json``.
+    Written to the run log after every policy call (:meth:`HandoverEpisodes.policy_messages`).
     """
     out = {}
     for arm, cand in record.candidates.items():
@@ -165,6 +163,10 @@ class HandoverEpisodes(Episodes):
         return {"success": float(bool(last["success"])), "steps": float(self.driver.steps),
                 "giver_grasped": float(any(bool(f.ground_truth["grasping"][0]) for f in rollout.frames)),
                 "receiver_distance": float(np.linalg.norm(last["ee_pos"][1] - last["grasp_points"][1]))}
+
+    def policy_messages(self, policy):
+        records = getattr(policy, "records", None)
+        return policy_messages(records[-1]) if records else {}
 
     def details(self, rollout, policy):
         out = {"scenario": scenario_record(self.driver.info["scenario"]), "sim_s": self.driver.sim_time}
