@@ -114,4 +114,5 @@ TASK = Task(
     evidence=_evidence,
     models=Path(__file__).parent / "models",
     replay_graph=_replay_graph,
+    smoke={"env": {"horizon": 25}},
 )
