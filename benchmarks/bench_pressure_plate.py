@@ -27,24 +27,27 @@ import torch
 
 def env_rates(robots: int, episodes: int, seed: int, knn_episodes: int) -> list[tuple[str, float, float, float]]:
     """``(policy, env steps/s, mean stage fraction, success rate)`` rows, plus the bare environment."""
-    from wtfg.tasks.pressure_plate.demos import fit_knn, record_demos
-    from wtfg.tasks.pressure_plate.env import PressurePlateConfig, PressurePlateEnv
-    from wtfg.tasks.pressure_plate.experiment import build, run_episode
-    from wtfg.tasks.pressure_plate.graph import GraphConfig
+    from wtfg.tasks.pressure_plate.config import GraphConfig, PolicyConfig, PressurePlateConfig
+    from wtfg.tasks.pressure_plate.env import PressurePlateEnv
+    from wtfg.tasks.pressure_plate.episodes import PressurePlateEpisodes
     from wtfg.tasks.pressure_plate.policies import POLICIES
 
+    from wtfg.episodes import play
+
     env = PressurePlateConfig(robots=robots)
-    built = build(env, GraphConfig())
-    knn = fit_knn(record_demos(knn_episodes, 10**6, env, built=built), 5)
+    configs = {"env": env, "graph": GraphConfig(), "policy": PolicyConfig(knn_episodes=knn_episodes)}
     rows = []
-    for name in POLICIES:
-        steps, t0, frac, ok = 0, time.perf_counter(), [], []
-        for k in range(episodes):
-            tr = run_episode(name, seed + k, env, built=built, classifier=knn)
-            steps += tr.metrics.steps
-            frac.append(tr.metrics.stage_fraction)
-            ok.append(tr.metrics.success)
-        rows.append((name, steps / (time.perf_counter() - t0), float(np.mean(frac)), float(np.mean(ok))))
+    with PressurePlateEpisodes(configs) as eps:
+        eps.knn_classifier()  # fitted on the expert's episodes first, not timed
+        for name in POLICIES:
+            rule = eps.policy(name)
+            steps, t0, frac, ok = 0, time.perf_counter(), [], []
+            for k in range(episodes):
+                m = play(eps, rule, seed + k, keep=False).metrics
+                steps += m["steps"]
+                frac.append(m["stage_fraction"])
+                ok.append(m["success"])
+            rows.append((name, steps / (time.perf_counter() - t0), float(np.mean(frac)), float(np.mean(ok))))
     e = PressurePlateEnv(env)
     rng = np.random.default_rng(seed)
     e.reset(seed=seed)
@@ -60,20 +63,23 @@ def env_rates(robots: int, episodes: int, seed: int, knn_episodes: int) -> list[
 
 def graph_times(sizes, steps: int, repeat: int, seed: int) -> dict[int, dict]:
     """Per N: median ms of estimation and of estimation + paths (best of ``repeat``), and the counts."""
-    from wtfg.tasks.pressure_plate.env import PressurePlateConfig
-    from wtfg.tasks.pressure_plate.experiment import build, run_episode
-    from wtfg.tasks.pressure_plate.graph import GraphConfig
+    from wtfg.tasks.pressure_plate.config import GraphConfig, PolicyConfig, PressurePlateConfig
+    from wtfg.tasks.pressure_plate.episodes import PressurePlateEpisodes
+    from wtfg.tasks.pressure_plate.graph import build_pressure_plate_graph
+
+    from wtfg.episodes import play
 
     frames = {}
     for n in sizes:
         env = PressurePlateConfig(robots=n, max_steps=steps)
-        frames[n] = run_episode("expert", seed, env, keep=True).frames
+        with PressurePlateEpisodes({"env": env, "graph": GraphConfig(), "policy": PolicyConfig()}) as eps:
+            frames[n] = play(eps, "expert", seed).rollout.frames
     best = {n: {"estimate": np.inf, "paths": np.inf} for n in sizes}
     for _ in range(repeat):
         for n in sizes:
             env = PressurePlateConfig(robots=n)
-            a, _ = build(env, GraphConfig())
-            b, _ = build(env, GraphConfig())
+            a = build_pressure_plate_graph(env, GraphConfig())[0].build()
+            b = build_pressure_plate_graph(env, GraphConfig())[0].build()
             te, tp = [], []
             for f in frames[n]:
                 t0 = time.perf_counter()

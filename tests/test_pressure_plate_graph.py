@@ -100,7 +100,7 @@ def _run(env, steps, seed=0):
     for _ in range(steps):
         r = world.step(frame.measurements, frame.actions)
         out.append((frame, r))
-        acts = policy(r)
+        acts = policy(world, r, None)
         frame = driver.step({k: v.numpy() for k, v in acts.items()})
     return names, out
 

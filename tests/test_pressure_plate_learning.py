@@ -27,19 +27,25 @@ def test_following_the_oracle_through_the_modulator_env_solves_the_puzzle():
     assert info["stage"] == 3, info
 
 
+def _episodes(env: PressurePlateConfig):
+    from wtfg.tasks.pressure_plate.config import GraphConfig, PolicyConfig
+    from wtfg.tasks.pressure_plate.episodes import PressurePlateEpisodes
+
+    return PressurePlateEpisodes({"env": env, "graph": GraphConfig(), "policy": PolicyConfig()})
+
+
 def test_a_trained_model_runs_as_a_pressure_plate_policy(tmp_path):
-    from wtfg.tasks.pressure_plate.experiment import run_episode
-    from wtfg.tasks.pressure_plate.policies import PolicyConfig
+    from wtfg.episodes import play
 
     torch.manual_seed(0)
     state = {"task": "pressure-plate", "method": "ld", "spec": {"kind": "modulator"},
              "state_dict": modulator().state_dict()}
     path = save_checkpoint(tmp_path / "model.pt", state)
-    trace = run_episode("ld", 1, PressurePlateConfig(robots=3, max_steps=30), policy=PolicyConfig(checkpoint=str(path)))
-    assert trace.metrics.steps == 30 and any(c is not None for step in trace.choices for c in step)
+    with _episodes(PressurePlateConfig(robots=3, max_steps=30)) as eps:
+        ep = play(eps, eps.policy("ld", path), 1)
+    assert ep.metrics["steps"] == 30 and any(c is not None for step in ep.trace.choices for c in step)
     with pytest.raises(ValueError, match="no trained 'rl' model|not a pressure-plate"):
-        run_episode("rl", 1, PressurePlateConfig(robots=2, max_steps=5),
-                    policy=PolicyConfig(checkpoint=str(tmp_path / "missing.pt")))
+        _episodes(PressurePlateConfig(robots=2, max_steps=5)).policy("rl", tmp_path / "missing.pt")
 
 
 def _rule_from_team_features(row) -> int:
@@ -152,13 +158,13 @@ SHIPPED_BASELINES = ("mlp", "rnn", "mamba", "transformer")
 
 @pytest.mark.parametrize("method", SHIPPED)
 def test_the_shipped_task_factor_loads_and_runs(method):
-    from wtfg.tasks.pressure_plate.experiment import run_episode
-
+    from wtfg.episodes import play
     from wtfg.models import shipped_model
 
     assert shipped_model("pressure-plate", method).is_file()
-    trace = run_episode(method, 3, PressurePlateConfig(robots=3, max_steps=15))
-    assert trace.metrics.steps == 15 and any(c is not None for step in trace.choices for c in step)
+    with _episodes(PressurePlateConfig(robots=3, max_steps=15)) as eps:
+        ep = play(eps, method, 3)
+    assert ep.metrics["steps"] == 15 and any(c is not None for step in ep.trace.choices for c in step)
 
 
 @pytest.mark.parametrize("method", SHIPPED_BASELINES)

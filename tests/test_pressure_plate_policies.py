@@ -6,16 +6,27 @@ import json
 
 import numpy as np
 import pytest
-from wtfg.tasks.pressure_plate.demos import fit_knn, load_demos, record_demos
-from wtfg.tasks.pressure_plate.env import PressurePlateConfig
-from wtfg.tasks.pressure_plate.experiment import build, run_episode
-from wtfg.tasks.pressure_plate.graph import GraphConfig
-from wtfg.tasks.pressure_plate.knn import FEATURES, KnnClassifier, robot_features
+from wtfg.tasks.pressure_plate.config import GraphConfig, PolicyConfig, PressurePlateConfig
+from wtfg.tasks.pressure_plate.episodes import PressurePlateEpisodes
+from wtfg.tasks.pressure_plate.knn import FEATURES, KnnClassifier, fit_knn, load_demos, robot_features
 from wtfg.tasks.pressure_plate.metrics import aggregate, episode_metrics
 from wtfg.tasks.pressure_plate.policies import make_policy
+from wtfg.tasks.pressure_plate.task import DEMO_FIELDS, TASK
 
 from wtfg.cli import main
+from wtfg.episodes import play, record_demos
 from wtfg.runlog import RunLogReader
+
+
+def episodes(env: PressurePlateConfig, policy: PolicyConfig | None = None) -> PressurePlateEpisodes:
+    """The pressure-plate episodes of ``env`` (default graph and policy options)."""
+    return PressurePlateEpisodes({"env": env, "graph": GraphConfig(), "policy": policy or PolicyConfig()})
+
+
+def run_episode(policy: str, seed: int, env: PressurePlateConfig):
+    """One episode of ``policy`` on fresh episodes of ``env`` (its :class:`wtfg.episodes.Episode`)."""
+    with episodes(env) as eps:
+        return play(eps, policy, seed)
 
 
 def test_knn_matches_a_brute_force_vote():
@@ -43,25 +54,76 @@ def test_knn_errors_are_named():
     with pytest.raises(ValueError, match="queries"):
         KnnClassifier().fit(np.zeros((3, 2)), [0, 1, 0]).predict(np.zeros((1, 3)))
     with pytest.raises(ValueError, match="fitted KnnClassifier"):
-        make_policy("knn", build(PressurePlateConfig(robots=2), GraphConfig())[1], PressurePlateConfig(robots=2))
+        make_policy("knn", episodes(PressurePlateConfig(robots=2)).names, PressurePlateConfig(robots=2))
     with pytest.raises(ValueError, match="unknown pressure-plate policy"):
         make_policy("greedy", None, PressurePlateConfig())
 
 
 def test_same_seed_same_episode_through_the_graph_and_the_policy():
     env = PressurePlateConfig(robots=2, max_steps=8)
-    a, b = run_episode("expert", 3, env), run_episode("expert", 3, env)
-    c = run_episode("expert", 4, env)
-    assert np.array_equal(a.robots, b.robots) and a.choices == b.choices and a.metrics == b.metrics
-    assert not np.array_equal(a.robots, c.robots)
+    a = run_episode("expert", 3, env)
+    with episodes(env) as eps:  # the same episode again on reused (reset) graph, driver and policy
+        rule = eps.policy("expert")
+        play(eps, rule, 5)
+        b, c = play(eps, rule, 3), play(eps, rule, 4)
+    assert np.array_equal(a.trace.robots, b.trace.robots) and a.trace.choices == b.trace.choices
+    assert a.metrics == b.metrics and a.trace.metrics == b.trace.metrics
+    assert len(a.trace.choices) == len(a.trace.robots) == 9 and all(len(s) == 2 for s in a.trace.choices)
+    assert not np.array_equal(a.trace.robots, c.trace.robots)
+
+
+def test_the_task_declaration_imports_no_simulator():
+    import subprocess
+    import sys
+
+    code = ("import sys; import wtfg.tasks.pressure_plate.task as t; "
+            "print(sorted(m for m in ('pymunk', 'pettingzoo') if m in sys.modules), t.TASK.name)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split() == ["[]", "pressure-plate"]
+
+
+def test_the_task_declares_the_evaluation_s_methods_sweeps_and_conditions():
+    from wtfg.tasks.pressure_plate.env import PressurePlateConfig as EnvConfig
+    from wtfg.tasks.pressure_plate.graph import GraphConfig as GraphConfig_
+    from wtfg.tasks.pressure_plate.policies import LEARNED, POLICIES
+    from wtfg.tasks.pressure_plate.policies import PolicyConfig as PolicyConfig_
+
+    from wtfg.end_to_end import KINDS
+
+    assert (EnvConfig, GraphConfig_, PolicyConfig_) == (PressurePlateConfig, GraphConfig, PolicyConfig)  # re-exported
+    assert TASK.policies == (*POLICIES, *LEARNED) and TASK.learned == LEARNED and TASK.metric == "stage_fraction"
+    assert TASK.end_to_end == KINDS and set(TASK.methods) == set(TASK.policies) | set(KINDS)  # all shipped
+    assert TASK.configs_for("robots", 5)["env"] == PressurePlateConfig(robots=5)
+    assert TASK.configs_for("obstacles", 2.0)["env"] == PressurePlateConfig(obstacles=2)
+    assert {sw.condition: sw.values for sw in TASK.sweeps} == {"robots": (2, 3, 4, 5, 6), "obstacles": (0, 2, 4)}
+    assert DEMO_FIELDS["features"].startswith(f"({len(FEATURES)},) the KNN features: " + ", ".join(FEATURES))
+    with episodes(PressurePlateConfig()) as eps:
+        assert eps.horizon == PressurePlateConfig().max_steps + 1
+        with pytest.raises(ValueError, match="unknown pressure-plate policy"):
+            eps.policy("greedy")
+        assert eps._driver is None and eps._knn is None  # nothing built yet beyond the graph
+
+
+def test_knn_fits_once_on_fresh_expert_episodes_or_on_a_demos_file(tmp_path):
+    env, policy = PressurePlateConfig(robots=2, max_steps=4), PolicyConfig(knn_episodes=2, knn_k=3)
+    configs = {"env": env, "graph": GraphConfig(), "policy": policy}
+    arrays = record_demos(TASK, configs, tmp_path, episodes=2, seed=10**6)
+    with PressurePlateEpisodes(configs) as eps:
+        knn = eps.knn_classifier()
+        assert eps.knn_classifier() is knn and eps.policy("knn").classifier is knn  # fitted once
+    want = fit_knn(arrays, 3)
+    assert knn.k == 3 and np.array_equal(knn.X, want.X) and np.array_equal(knn.y, want.y)
+    with PressurePlateEpisodes({**configs, "policy": PolicyConfig(knn_k=3, knn_demos=str(tmp_path / "demos.npz"))}) \
+            as eps:
+        assert np.array_equal(eps.knn_classifier().X, want.X)
 
 
 def test_features_keep_their_width_for_any_team_size():
     for n in (2, 5):
-        env = PressurePlateConfig(robots=n, max_steps=3)
-        built = build(env, GraphConfig())
-        tr = run_episode("aicon", 0, env, built=built, keep=True)
-        f = robot_features(tr.results[-1], built[1])
+        with episodes(PressurePlateConfig(robots=n, max_steps=3)) as eps:
+            ep = play(eps, "aicon", 0)
+            f = robot_features(ep.rollout.results[-1], eps.names)
         assert f.shape == (n, len(FEATURES)) and np.isfinite(f).all()
         assert set(np.round(f[:, FEATURES.index("teammates_left")] * (n - 1))) <= set(range(n))
 
@@ -85,10 +147,12 @@ def test_wtfg_run_and_demos_pressure_plate_write_their_outputs(tmp_path, capsys)
     arrays = load_demos(demos / "demos.npz")
     meta = json.loads((demos / "demos.json").read_text())
     assert meta["rows"] == len(arrays["label"]) == 2 * 9  # 9 steps (the last one observed) x 2 robots
+    assert meta["fields"] == DEMO_FIELDS and set(arrays) == set(DEMO_FIELDS) and meta["features"] == list(FEATURES)
+    assert meta["expert"] == "appendix E.3 assignment rules" and meta["seed"] == 9
     assert arrays["features"].shape == (18, len(FEATURES)) and arrays["gradients"].shape == (18, 4, 2)
     assert set(arrays["robot"]) == {0, 1} and (arrays["path"] >= 0).all()
     out = tmp_path / "run"
-    rc = main(["run", "pressure-plate", "--policy", "knn", "--demos", str(demos / "demos.npz"), "--robots", "2",
+    rc = main(["run", "pressure-plate", "--policy", "knn", "--knn-demos", str(demos / "demos.npz"), "--robots", "2",
                "--episodes", "2", "--max-steps", "6", "--seed", "4", "--out", str(out), "--quiet"])
     assert rc == 0
     s = json.loads((out / "summary.json").read_text())
@@ -101,14 +165,15 @@ def test_wtfg_run_and_demos_pressure_plate_write_their_outputs(tmp_path, capsys)
     reader = RunLogReader(logs[0])
     assert reader.metadata["policy"] == "knn" and reader.metadata["task"] == "pressure-plate"
     assert "/paths/robot_1_velocity" in reader.topics() and "/beliefs/robot_0_plate_left" in reader.topics()
-    assert "mean stage fraction" in capsys.readouterr().out
+    assert s["metric"] == "stage_fraction" and all(len(e["stage_steps"]) == 3 for e in s["episodes"])
+    assert "stage_fraction" in capsys.readouterr().out
     assert main(["replay", str(logs[0]), "--quiet"]) == 0  # the log names its graph: estimation replays
     assert "identical" in capsys.readouterr().out
 
 
 @pytest.mark.parametrize("argv, what", [
-    (["--robots", "0"], "--robots must be >= 1"), (["--episodes", "0"], "--episodes must be >= 1"),
-    (["--door-width", "0.1"], "too narrow"), (["--demos", "/nonexistent/demos.npz", "--policy", "knn"], "no such"),
+    (["--robots", "0"], "--robots must be >= 1"), (["--episodes", "0"], "--episodes must be at least 1"),
+    (["--door-width", "0.1"], "too narrow"), (["--knn-demos", "/nonexistent/demos.npz", "--policy", "knn"], "no such"),
     (["--knn-k", "0"], "--knn-k"),
 ])
 def test_wtfg_run_pressure_plate_rejects_impossible_options(tmp_path, capsys, argv, what):
@@ -128,14 +193,14 @@ def test_unknown_policy_is_an_argparse_error(tmp_path):
 def test_expert_completes_most_episodes_aicon_mostly_not_knn_recorded():
     """N = 3, 8 seeded episodes each (about 4 minutes on the shared 2-core machine)."""
     env = PressurePlateConfig(robots=3)
-    built = build(env, GraphConfig())
+    configs = {"env": env, "graph": GraphConfig(), "policy": PolicyConfig()}
     rates = {}
-    for policy in ("expert", "aicon"):
-        ms = [run_episode(policy, s, env, built=built).metrics for s in range(8)]
-        rates[policy] = (np.mean([m.success for m in ms]), np.mean([m.stage_fraction for m in ms]))
-    knn = fit_knn(record_demos(3, 10**6, env, built=built), 5)
-    ms = [run_episode("knn", s, env, built=built, classifier=knn).metrics for s in range(8)]
-    rates["knn"] = (np.mean([m.success for m in ms]), np.mean([m.stage_fraction for m in ms]))
+    knn = fit_knn(record_demos(TASK, configs, episodes=3, seed=10**6), 5)
+    with PressurePlateEpisodes(configs) as eps:
+        for policy in ("expert", "aicon", "knn"):
+            rule = make_policy("knn", eps.names, env, classifier=knn) if policy == "knn" else eps.policy(policy)
+            ms = [play(eps, rule, s, keep=False).metrics for s in range(8)]
+            rates[policy] = (np.mean([m["success"] for m in ms]), np.mean([m["stage_fraction"] for m in ms]))
     print(rates)
     # measured over 5 seed blocks x 20 episodes: expert 100/100 successes, AICON 0/100, KNN 3/100 (stage fraction 0.13)
     assert rates["expert"][0] >= 0.75
@@ -146,14 +211,14 @@ def test_expert_completes_most_episodes_aicon_mostly_not_knn_recorded():
 @pytest.mark.slow
 @pytest.mark.parametrize("robots", [2, 4, 6])
 def test_the_expert_solves_the_puzzle_for_other_team_sizes(robots):
-    tr = run_episode("expert", 1, PressurePlateConfig(robots=robots, max_steps=500))
+    tr = run_episode("expert", 1, PressurePlateConfig(robots=robots, max_steps=500)).trace
     assert tr.metrics.success and tr.metrics.stage == 3
     assert list(tr.metrics.stage_steps) == sorted(tr.metrics.stage_steps)
 
 
 def test_an_obstacle_episode_runs_and_keeps_the_robots_out_of_the_obstacles():
     env = PressurePlateConfig(robots=2, obstacles=2, max_steps=12)
-    tr = run_episode("expert", 0, env)
+    tr = run_episode("expert", 0, env).trace
     obstacles = np.asarray(tr.truth["obstacles"])
     assert obstacles.shape == (2, 2) and tr.metrics.steps == 12
     d = np.linalg.norm(tr.robots[:, :, None, :] - obstacles[None, None], axis=-1)

@@ -14,7 +14,11 @@ Module map:
 * :mod:`~wtfg.tasks.pressure_plate.knn` — the KNN baseline's features and classifier.
 * :mod:`~wtfg.tasks.pressure_plate.policies` — AICON (steepest path), the expert, KNN.
 * :mod:`~wtfg.tasks.pressure_plate.metrics` — stage fraction, success, episode length.
-* :mod:`~wtfg.tasks.pressure_plate.experiment` — seeded runs: summary.json, MCAP logs, PNG.
-* :mod:`~wtfg.tasks.pressure_plate.plots`, :mod:`~wtfg.tasks.pressure_plate.demos`,
-  :mod:`~wtfg.tasks.pressure_plate.cli` — the figure, ``wtfg demos pressure-plate``, the commands.
+* :mod:`~wtfg.tasks.pressure_plate.config` — the options (no simulator behind them).
+* :mod:`~wtfg.tasks.pressure_plate.task` — the :class:`wtfg.task.Task` declaration (``wtfg run``,
+  ``demos``, ``train``, ``eval``, ``evidence`` are generated from it).
+* :mod:`~wtfg.tasks.pressure_plate.episodes` — its episodes: driver, graph, policies, metrics,
+  the figure's trace, the demonstrations' rows.
+* :mod:`~wtfg.tasks.pressure_plate.plots`, :mod:`~wtfg.tasks.pressure_plate.evidence` — the figure,
+  ``wtfg evidence pressure-plate``.
 """

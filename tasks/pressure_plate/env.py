@@ -15,25 +15,21 @@ machine: :mod:`wtfg.tasks.pressure_plate.stage`.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 from pettingzoo import ParallelEnv
 from wtfg.tasks.planar.grid import GridSpec, grid_reading, occupancy_of
 from wtfg.tasks.planar.lidar import Lidar
 from wtfg.tasks.planar.world import Arena, PlanarWorld
+from wtfg.tasks.pressure_plate.config import PressurePlateConfig  # noqa: F401  (re-exported: the env's options)
 from wtfg.tasks.pressure_plate.layout import HIGH, LOW, Layout, on_right, sample_layout
 from wtfg.tasks.pressure_plate.stage import (
     STAGES,
-    UNLIMITED,
     StageMachine,
     StepFacts,
     pressing,
     robots_at_goal,
     team_reward,
 )
-
-from wtfg.config import option
 
 QUADROTOR = "quadrotor"
 PLATES = ("plate_left", "plate_right")
@@ -42,64 +38,6 @@ PLATES = ("plate_left", "plate_right")
 def robot_agent(i: int) -> str:
     """The PettingZoo name of ground robot ``i``."""
     return f"robot_{i}"
-
-
-@dataclass(frozen=True)
-class PressurePlateConfig:
-    """The pressure-plate world (each one a ``wtfg run pressure-plate`` option)."""
-
-    robots: int = option(3, "number of ground robots N (>= 1; the puzzle needs N >= 2)")
-    obstacles: int = option(0, "number of static obstacles (out-of-distribution sweeps)")
-    max_steps: int = option(300, "episode length limit [steps]")
-    dt: float = option(0.1, "control period [s]")
-    ground_radius: float = option(0.1, "ground robot radius [m]")
-    ground_speed: float = option(0.5, "ground robot speed limit [m/s]")
-    drone_speed: float = option(1.0, "quadrotor speed limit [m/s]")
-    drone_radius: float = option(1.0, "quadrotor sensing radius R [m]")
-    grid: int = option(10, "grid cells per side G over the arena")
-    lidar_rays: int = option(12, "LiDAR rays")
-    lidar_range: float = option(0.6, "LiDAR range [m]")
-    plate_radius: float = option(0.15, "pressure-plate radius: a robot whose centre is within it presses [m]")
-    goal_radius: float = option(0.3, "goal zone radius [m]")
-    goal_reach: float = option(0.45, "a robot is at the goal within this distance of its centre [m]")
-    door_width: float = option(0.5, "width of the door gap [m]")
-    door_y: float = option(0.0, "y of the door gap's centre [m]")
-    wall_thickness: float = option(0.1, "thickness of the central wall [m]")
-    obstacle_radius: float = option(0.15, "obstacle radius [m]")
-    sensor_noise: float = option(0.01, "std of the quadrotor's position, sightings and door/goal readings [m]")
-    ground_noise: float = option(0.01, "std of a ground robot's position sensor [m]")
-    hold_steps: int = option(20, "plate-holding reward: paid to one pressing robot for at most this many steps "
-                             "per stage (-1: every step, every pressing robot, the paper's D.3 reward, which "
-                             "parked robots exploit; see wtfg.tasks.pressure_plate.stage)")
-
-    def check(self) -> None:
-        """Raise ``ValueError`` naming any impossible option."""
-        problems = []
-        if self.robots < 1:
-            problems.append(f"--robots must be >= 1, got {self.robots}")
-        for name in ("obstacles", "sensor_noise", "ground_noise"):
-            if getattr(self, name) < 0:
-                problems.append(f"--{name.replace('_', '-')} must be >= 0, got {getattr(self, name)}")
-        for name in ("max_steps", "dt", "ground_radius", "ground_speed", "drone_speed", "drone_radius", "grid",
-                     "lidar_rays", "lidar_range", "plate_radius", "goal_radius", "goal_reach", "door_width",
-                     "wall_thickness", "obstacle_radius"):
-            if getattr(self, name) <= 0:
-                problems.append(f"--{name.replace('_', '-')} must be > 0, got {getattr(self, name)}")
-        if self.door_width <= 2 * self.ground_radius:
-            problems.append(f"--door-width {self.door_width} m is too narrow for a robot of radius "
-                            f"{self.ground_radius} m: make it wider than {2 * self.ground_radius} m")
-        if abs(self.door_y) + self.door_width / 2 > HIGH - 0.3:
-            problems.append(f"--door-y {self.door_y} puts the door gap outside the wall: keep "
-                            f"|door_y| + door_width/2 below {HIGH - 0.3} m")
-        if self.hold_steps < UNLIMITED:
-            problems.append(f"--hold-steps must be >= 0, or {UNLIMITED} for the paper's unlimited holding reward, "
-                            f"got {self.hold_steps}")
-        if self.robots > 12:
-            problems.append(f"--robots {self.robots} do not fit in the left room: at most 12")
-        if self.obstacles > 6:
-            problems.append(f"--obstacles {self.obstacles}: at most 6 keep the rooms passable")
-        if problems:
-            raise ValueError("invalid pressure-plate options: " + "; ".join(problems))
 
 
 class PressurePlateEnv(ParallelEnv):

@@ -31,28 +31,15 @@ from dataclasses import dataclass
 import torch
 from wtfg.factors import DirectMeasurement
 from wtfg.tasks.planar import builders
-from wtfg.tasks.pressure_plate.env import PressurePlateConfig
+from wtfg.tasks.pressure_plate.config import GraphConfig, PressurePlateConfig  # noqa: F401  (GraphConfig re-exported)
 
 from wtfg.components import Goal, RecursiveEstimator, Sensor
-from wtfg.config import option
 from wtfg.graph import Graph
 
 DRONE, DRONE_ACTION, MAP_GOAL, DOOR_STATE = "drone", "drone_velocity", "minimise_map_uncertainty", "door_state"
 TARGETS = ("plate_left", "plate_right", "door", "goal")
 """The four targets of every ground robot, in the order of its goals (the expert's labels)."""
 PLATE_LEFT, PLATE_RIGHT, DOOR, GOAL = range(4)
-
-
-@dataclass(frozen=True)
-class GraphConfig:
-    """Parameters of the pressure-plate graph (each one a ``wtfg run pressure-plate`` option)."""
-
-    target_distance: float = option(0.0, "d_target, the desired distance to a target in the D.3 cost [m]")
-    trace_weight: float = option(0.01, "weight of tr(Σ_rel) in the D.3 cost")
-    door_offset: float = option(0.05, "the door target lies this far past the gap into the right room [m]")
-    seen_std: float = option(0.1, "a plate's goals turn available once its drone-side std is below this [m]")
-    lidar_std: float = option(0.05, "std of a LiDAR fix of a plate [m]")
-    clearance: float = option(0.35, "keep-clear distance from an obstacle's centre [m]")
 
 
 @dataclass(frozen=True)

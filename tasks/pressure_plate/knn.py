@@ -6,7 +6,8 @@ two plates' and the goal's positions, the door-state estimate, the fraction of i
 the left room, and how much farther it is from each plate than the nearest teammate on that
 plate's side (4 m, the arena's side, where there is none). :class:`KnnClassifier` is a plain
 numpy k-nearest-neighbours vote on standardised features (scikit-learn's ``KNeighborsClassifier``
-with uniform weights would do the same; it is not a dependency here).
+with uniform weights would do the same; it is not a dependency here). :func:`load_demos` reads a
+``wtfg demos pressure-plate`` recording and :func:`fit_knn` fits the classifier on it.
 """
 
 from __future__ import annotations
@@ -83,3 +84,21 @@ class KnnClassifier:
             tied = np.flatnonzero(votes == votes.max())
             out[q] = next(int(self.y[j]) for j in idx if self.y[j] in tied)
         return out
+
+
+def load_demos(path) -> dict[str, np.ndarray]:
+    """The arrays of a pressure-plate ``demos.npz``; raises ``ValueError`` naming a missing field."""
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files}
+    missing = [k for k in ("features", "label") if k not in arrays]
+    if missing:
+        raise ValueError(f"{path}: not a pressure-plate demos file (missing {missing}); "
+                         "record one with `wtfg demos pressure-plate`")
+    if arrays["features"].shape[1:] != (len(FEATURES),):
+        raise ValueError(f"{path}: features have shape {arrays['features'].shape}, expected (M, {len(FEATURES)})")
+    return arrays
+
+
+def fit_knn(arrays: dict[str, np.ndarray], k: int = 5) -> KnnClassifier:
+    """A :class:`KnnClassifier` fitted on the demonstrations' ``features`` and ``label`` rows."""
+    return KnnClassifier(k).fit(arrays["features"], arrays["label"])

@@ -29,10 +29,10 @@ import dataclasses
 import numpy as np
 import torch
 from wtfg.tasks.planar.control import clip_norm
-from wtfg.tasks.pressure_plate.env import PressurePlateConfig, PressurePlateEnv
+from wtfg.tasks.pressure_plate.config import GraphConfig, PolicyConfig, PressurePlateConfig
+from wtfg.tasks.pressure_plate.env import PressurePlateEnv
 from wtfg.tasks.pressure_plate.expert import PressurePlateExpert
-from wtfg.tasks.pressure_plate.graph import GraphConfig
-from wtfg.tasks.pressure_plate.policies import PolicyConfig, PressurePlatePolicy
+from wtfg.tasks.pressure_plate.policies import PressurePlatePolicy
 
 from wtfg.modulator import Decision, ModulatorInput, PathModulator, robot_ids
 
@@ -119,10 +119,10 @@ def _commands(helper: PressurePlatePolicy, result, decision: Decision, names, en
     for i, action in enumerate(names.actions):
         k = int(decision.selection[0, i])
         v = helper.clearance(result, i)
-        helper.choices[i] = None
+        helper.choice[i] = None
         if k >= 0:
             goal = names.goals[i][k]
-            helper.choices[i] = goal
+            helper.choice[i] = goal
             v = v + helper.follow(result, goal, action, float(decision.gain[0, i].detach()))
         out[action] = clip_norm(v, env.ground_speed)
     return out
@@ -138,13 +138,13 @@ class Modulated(PressurePlatePolicy):
         self.policy = policy.eval()
         self.reset()
 
-    def reset(self):
-        super().reset()
+    def reset(self, frame=None):
+        super().reset(frame)
         n = len(self.names.robots)
         self.steps, self.velocities = 0, np.zeros((n, 2))
         self.ids = robot_ids(n, torch.Generator().manual_seed(0)).numpy()
 
-    def __call__(self, result):
+    def command(self, result):
         inp = features(result, self.names, self.env, self.velocities, self.ids, self.steps,
                        self.policy.head.kappa_base)
         with torch.no_grad():
@@ -166,10 +166,11 @@ class PressurePlateModulatorEnv:
 
     def _world(self, n: int):
         if n not in self._built:
-            from wtfg.tasks.pressure_plate.experiment import build
+            from wtfg.tasks.pressure_plate.graph import build_pressure_plate_graph
 
             config = dataclasses.replace(self.base, robots=n)
-            self._built[n] = (config, *build(config, self.graph_config))
+            g, names = build_pressure_plate_graph(config, self.graph_config)
+            self._built[n] = (config, g.build(), names)
         return self._built[n]
 
     def reset(self, seed: int) -> ModulatorInput:

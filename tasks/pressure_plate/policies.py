@@ -1,6 +1,8 @@
 """The pressure-plate policies that need no reinforcement learning: AICON, the expert, KNN.
 
-Every policy maps a step of the AICON graph to one velocity per robot. A robot *follows a goal*
+Every policy is a :data:`wtfg.loop.ActionRule`: it maps a step of the AICON graph to one velocity
+per robot (:meth:`PressurePlatePolicy.command`) and keeps the goal each robot followed, step by
+step, in ``choices`` (the episode's trace). A robot *follows a goal*
 by descending that goal's gradient into its action (the sum of the goal's paths),
 ``v = clip(-w ∇_a g)``, clipped in norm to its speed; the quadrotor follows the map goal in all
 of them except AICON, where every action takes its own steepest path.
@@ -16,48 +18,41 @@ Obstacles' keep-clear goals are added to every ground robot's command by all thr
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 from wtfg.tasks.planar.control import clip_norm
-from wtfg.tasks.pressure_plate.env import PressurePlateConfig
+from wtfg.tasks.pressure_plate.config import PolicyConfig, PressurePlateConfig  # noqa: F401  (PolicyConfig re-exported)
 from wtfg.tasks.pressure_plate.expert import PressurePlateExpert
 from wtfg.tasks.pressure_plate.graph import PressurePlateNames
 from wtfg.tasks.pressure_plate.knn import KnnClassifier, robot_features
 
-from wtfg.config import option
 from wtfg.graph import StepResult
 from wtfg.rules import steepest
-
-
-@dataclass(frozen=True)
-class PolicyConfig:
-    """Gains of the policies (each one a ``wtfg run pressure-plate`` option)."""
-
-    drone_gain: float = option(2000.0, "gain w on the quadrotor's map-goal gradient")
-    ground_gain: float = option(20.0, "gain w on a ground robot's gradient")
-    clearance_gain: float = option(50.0, "gain on the obstacles' keep-clear gradients")
-    knn_k: int = option(5, "neighbours of the KNN baseline")
-    knn_episodes: int = option(5, "expert episodes the KNN baseline is trained on (seeds 10^6 + k)")
-    checkpoint: str = option("", "model.pt of a trained task factor for --policy rl/ld (default: the shipped one)")
 
 
 class PressurePlatePolicy:
     """Base: the names, speeds and gains, and the command helpers.
 
-    Subclasses implement :meth:`choose`, the target index per robot (or override :meth:`__call__`).
-    ``choices`` holds the goal each robot followed in the last step (``None``: none).
+    Subclasses implement :meth:`choose`, the target index per robot (or override :meth:`command`).
+    ``choice`` holds the goal each robot followed in the last step (``None``: none), ``choices``
+    one copy of it per step of the episode.
     """
 
     name = "base"
 
     def __init__(self, names: PressurePlateNames, env: PressurePlateConfig, config: PolicyConfig | None = None):
         self.names, self.env, self.config = names, env, config or PolicyConfig()
-        self.choices: list[str | None] = [None] * len(names.robots)
+        self.choice: list[str | None] = [None] * len(names.robots)
+        self.choices: list[list[str | None]] = []
 
-    def reset(self) -> None:
-        """Start an episode."""
-        self.choices = [None] * len(self.names.robots)
+    def reset(self, frame=None) -> None:
+        """Start an episode (``frame``: its first frame, unused)."""
+        self.choice, self.choices = [None] * len(self.names.robots), []
+
+    def __call__(self, graph, result: StepResult, previous=None) -> dict[str, torch.Tensor]:
+        """The velocities (a :data:`wtfg.loop.ActionRule`); the step's choice is kept in :attr:`choices`."""
+        out = self.command(result)
+        self.choices.append(list(self.choice))
+        return out
 
     def follow(self, result: StepResult, goal: str, action: str, gain: float) -> torch.Tensor:
         """``-w ∇_a g`` for ``goal`` (zero where it is unavailable)."""
@@ -76,13 +71,14 @@ class PressurePlatePolicy:
         """The target index (into :data:`wtfg.tasks.pressure_plate.graph.TARGETS`) per robot."""
         raise NotImplementedError
 
-    def __call__(self, result: StepResult) -> dict[str, torch.Tensor]:
+    def command(self, result: StepResult) -> dict[str, torch.Tensor]:
+        """This step's velocities by action name (sets :attr:`choice`)."""
         n, c = self.names, self.config
         out = {n.drone_action: clip_norm(self.follow(result, n.map_goal, n.drone_action, c.drone_gain),
                                          self.env.drone_speed)}
         for i, k in enumerate(self.choose(result)):
             goal = n.goals[i][k]
-            self.choices[i] = goal
+            self.choice[i] = goal
             v = self.follow(result, goal, n.actions[i], c.ground_gain) + self.clearance(result, i)
             out[n.actions[i]] = clip_norm(v, self.env.ground_speed)
         return out
@@ -93,7 +89,7 @@ class Aicon(PressurePlatePolicy):
 
     name = "aicon"
 
-    def __call__(self, result):
+    def command(self, result):
         n, c = self.names, self.config
         out = {}
         rows = [(n.drone_action, c.drone_gain, self.env.drone_speed, None)]
@@ -104,7 +100,7 @@ class Aicon(PressurePlatePolicy):
             step = torch.zeros(2, dtype=torch.float64) if k is None else paths.gradients[k]
             v = -gain * step
             if i is not None:
-                self.choices[i] = None if k is None else paths.paths[k].goal
+                self.choice[i] = None if k is None else paths.paths[k].goal
                 v = v + self.clearance(result, i)
             out[action] = clip_norm(v, speed)
         return out
@@ -135,7 +131,7 @@ class Knn(PressurePlatePolicy):
     def __init__(self, names, env, config=None, classifier: KnnClassifier | None = None):
         super().__init__(names, env, config)
         if classifier is None or classifier.X is None:
-            raise ValueError("the KNN policy needs a fitted KnnClassifier (see wtfg.tasks.pressure_plate.demos)")
+            raise ValueError("the KNN policy needs a fitted KnnClassifier (wtfg.tasks.pressure_plate.knn.fit_knn)")
         self.classifier = classifier
 
     def choose(self, result):
@@ -150,16 +146,21 @@ LEARNED = ("rl", "ld")
 
 
 def make_policy(name: str, names: PressurePlateNames, env: PressurePlateConfig, config: PolicyConfig | None = None,
-                classifier: KnnClassifier | None = None) -> PressurePlatePolicy:
-    """The policy called ``name`` (:data:`POLICIES` or :data:`LEARNED`); ``knn`` needs a fitted ``classifier``."""
+                classifier: KnnClassifier | None = None, *, checkpoint=None) -> PressurePlatePolicy:
+    """The policy called ``name`` (:data:`POLICIES` or :data:`LEARNED`); ``knn`` needs a fitted ``classifier``.
+
+    ``checkpoint``: a trained task factor's ``model.pt`` for ``rl``/``ld`` (default: the shipped one).
+    """
     if name in LEARNED:
         from wtfg.tasks.pressure_plate.modulated import Modulated, modulator
 
         from wtfg.models import load_policy
 
         config = config or PolicyConfig()
-        policy = load_policy(lambda: modulator(config.ground_gain), "pressure-plate", name, config.checkpoint or None)
-        return Modulated(names, env, config, policy=policy)
+        policy = load_policy(lambda: modulator(config.ground_gain), "pressure-plate", name, checkpoint or None)
+        rule = Modulated(names, env, config, policy=policy)
+        rule.name = name  # the figure's title names the method (rl, ld)
+        return rule
     if name not in POLICIES:
         raise ValueError(f"unknown pressure-plate policy '{name}': choose one of {sorted(POLICIES) + list(LEARNED)}")
     if name == "knn":

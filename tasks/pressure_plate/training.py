@@ -1,4 +1,4 @@
-"""The pressure plate for ``wtfg train pressure-plate`` (registered in :data:`wtfg.learning.TRAINABLE`).
+"""The pressure plate for ``wtfg train pressure-plate`` (its :attr:`wtfg.task.Task.training`).
 
 * ``rl``: PPO with per-robot GAE against the central critic on
   :class:`~wtfg.tasks.pressure_plate.modulated.PressurePlateModulatorEnv` (N ∈ {2, 3, 4} robots
