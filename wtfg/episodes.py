@@ -155,7 +155,7 @@ def run_episodes(task: Task | str, policy: str, configs: Mapping | None = None, 
 
 
 def record_demos(task: Task | str, configs: Mapping | None = None, out: Path | None = None, *,
-                 episodes: int | None = None, seed: int = 0, progress: bool = False,
+                 episodes: int | None = None, seed: int | None = None, progress: bool = False,
                  on_episode=None) -> dict[str, np.ndarray]:
     """``wtfg demos``: the task's expert demonstrations, one row per step; returns the arrays.
 
@@ -167,6 +167,7 @@ def record_demos(task: Task | str, configs: Mapping | None = None, out: Path | N
         raise ValueError(f"task {task.name!r} records no demonstrations")
     spec = task.demos
     episodes = spec.episodes if episodes is None else episodes
+    seed = spec.seed if seed is None else seed
     if episodes < 1:
         raise ValueError(f"--episodes must be at least 1, got {episodes}")
     rows: dict[str, list] = {k: [] for k in spec.fields}

@@ -57,12 +57,14 @@ class Demonstrations:
         fields: row field → what it holds; :meth:`Episodes.demo_rows` fills them.
         expert: one line saying what the expert is (written to ``demos.json``).
         episodes: the default number of episodes.
+        seed: the default seed of the first episode.
     """
 
     policy: str
     fields: Mapping[str, str]
     expert: str = ""
     episodes: int = 10
+    seed: int = 0
 
 
 @dataclass(frozen=True)

@@ -112,7 +112,8 @@ def add_demos(sub) -> None:
         p = per_task.add_parser(name, help=f"{task.demos.expert or task.demos.policy}",
                                 description=f"{task.summary}. Expert: {task.demos.expert or task.demos.policy}.")
         p.add_argument("--episodes", type=int, default=task.demos.episodes, help="episodes (default: %(default)s)")
-        p.add_argument("--seed", type=int, default=0, help="seed of the first episode (default: %(default)s)")
+        p.add_argument("--seed", type=int, default=task.demos.seed,
+                       help="seed of the first episode (default: %(default)s)")
         add_config_groups(p, task.configs, skip=DEMOS_OPTIONS)
         p.add_argument("--out", default=f"runs/{name}_demos", help="output folder (default: %(default)s)")
         p.add_argument("--quiet", action="store_true", help="no progress bar")
