@@ -36,11 +36,22 @@ def test_train_rl_writes_model_curve_and_record_and_resumes(tmp_path):
     policy.load_state_dict(model["state_dict"])  # the shipped state rebuilds the policy
 
 
-@pytest.mark.parametrize("method", ["ld", "mamba"])
-def test_other_methods_train_on_the_demo(method, tmp_path):
-    r = train_task("demo", method, seed=1, out=tmp_path, iterations=1, frames_per_batch=40)
+def test_ld_trains_on_the_demo(tmp_path):
+    r = train_task("demo", "ld", seed=1, out=tmp_path, iterations=1, frames_per_batch=40)
     assert r["iterations"] == 1 and r["frames"] >= 40
     assert (tmp_path / "model.pt").is_file()
+
+
+def test_an_end_to_end_baseline_trains_on_the_demo_with_sb3_and_resumes(tmp_path):
+    r = train_task("demo", "mamba", seed=1, out=tmp_path, iterations=1, frames_per_batch=64)
+    assert r["iterations"] == 1 and r["frames"] == 64 and r["trainer"] == "stable-baselines3 PPO"
+    assert r["sb3"]["n_envs"] == 4 and r["sb3"]["n_steps"] == 16  # the default: four envs in subprocesses
+    record = json.loads((tmp_path / "training.json").read_text())
+    assert record["method"] == "mamba" and record["ppo"]["frames_per_batch"] == 64
+    assert torch.load(tmp_path / "model.pt", weights_only=True)["spec"]["encoder"] == "mamba"
+    assert {"curve.csv", "curve.png", "checkpoint.pt"} <= {p.name for p in tmp_path.iterdir()}
+    r = train_task("demo", "mamba", seed=1, out=tmp_path, iterations=2, frames_per_batch=64)  # resumes
+    assert [int(row["iteration"]) for row in _rows(tmp_path / "curve.csv")] == [1, 2] and r["frames"] == 128
 
 
 def test_init_starts_ppo_from_the_given_model_and_checks_it(tmp_path):
@@ -71,7 +82,7 @@ def test_init_starts_ppo_from_the_given_model_and_checks_it(tmp_path):
     assert all(torch.equal(a, b) for a, b in zip(seen["first"], start.values()))
     with pytest.raises(ValueError, match="--init"):
         train_task("demo", "mlp", out=tmp_path / "c", init=tmp_path / "a" / "model.pt")
-    train_task("demo", "mlp", out=tmp_path / "d", iterations=1, frames_per_batch=40)
+    train_task("demo", "mlp", out=tmp_path / "d", iterations=1, frames_per_batch=40, envs=1)
     with pytest.raises(ValueError, match="not a demo task-factor model"):
         train_task("demo", "rl", out=tmp_path / "e", init=tmp_path / "d" / "model.pt")
 
@@ -117,7 +128,7 @@ def test_the_demo_modulator_env_exposes_both_paths_and_an_expert():
     assert env.expert().shape == (1,)
     with torch.no_grad():  # as in rollout collection: the gradients must still be there
         d = task_training("demo").modulator()(inp)
-        inp, reward, done, _ = env.step(d)
+        inp, reward, terminated, truncated, _ = env.step(d)
     assert inp.paths.abs().max() > 0 and reward.shape == (1,)
 
 

@@ -22,7 +22,8 @@ def test_following_the_oracle_through_the_modulator_env_solves_the_puzzle():
         n = len(label)
         d = Decision(action=torch.zeros(1, n, 2), log_prob=torch.zeros(1, n), entropy=torch.zeros(1, n),
                      selection=label.view(1, n), gain=torch.full((1, n), 20.0))
-        inp, reward, done, info = env.step(d)
+        inp, reward, terminated, truncated, info = env.step(d)
+        done = terminated or truncated
         assert reward.shape == (n,) and bool((reward == reward[0]).all())  # the team reward for every robot
     assert info["stage"] == 3, info
 

@@ -27,7 +27,8 @@ def test_following_the_tsp_expert_through_the_modulator_env_collects_every_targe
         assert inp.path_mask[0, 0].tolist() == avail  # the mask is the goals' availability
         if label >= 0:
             assert avail[int(label)]  # the expert only labels available goals
-        inp, reward, done, info = env.step(_follow(label))
+        inp, reward, terminated, truncated, info = env.step(_follow(label))
+        done = terminated or truncated
         steps += 1
     assert info["found"] == 2 and info["efficiency"] > 0.3, info
     assert reward.shape == (1,)
@@ -70,8 +71,9 @@ def test_search_ld_is_ppo_on_the_reward_plus_the_tsp_experts_bonus(tmp_path, sea
             other = [k for k, g in enumerate(plain.names.goals) if plain.result.goal_available[g] and k != label]
             label = torch.tensor(other[:1] or [int(label)])
         agree = bool(label == bonus.env.expert())
-        _, r0, done, _ = plain.step(_follow(label))
-        _, r1, _, info = bonus.step(_follow(label))
+        _, r0, terminated, truncated, _ = plain.step(_follow(label))
+        _, r1, _, _, info = bonus.step(_follow(label))
+        done = terminated or truncated
         assert float(r1 - r0) == pytest.approx(0.3 if agree else 0.0) and bool(info["expert_hits"]) == agree
         seen.add(agree)
         if done:

@@ -68,7 +68,7 @@ class _Env:
 
     def step(self, decision):
         self.t += 1
-        return self._obs(), torch.tensor([-0.1, -0.1]), self.t >= 2, {}
+        return self._obs(), torch.tensor([-0.1, -0.1]), self.t >= 2, False, {}
 
 
 def test_expert_bonus_rewards_each_robot_that_follows_its_label():
@@ -78,9 +78,9 @@ def test_expert_bonus_rewards_each_robot_that_follows_its_label():
     env.reset(0)
     d = Decision(action=torch.zeros(1, 2, 2), log_prob=torch.zeros(1, 2), entropy=torch.zeros(1, 2),
                  selection=torch.tensor([[2, 1]]))
-    _, r, _, info = env.step(d)
+    _, r, _, _, info = env.step(d)
     assert torch.allclose(r, torch.tensor([0.2, -0.1]))
-    _, r, done, _ = env.step(d)
+    _, r, done, _, _ = env.step(d)
     assert torch.allclose(r, torch.tensor([-0.1, 0.2])) and done
     with pytest.raises(TypeError, match="expert"):
         ExpertBonus(object())

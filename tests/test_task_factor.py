@@ -191,7 +191,7 @@ class ToyPaths:
         best = self.paths[0, :, :, 0].argmax(-1)
         reward = (decision.selection[0] == best).float()
         self.t += 1
-        return self._obs(), reward, self.t >= self.steps, {}
+        return self._obs(), reward, False, self.t >= self.steps, {}  # cut off after `steps`: truncated
 
 
 def _ppo(seed=0, frames=200):
@@ -209,9 +209,45 @@ def _greedy_success(policy, episodes=40):
             inp, done = env.reset(s), False
             while not done:
                 d = policy(inp, greedy=True)
-                inp, r, done, _ = env.step(d)
+                inp, r, terminated, truncated, _ = env.step(d)
+                done = terminated or truncated
                 hits, total = hits + float(r.sum()), total + r.numel()
     return hits / total
+
+
+class _Ending(ToyPaths):
+    """ToyPaths that ends after ``steps`` either as a terminal state or as a time-out."""
+
+    def __init__(self, terminal: bool):
+        self.terminal = terminal
+
+    def step(self, decision):
+        obs, _, _, ended, info = super().step(decision)
+        reward = torch.ones(self.N)
+        return obs, reward, ended and self.terminal, ended and not self.terminal, info
+
+
+class _ConstantCritic(torch.nn.Module):
+    def __init__(self, value: float):
+        super().__init__()
+        self.value, self.w = value, torch.nn.Parameter(torch.zeros(()))
+
+    def forward(self, inp):
+        return torch.full((inp.robots.shape[0],), self.value) + 0 * self.w
+
+
+@pytest.mark.parametrize("terminal", [True, False])
+def test_ppo_bootstraps_a_truncated_episode_but_not_a_terminated_one(terminal):
+    """The last step's return target: ``r`` after a terminal state, ``r + γ V(s_T)`` after a time-out."""
+    cfg = PPOConfig(frames_per_batch=4, minibatch=4, epochs=1, gamma=0.9, lam=1.0)
+    ppo = PPO(PathModulator(3, 2, 2, gain=False), _ConstantCritic(5.0), cfg)
+    rollout = ppo.collect(_Ending(terminal), 4, iter(range(100)), torch.Generator().manual_seed(0))
+    last = rollout.targets[3]  # ToyPaths episodes are 4 steps long: one episode
+    want = 1.0 if terminal else 1.0 + 0.9 * 5.0
+    assert torch.allclose(last, torch.full_like(last, want)), (last, want)
+    # an earlier step's target is the discounted sum to the end (λ = 1): the bootstrap reaches back too
+    first = rollout.targets[0]
+    assert torch.allclose(first, torch.full_like(first, 1 + 0.9 + 0.81 + 0.729 * want)), first
 
 
 def test_ppo_learns_the_toy_selection_task(tmp_path):
@@ -304,8 +340,8 @@ class ToyOracle(ToyPaths):
         return torch.where(torch.tensor(self.t % 5 == 4), torch.full_like(best, -1), best)
 
     def step(self, decision):
-        obs, reward, done, info = super().step(decision)
-        return obs, reward, done, {"hits": float(reward.mean())} if done else {}
+        obs, reward, terminated, truncated, info = super().step(decision)
+        return obs, reward, terminated, truncated, {"hits": float(reward.mean())} if truncated else {}
 
 
 def _fit(tmp_path, seed=0):

@@ -95,7 +95,8 @@ def dagger_episode(env, policy: PathModulator, seed: int, beta: float, rng: np.r
         valid.append(ok)
         step = Decision(action=d.action, log_prob=d.log_prob, entropy=d.entropy, selection=sel.view(1, n),
                         gain=d.gain)
-        inp, reward, done, info = env.step(step)
+        inp, reward, terminated, truncated, info = env.step(step)
+        done = terminated or truncated
         ret += float(torch.as_tensor(reward, dtype=torch.float64).mean())
     counted = int(sum(int(v.sum()) for v in valid))
     return {"inputs": inputs, "labels": labels, "valid": valid, "steps": len(inputs),

@@ -94,8 +94,12 @@ class ModulatorEnv(Protocol):
     def reset(self, seed: int) -> ModulatorInput:
         """Start an episode; returns a batch of one team."""
 
-    def step(self, decision: Decision) -> tuple[ModulatorInput, torch.Tensor, bool, dict]:
-        """Apply the decision; returns the next observation, rewards ``(N,)``, done, info."""
+    def step(self, decision: Decision) -> tuple[ModulatorInput, torch.Tensor, bool, bool, dict]:
+        """Apply the decision; returns the next observation, rewards ``(N,)``, terminated, truncated, info.
+
+        As in Gymnasium: ``terminated`` — the task ended (no value after it); ``truncated`` — the
+        episode was cut off (by the step limit): PPO bootstraps from the critic's value there.
+        """
 
 
 def pad_inputs(inputs: list[ModulatorInput]) -> ModulatorInput:
@@ -180,16 +184,17 @@ class PPO:
         while len(out.actions) < frames:  # team steps, as the curve counts them
             inp = env.reset(next(seeds))
             steps, rewards, dones, values, ret = [], [], [], [], 0.0
-            done = False
-            while not done:
+            terminated = truncated = False
+            while not (terminated or truncated):
                 decision = self.policy(inp, generator=generator)
                 values.append(self.critic(inp)[0])
                 steps.append((inp, decision.action[0], decision.log_prob[0]))
-                inp, reward, done, info = env.step(decision)
+                inp, reward, terminated, truncated, info = env.step(decision)
                 rewards.append(torch.as_tensor(reward, dtype=torch.float32))
-                dones.append(float(done))
+                dones.append(float(terminated))
                 ret += float(torch.as_tensor(reward).sum())
-            values.append(torch.zeros(()))  # terminal state: no bootstrap
+            # a terminal state has no value; a cut-off one bootstraps from the critic
+            values.append(torch.zeros(()) if terminated else self.critic(inp)[0])
             N = steps[0][0].robots.shape[1]
             R = torch.stack(rewards).view(-1, N)
             mask = torch.stack([s[0].robot_mask[0] for s in steps])

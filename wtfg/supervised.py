@@ -116,7 +116,7 @@ class ExpertBonus:
 
     def step(self, decision):
         labels = torch.as_tensor(self.env.expert())
-        obs, reward, done, info = self.env.step(decision)
+        obs, reward, terminated, truncated, info = self.env.step(decision)
         hits = (decision.selection[0] == labels).float()
         reward = torch.as_tensor(reward, dtype=torch.float32) + self.bonus * hits
-        return obs, reward, done, {**info, "expert_hits": hits}
+        return obs, reward, terminated, truncated, {**info, "expert_hits": hits}

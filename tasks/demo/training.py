@@ -65,7 +65,8 @@ class DemoModulatorEnv:
         self.velocity = np.clip(-step.numpy(), -1.0, 1.0)
         frame = self.world.step({"velocity": self.velocity})
         reward, done = _reward(self.world, self.config)
-        return self._observe(frame), torch.tensor([reward]), done, {}
+        reached = reward > 0
+        return self._observe(frame), torch.tensor([reward]), reached, done and not reached, {}
 
 
 class DemoDirectEnv:

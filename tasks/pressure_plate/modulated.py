@@ -221,4 +221,5 @@ class PressurePlateModulatorEnv:
             info = {"stage": int(e.stages.stage), "steps": int(e.steps), "stage_fraction": m.stage_fraction,
                     "success": float(m.success)}
         n = len(self.names.robots)
-        return self._observe(frame), torch.full((n,), float(reward)), done, info
+        terminated = done and self.driver.env.all_at_goal()  # else cut off at max_steps
+        return self._observe(frame), torch.full((n,), float(reward)), terminated, done and not terminated, info

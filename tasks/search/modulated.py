@@ -175,4 +175,6 @@ class SearchModulatorEnv:
             m = episode_metrics(self.driver.collected_at, self.driver.env.steps, self.config.max_steps,
                                 self.driver.episode_return)
             info = {"efficiency": m.efficiency, "found": m.found, "targets": m.targets}
-        return self._observe(frame), torch.tensor([reward], dtype=torch.float32), done, info
+        terminated = done and bool(self.driver.env.collected.all())  # else cut off at max_steps
+        reward = torch.tensor([reward], dtype=torch.float32)
+        return self._observe(frame), reward, terminated, done and not terminated, info
