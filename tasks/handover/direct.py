@@ -19,11 +19,10 @@ At an episode's end ``info`` holds its metrics: ``success``, ``giver_grasped`` (
 object at some step), ``steps``, ``return`` and ``receiver_distance`` (the receiver's end-effector
 to its grasp point).
 
-**Budget.** The paper trains its baselines for 5·10⁶ steps (about two days here). The shipped
-models (``tasks/handover/models/{mlp,rnn,mamba,transformer}.pt``) have the task factor's RL
-settings and iteration count (:data:`~.rl.HANDOVER_PPO`, 30 iterations of 2 000 steps: 60 000
-steps, 120 episodes, about 20 min each on one core at ~50 env steps/s): more than the task factor's
-fresh-weight RL runs (8 000 and 26 000 steps), fewer than the shipped RL's 87 796.
+**Budget.** The paper trains its baselines for 5·10⁶ steps. The shipped models
+(``tasks/handover/models/{mlp,rnn,mamba,transformer}.pt``) have the task factor's RL settings and
+iteration count (:data:`~.rl.HANDOVER_PPO`, 30 iterations of 2 000 steps: 60 000 steps); their
+training records sit beside them (``.json``) and results/README.md compares the budgets.
 """
 
 from __future__ import annotations

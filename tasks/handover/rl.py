@@ -32,8 +32,8 @@ between about 10⁻¹² and 10⁻⁴, too small for a freshly initialised networ
 default selector carries a steepest-path prior (:class:`SteepestJointSelector`), as the search
 modulator does; ``joint_selector(None)`` is the paper's plain selector.
 
-**Budget.** The paper's 5·10⁶ environment steps (8 parallel environments) are about two days of
-this machine's ~30 closed-loop steps/s on 2 cores; :data:`HANDOVER_PPO` keeps the paper's settings
+**Budget.** The paper trains for 5·10⁶ environment steps (8 parallel environments);
+:data:`HANDOVER_PPO` keeps the paper's settings
 (learning rate 3·10⁻⁴ for actor and critic, γ 0.99, λ 0.95, clip 0.2, entropy 0.005, critic 0.5,
 5 epochs, minibatches of 400, gradient clip 1) and takes batches of at least 2 000 steps (groups
 of four episodes), and ``wtfg train handover --method rl`` runs :data:`ITERATIONS` iterations by
@@ -41,17 +41,8 @@ default. Episodes run in ``workers`` processes (:class:`SelectorEpisodes`); each
 sampling noise is seeded from the PPO generator in episode order, so the result does not depend on
 the number of workers.
 
-**Measured here** (seed 0; held-out seeds 100–119, greedy; ``wtfg run handover --policy rl
---checkpoint M --episodes 20 --seed 100``):
-
-* from fresh weights without the prior, 4 iterations (8 000 steps): return falling from −1.3 to
-  −4.6, no success (stopped);
-* from fresh weights with the prior, 13 iterations (26 000 steps): every sampled episode grasps,
-  none succeeds, the return flat at AICON's −2.0 (stopped);
-* the shipped ``models/rl.pt``: ``--init tasks/handover/models/ld.pt --critic-warmup 2 --policy-lr
-  1e-4``, 30 iterations, 87 796 steps, 228 episodes, 41 min on 2 cores. The joint selector fitted
-  to LD agrees with LD on 61 % of held-out arm-steps; the sampled success rate over the 30
-  iterations swings between 0 and 0.75 without a trend. Greedy, it completes 12/20 (LD 10/20).
+What each training run reached (from fresh weights, with and without the prior, and the shipped
+model started from LD) is measured in results/README.md.
 """
 
 from __future__ import annotations
