@@ -150,3 +150,15 @@ class PlanarWorld:
             q = self.arena.clamp(p)
             if not np.array_equal(p, q):
                 body.position = (float(q[0]), float(q[1]))
+
+
+def checked_velocities(actions: dict, agents, spaces: dict) -> dict[str, np.ndarray]:
+    """Every agent's velocity from an env's ``actions`` (``(2,)`` each, zero where absent), clipped to its
+    action space; a wrong shape or a non-finite value raises ``ValueError`` naming the agent."""
+    v = {}
+    for agent in agents:
+        a = np.asarray(actions.get(agent, np.zeros(2)), dtype=float).reshape(-1)
+        if a.shape != (2,) or not np.isfinite(a).all():
+            raise ValueError(f"action of '{agent}' must be a finite (2,) velocity, got {a}")
+        v[agent] = np.clip(a, spaces[agent].low, spaces[agent].high)
+    return v
