@@ -24,6 +24,7 @@ from wtfg.tasks.pressure_plate.config import PressurePlateConfig  # noqa: F401  
 from wtfg.tasks.pressure_plate.layout import HIGH, LOW, Layout, on_right, sample_layout
 from wtfg.tasks.pressure_plate.stage import (
     STAGES,
+    UNLIMITED,
     StageMachine,
     StepFacts,
     pressing,
@@ -48,8 +49,48 @@ class PressurePlateEnv(ParallelEnv):
     left plate, 2 the right plate, 0 a wall, obstacle or nothing); the quadrotor sees its position
     and velocity, every ground robot's position, the door's position and open flag, the goal's
     position and the grid it has charted (0.5 unexplored, 0 free, 1 a plate or obstacle).
-    ``readings`` holds the raw sensor readings the AICON graph takes
-    (:class:`wtfg.tasks.pressure_plate.driver.PressurePlateDriver`).
+
+    Agents never leave an episode early: a robot that reaches the goal zone stays an agent (it may
+    still move, and its goal reward is paid once); every agent is in every step's dicts until the
+    episode terminates or is truncated, when all of them finish on the same step.
+
+    Infos: string keys, fixed-shape arrays (what ``torchrl``'s ``PettingZooWrapper`` stacks into
+    specs; the same keys and shapes at reset and at every step, fresh arrays each time). Every
+    agent's holds ``stage`` (``()`` int, the stage machine's stage after the step, 0 to 3); beside
+    it the raw sensor readings the AICON graph's sensors take, a variable set as an ``(n, 2)``
+    array and its boolean ``(n,)`` ``_mask`` (rows where the mask is off are zero; plates in the
+    order ``plate_left``, ``plate_right``); ``K`` obstacles, ``G²`` cells:
+
+    * ``robot_i``: ``position`` ``(2,)`` (its noisy position reading), ``lidar_plates`` ``(2, 2)``
+      with ``lidar_plates_mask`` (the plates its LiDAR fixes, as offsets from the robot);
+    * ``quadrotor``: ``drone_position`` ``(2,)``, ``grid_seen`` / ``grid_values`` ``(G²,)``,
+      ``plate_sightings`` ``(2, 2)`` with ``plate_sightings_mask`` (the plates in view),
+      ``obstacle_sightings`` ``(K, 2)`` with ``obstacle_sightings_mask``, ``door_sighting`` and
+      ``goal_sighting`` ``(2,)``, ``door_open`` ``()`` (0/1).
+
+    :attr:`readings` holds the same readings with the variable sets as dicts (by plate name, by
+    obstacle index) and the robots' readings as lists (what
+    :class:`wtfg.tasks.pressure_plate.driver.PressurePlateDriver` feeds the graph).
+
+    Global state (:meth:`state`, :attr:`state_space`, for a centralised critic, e.g. MAPPO's): a
+    flat ``float32`` vector, in this order:
+
+    * every agent's observation, in :attr:`possible_agents` order (``robot_0 … robot_{N-1}``, then
+      ``quadrotor``): the team's joint view, so the critic is at least as informed as any actor;
+    * the true plate centres ``plate_left``, ``plate_right`` ``(2,)`` each, the door's centre
+      ``(2,)`` and open flag (0/1), the goal's centre ``(2,)``;
+    * the stage one-hot ``(4,)`` (stages 0 to 3);
+    * the stage machine's memory the coming rewards and transitions depend on: the left-plate robot
+      one-hot ``(N,)`` (all 0 before ``0 → 1``), whether the right plate has been pressed during
+      stage 1 (0/1), which robots have already had their goal reward ``(N,)`` (0/1), and the share
+      of the current stage's plate-holding budget still payable (``max(0, 1 - held / hold_steps)``;
+      1 with the unlimited ``hold_steps = -1``, 0 from stage 2 on, when no plate pays);
+    * the true obstacle centres ``(K, 2)`` row by row;
+    * the elapsed fraction of the episode ``steps / max_steps`` (the truncation made predictable).
+
+    Robots see the plates only through their LiDAR and the quadrotor through its sensing radius,
+    so the plate centres are privileged; the rest after the observations is what the return
+    depends on but no observation carries. Its length is :meth:`state_size`.
     """
 
     metadata = {"name": "wtfg_pressure_plate_v0", "render_modes": []}
@@ -74,6 +115,7 @@ class PressurePlateEnv(ParallelEnv):
                             for a in self.robot_agents}
         self._act_spaces[QUADROTOR] = spaces.Box(-c.drone_speed, c.drone_speed, (2,), np.float64)
         self.stages = StageMachine(c.robots)
+        self.state_space = spaces.Box(-np.inf, np.inf, (self.state_size(),), np.float32)
         self._rng = np.random.default_rng(0)
 
     def observation_space(self, agent: str):
@@ -83,6 +125,39 @@ class PressurePlateEnv(ParallelEnv):
     def action_space(self, agent: str):
         """The agent's velocity box ``[-speed, speed]²`` [m/s]."""
         return self._act_spaces[agent]
+
+    def state_size(self) -> int:
+        """Length of :meth:`state`: the observations, 16 world entries, ``2 N`` robot flags, ``2 K`` obstacle ones."""
+        c = self.config
+        obs = sum(self._obs_spaces[a].shape[0] for a in self.possible_agents)
+        return obs + 4 + 3 + 2 + (STAGES + 1) + 2 * c.robots + 2 + 2 * c.obstacles + 1
+
+    def state(self) -> np.ndarray:
+        """The global state (see the class docstring): a fresh ``float32`` ``(state_size(),)`` vector.
+
+        Defined from :meth:`reset` on, also once the episode is over (the final state).
+        """
+        if not hasattr(self, "world"):
+            raise RuntimeError("no state before the first reset()")
+        c, lay, sm = self.config, self.layout, self.stages
+        obs = self._all_observations()
+        stage = np.zeros(STAGES + 1)
+        stage[sm.stage] = 1.0
+        left_robot = np.zeros(c.robots)
+        if sm.left_robot is not None:
+            left_robot[sm.left_robot] = 1.0
+        if sm.stage >= 2:
+            budget = 0.0
+        elif c.hold_steps == UNLIMITED:
+            budget = 1.0
+        else:
+            budget = max(0.0, 1.0 - self.held[sm.stage] / c.hold_steps) if c.hold_steps > 0 else 0.0
+        # sm._right_pressed: the stage machine's own 1 → 2 memory (stage.py offers no public view of it)
+        s = np.concatenate([*(obs[a] for a in self.possible_agents), lay.plate_left, lay.plate_right,
+                            [0.0, c.door_y, float(self.door_open)], lay.goal, stage, left_robot,
+                            [float(sm._right_pressed)], self.reached, [budget], lay.obstacles.ravel(),
+                            [self.steps / c.max_steps]])
+        return s.astype(np.float32)
 
     # -- episode ---------------------------------------------------------------------------
 
@@ -230,6 +305,10 @@ class PressurePlateEnv(ParallelEnv):
         self._readings = readings
 
     def _observations(self) -> dict[str, np.ndarray]:
+        obs = self._all_observations()
+        return {a: obs[a] for a in self.agents}
+
+    def _all_observations(self) -> dict[str, np.ndarray]:
         c, lay = self.config, self.layout
         door = np.array([0.0, c.door_y])
         obs = {}
@@ -239,10 +318,34 @@ class PressurePlateEnv(ParallelEnv):
         quad = self.world.position(QUADROTOR)
         obs[QUADROTOR] = np.concatenate([quad, self.world.velocity(QUADROTOR), self.robot_positions().ravel(), door,
                                          [float(self.door_open)], lay.goal, self.charted]).astype(np.float32)
-        return {a: obs[a] for a in self.agents}
+        return obs
 
-    def _infos(self) -> dict[str, dict]:
-        return {a: {"stage": self.stages.stage} for a in self.agents}
+    def _infos(self) -> dict[str, dict[str, np.ndarray]]:
+        """Fresh fixed-shape arrays under string keys (see the class docstring)."""
+        r, c = self._readings, self.config
+
+        def masked(readings: dict, keys) -> tuple[np.ndarray, np.ndarray]:
+            values, mask = np.zeros((len(keys), 2)), np.zeros(len(keys), dtype=bool)
+            for i, k in enumerate(keys):
+                if k in readings:
+                    values[i], mask[i] = readings[k], True
+            return values, mask
+
+        stage = np.asarray(self.stages.stage, dtype=np.int64)
+        infos = {}
+        for a, p, fixes in zip(self.robot_agents, r["robot_positions"], r["lidar_plates"]):
+            lidar, lidar_mask = masked(fixes, PLATES)
+            infos[a] = {"stage": stage.copy(), "position": p.copy(), "lidar_plates": lidar,
+                        "lidar_plates_mask": lidar_mask}
+        plates, plates_mask = masked(r["plate_sightings"], PLATES)
+        obstacles, obstacles_mask = masked(r["obstacle_sightings"], range(c.obstacles))
+        infos[QUADROTOR] = {"stage": stage.copy(), "drone_position": r["drone_position"].copy(),
+                            "grid_seen": r["grid_seen"].copy(), "grid_values": r["grid_values"].copy(),
+                            "plate_sightings": plates, "plate_sightings_mask": plates_mask,
+                            "obstacle_sightings": obstacles, "obstacle_sightings_mask": obstacles_mask,
+                            "door_sighting": r["door_sighting"].copy(), "goal_sighting": r["goal_sighting"].copy(),
+                            "door_open": np.asarray(r["door_open"], dtype=np.float64)}
+        return {a: infos[a] for a in self.agents}
 
     def ground_truth(self) -> dict[str, np.ndarray]:
         """True positions (robots, quadrotor, plates, goal, door, obstacles), door state and stage."""

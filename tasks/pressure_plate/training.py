@@ -32,8 +32,10 @@
 
 from __future__ import annotations
 
+import gymnasium
 import numpy as np
 import torch
+from gymnasium import spaces
 from wtfg.tasks.pressure_plate.env import QUADROTOR, PressurePlateConfig, PressurePlateEnv
 from wtfg.tasks.pressure_plate.modulated import (
     CONTEXT_FEATURES,
@@ -74,17 +76,24 @@ def _ld(out, seed: int, progress: bool) -> dict:
     return train_ld(out, seed, progress)
 
 
-class PressurePlateDirectEnv:
-    """Gymnasium-style single-agent view of the pressure plate for the end-to-end baselines.
+class PressurePlateDirectEnv(gymnasium.Env):
+    """The pressure plate as one ``gymnasium.Env`` for the end-to-end baselines.
 
     Observation: ``max_robots`` robot slots, each a robot's own flat observation (position,
     velocity, door, goal, LiDAR distances and hit IDs) and a 1 for a present robot (zeros for an
     empty slot), then the quadrotor's observation with its robot positions padded to
-    ``max_robots``. Action: the quadrotor's then each slot's velocity, in units of the speeds
-    (``2 + 2 max_robots``; empty slots are ignored). Reward: the env's team reward. At the end
-    ``info`` holds the episode's metrics (``stage_fraction``, ``success``, ``stage``, ``steps``,
-    ``return``).
+    ``max_robots``: a ``float32`` box of :attr:`observation_size` (the same for every team size).
+    Action: the quadrotor's then each slot's velocity, in units of the speeds, ``[-1, 1]`` of
+    :attr:`action_size` ``= 2 + 2 max_robots`` (empty slots are ignored). Reward: the env's team
+    reward. At the end ``info`` holds the episode's metrics (``stage_fraction``, ``success``,
+    ``stage``, ``steps``, ``return``), else it is empty.
+
+    Each reset draws the team size from ``robots`` with :attr:`np_random` (seeded by
+    ``reset(seed=s)``: the draw of ``np.random.default_rng(s)``) and resets that size's
+    :class:`PressurePlateEnv` with ``s`` (unseeded: with a seed drawn from :attr:`np_random`).
     """
+
+    metadata = {"render_modes": []}
 
     def __init__(self, robots=(2, 3, 4), env: PressurePlateConfig | None = None, max_robots: int = MAX_ROBOTS):
         import dataclasses
@@ -98,6 +107,8 @@ class PressurePlateDirectEnv:
         c = base
         self.robot_size = 8 + 2 * c.lidar_rays + 1
         self.quad_size = 4 + 2 * self.max_robots + 5 + c.grid * c.grid
+        self.observation_space = spaces.Box(-np.inf, np.inf, (self.observation_size,), np.float32)
+        self.action_space = spaces.Box(-1.0, 1.0, (self.action_size,), np.float32)
 
     @property
     def observation_size(self) -> int:
@@ -123,11 +134,12 @@ class PressurePlateDirectEnv:
         out[k + 4 + 2 * M:] = q[4 + 2 * n:]
         return out
 
-    def reset(self, seed=None):
+    def reset(self, seed: int | None = None, options: dict | None = None):
         """Start an episode (team size drawn from ``robots`` by ``seed``); returns ``(observation, {})``."""
-        n = self.robots[np.random.default_rng(seed).integers(len(self.robots))]
+        super().reset(seed=seed)
+        n = self.robots[self.np_random.integers(len(self.robots))]
         self.env = self.envs[n]
-        obs, _ = self.env.reset(seed=seed)
+        obs, _ = self.env.reset(seed=seed if seed is not None else int(self.np_random.integers(2**63)))
         self.last, self.episode_return = self._flat(obs), 0.0
         return self.last, {}
 
