@@ -1,6 +1,7 @@
 """The handover's learned task factor: "stay" labels, the state-read expert, the context, the shipped selector.
 
-Most fast tests need no simulator (hand-made graph steps and observations); the shipped selector
+Most fast tests need no simulator (hand-made graph steps and observations, or fake collected rows
+for the DAgger rounds); the shipped selector
 runs one 30-step episode; the tests that collect rows or run full episodes are marked slow.
 """
 
@@ -168,6 +169,50 @@ def test_state_expert_corrects_a_sagging_or_overshooting_carry_on_both_axes():
     low = _obs([0.05, -0.35, 0.86], [0.0, 0.3, 1.0], [0.05, -0.30, 0.86], grasping=(1, 0))
     d = st.commands(low)
     assert st.state.giver == "lift" and d[0][2] == 1.0 and np.allclose(d[0][:2], 0.0)
+
+
+def test_handover_dagger_rounds_follow_the_schedule_and_keep_every_round(tmp_path, monkeypatch):
+    """The handover's rounds on :func:`wtfg.dagger.dagger`, with the simulator replaced by fake rows."""
+    import wtfg.tasks.handover.env as handover_env
+    import wtfg.tasks.handover.training as training
+
+    from wtfg.models import load_policy
+
+    calls = []
+
+    class NoEnv:
+        def __init__(self, config):
+            pass
+
+        def close(self):
+            calls.append("closed")
+
+    def fake_collect(seeds, model=None, beta=1.0, *, env=None, progress=False):
+        seeds = list(seeds)
+        calls.append((seeds, model is None, beta))
+        rng = np.random.default_rng(seeds[0])
+        n = 6 * len(seeds)
+        labels = rng.random((n, CHOICES))
+        rows = {"inputs": rng.standard_normal((n, FEATURES)), "valid": np.ones((n, CHOICES), bool),
+                "labels": labels / labels.sum(1, keepdims=True), "episode": np.repeat(seeds, 6)}
+        return rows, [{"seed": s, "success": s % 2 == 0} for s in seeds]
+
+    monkeypatch.setattr(handover_env, "HandoverEnv", NoEnv)
+    monkeypatch.setattr(training, "collect", fake_collect)
+    rec = training.train_dagger(tmp_path, seed=2, demos=3, rounds=2, episodes=2, epochs=2)
+    # round 0: the expert alone on seeds 2000-2002; round k: the last selector, beta 0.5^k, the next seeds
+    assert calls == [([2000, 2001, 2002], True, 1.0), ([2003, 2004], False, 0.5), ([2005, 2006], False, 0.25),
+                     "closed"]
+    assert [(r["round"], r["beta"], r["successes"], r["episodes"], r["rows"]) for r in rec["rounds"]] == [
+        (0, 1.0, 2, 3, 18), (1, 0.5, 1, 2, 30), (2, 0.25, 1, 2, 42)]
+    assert rec["samples"] == 42 and rec["episodes"] == 7
+    rows = np.load(tmp_path / "rows.npz")
+    assert list(rows["episode"]) == list(np.repeat(range(2000, 2007), 6))
+    assert len(np.load(tmp_path / "round_1" / "rows.npz")["labels"]) == 30 and not (tmp_path / "round_0").exists()
+    for d in (tmp_path, tmp_path / "round_1", tmp_path / "round_2"):
+        load_policy(selector, "handover", "ld", d / "model.pt")
+    with pytest.raises(ValueError, match="rounds"):
+        training.train_dagger(tmp_path, rounds=-1)
 
 
 @pytest.fixture(scope="module")

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from wtfg.checkpoint import load_checkpoint, save_checkpoint
-from wtfg.dagger import DaggerConfig, dagger_episode, train_dagger
+from wtfg.dagger import DaggerConfig, dagger, dagger_episode, merge_rows, train_dagger
 from wtfg.modulator import (
     ArmSelector,
     JointSelector,
@@ -330,7 +330,40 @@ def test_handover_selectors_respect_the_validity_mask_and_fit_soft_labels():
     assert (probs[..., 4:] < 1e-6).all()
 
 
-# DAgger on the modulator: a toy oracle is learned, the curve is written, same seed same model, bad input
+# DAgger: the one loop's schedule and aggregation; on the modulator a toy oracle is learned, the curve is
+# written, same seed same model, bad input
+
+def test_the_dagger_loop_decays_beta_aggregates_rows_and_records_each_round(tmp_path):
+    calls, saved = [], []
+
+    def collect(k, beta, model):
+        calls.append((k, beta, model))
+        return {"x": np.full(k + 1, k), "ids": [k] * (k + 1)}, f"info {k}"
+
+    def fit(k, rows, model):
+        return len(rows["ids"]), {"fit": k}  # the "model" is the number of rows it was fitted on
+
+    last, records = dagger(collect, fit, rounds=4, beta=0.5, merge=merge_rows, curve=tmp_path / "curve.csv",
+                           record=lambda r: {"beta": r.beta, "rows": len(r.rows["x"]), "info": r.collected},
+                           checkpoint=lambda r: saved.append((r.index, r.model, r.fit)))
+    # beta_0 = 1 (the demonstrations), beta_k = beta^k; round k is given the model fitted after round k - 1
+    assert calls == [(0, 1.0, None), (1, 0.5, 1), (2, 0.25, 3), (3, 0.125, 6)]
+    assert np.array_equal(last.rows["x"], [0, 1, 1, 2, 2, 2, 3, 3, 3, 3]) and last.rows["ids"] == list(last.rows["x"])
+    assert (last.index, last.beta, last.model, last.fit) == (3, 0.125, 10, {"fit": 3})
+    assert saved == [(0, 1, {"fit": 0}), (1, 3, {"fit": 1}), (2, 6, {"fit": 2}), (3, 10, {"fit": 3})]
+    assert records[1] == {"round": 1, "beta": 0.5, "rows": 3, "info": "info 1"}
+    table = list(csv.DictReader(open(tmp_path / "curve.csv")))
+    assert [r["round"] for r in table] == ["0", "1", "2", "3"] and table[3]["rows"] == "10"
+    # an empty side of a merge is dropped; tensors are concatenated
+    empty = {"x": np.zeros(0), "t": torch.zeros(0, 2)}
+    full = {"x": np.ones(2), "t": torch.ones(2, 2)}
+    assert merge_rows(empty, full) is full and merge_rows(full, empty) is full
+    assert merge_rows(full, full)["t"].shape == (4, 2)
+    with pytest.raises(ValueError, match="rounds"):
+        dagger(collect, fit, rounds=0, beta=0.5)
+    with pytest.raises(ValueError, match="beta"):
+        dagger(collect, fit, rounds=1, beta=-0.1)
+
 
 class ToyOracle(ToyPaths):
     """ToyPaths with its oracle: the path with the largest first feature (none on every fifth step)."""

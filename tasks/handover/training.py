@@ -11,6 +11,9 @@ then on the states the selector itself reaches:
    reached and labelled too), every visited state labelled by the expert; the selector is refitted
    on all rows after each round.
 
+The rounds are the project's one DAgger loop, :func:`wtfg.dagger.dagger` (schedule, aggregation,
+records); this module supplies the handover's collection (:func:`collect`) and fit.
+
 The paper's LD trains offline on demonstrations only (:func:`train_dagger` with ``rounds=0``);
 offline, the selector drifts into states the expert never visited (it lifts the object far too high, carries
 it too fast, approaches the grasp point from the side) and the scripted expert, whose phase is a
@@ -265,53 +268,63 @@ def collect(seeds, model=None, beta: float = 1.0, *, env=None, progress: bool = 
     return col.arrays(), records
 
 
-def _merge(a: dict, b: dict) -> dict:
-    if not len(a.get("labels", [])):
-        return b
-    return {k: np.concatenate([a[k], b[k]]) for k in a}
-
-
 def train_dagger(out, seed: int = 0, progress: bool = False, *, demos: int = DEMO_EPISODES,
                  rounds: int = DAGGER_ROUNDS, episodes: int = DAGGER_EPISODES, epochs: int = 200,
                  lr: float = 3e-3) -> dict:
-    """Expert demonstrations then DAgger rounds (module docstring); writes ``out/model.pt`` and ``out/rows.npz``."""
+    """Expert demonstrations then DAgger rounds (module docstring); writes ``out/model.pt`` and ``out/rows.npz``.
+
+    The rounds are :func:`wtfg.dagger.dagger`'s (``rounds + 1`` of them, round 0 the ``demos``
+    demonstrations, ``β_k = FIRST_BETA**k``, rows aggregated by :func:`wtfg.dagger.merge_rows`);
+    this task collects a round with :func:`collect` and fits a fresh selector on all rows with
+    :func:`~.learned.fit_ld`; each DAgger round's rows and selector are also kept in ``out/round_k/``.
+    """
     from wtfg.tasks.handover.env import EnvConfig, HandoverEnv
     from wtfg.tasks.handover.learned import fit_ld, save_ld
 
+    from wtfg.dagger import dagger
+
     if demos < 2:
         raise ValueError(f"need at least 2 demonstration episodes (the fit holds one out), got {demos}")
+    if rounds < 0:
+        raise ValueError(f"need rounds >= 0 DAgger rounds after the demonstrations, got {rounds}")
     torch.set_num_threads(1)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     env = HandoverEnv(EnvConfig())
-    history = []
-    try:
-        base = 1000 * seed
-        if progress:
-            print(f"handover ld: {demos} expert demonstrations", flush=True)
-        rows, recs = collect(range(base, base + demos), env=env, progress=progress)
-        history.append({"round": 0, "beta": 1.0, "successes": sum(r["success"] for r in recs), "episodes": len(recs),
-                        "rows": int(len(rows["labels"]))})
-        model, last = fit_ld(_as_tensors(rows), seed, epochs, lr)
-        for k in range(1, rounds + 1):
-            beta = FIRST_BETA ** k
-            start = base + demos + (k - 1) * episodes
+    base = 1000 * seed
+
+    def collect_round(k: int, beta: float, model) -> tuple[dict, list[dict]]:
+        if k == 0:
+            if progress:
+                print(f"handover ld: {demos} expert demonstrations", flush=True)
+            seeds = range(base, base + demos)
+        else:
             if progress:
                 print(f"handover ld: DAgger round {k}, beta {beta:.3f}", flush=True)
-            new, recs = collect(range(start, start + episodes), model, beta, env=env, progress=progress)
-            rows = _merge(rows, new)
-            history.append({"round": k, "beta": beta, "successes": sum(r["success"] for r in recs),
-                            "episodes": len(recs), "rows": int(len(rows["labels"]))})
-            model, last = fit_ld(_as_tensors(rows), seed, epochs, lr)
-            _save_round(out, k, rows, model)
+            start = base + demos + (k - 1) * episodes
+            seeds = range(start, start + episodes)
+        return collect(seeds, model, beta, env=env, progress=progress)
+
+    def record(r) -> dict:
+        return {"beta": r.beta, "successes": sum(e["success"] for e in r.collected), "episodes": len(r.collected),
+                "rows": int(len(r.rows["labels"]))}
+
+    def checkpoint(r) -> None:
+        if r.index:
+            _save_round(out, r.index, r.rows, r.model)
+
+    try:
+        last, history = dagger(collect_round, lambda k, rows, model: fit_ld(_as_tensors(rows), seed, epochs, lr),
+                               rounds=rounds + 1, beta=FIRST_BETA, record=record, checkpoint=checkpoint)
     finally:
         env.close()
+    rows, model = last.rows, last.model
     np.savez_compressed(out / "rows.npz", **rows)
     save_ld(model, out)
     return {"samples": int(len(rows["labels"])), "episodes": int(len(np.unique(rows["episode"]))),
             "demos": demos, "dagger_rounds": rounds, "dagger_episodes": episodes, "epochs": epochs, "lr": lr,
-            "val_loss": last["val_loss"], "val_accuracy": last["val_accuracy"], "rounds": history,
+            "val_loss": last.fit["val_loss"], "val_accuracy": last.fit["val_accuracy"], "rounds": history,
             "collect_and_fit_s": time.perf_counter() - t0}
 
 
