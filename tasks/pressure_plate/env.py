@@ -19,7 +19,7 @@ import numpy as np
 from pettingzoo import ParallelEnv
 from wtfg.tasks.planar.grid import GridSpec, grid_reading, occupancy_of
 from wtfg.tasks.planar.lidar import Lidar
-from wtfg.tasks.planar.world import Arena, PlanarWorld
+from wtfg.tasks.planar.world import Arena, PlanarWorld, checked_velocities
 from wtfg.tasks.pressure_plate.config import PressurePlateConfig  # noqa: F401  (re-exported: the env's options)
 from wtfg.tasks.pressure_plate.layout import HIGH, LOW, Layout, on_right, sample_layout
 from wtfg.tasks.pressure_plate.stage import (
@@ -199,13 +199,7 @@ class PressurePlateEnv(ParallelEnv):
         if not self.agents:
             raise RuntimeError("the episode is over: call reset() before step()")
         c = self.config
-        v = {}
-        for agent in self.possible_agents:
-            a = np.asarray(actions.get(agent, np.zeros(2)), dtype=float).reshape(-1)
-            if a.shape != (2,) or not np.isfinite(a).all():
-                raise ValueError(f"action of '{agent}' must be a finite (2,) velocity, got {a}")
-            space = self._act_spaces[agent]
-            v[agent] = np.clip(a, space.low, space.high)
+        v = checked_velocities(actions, self.possible_agents, self._act_spaces)
         stage = self.stages.stage
         self.world.step(v)
         self.steps += 1
