@@ -1,4 +1,4 @@
-"""The handover for ``wtfg train handover`` (registered in :data:`wtfg.learning.TRAINABLE`).
+"""The handover for ``wtfg train handover`` (its :attr:`wtfg.task.Task.training`).
 
 ``ld`` (the default learner here, a DAgger variant of the paper's offline LD): the selector of
 :mod:`.learned` is fitted to soft labels that the expert gives, first on its own demonstrations,
@@ -32,18 +32,8 @@ object that sags below the carry height or overshoots the handover point is labe
 axes (labelled "lift" only, it used to be carried on past the handover point to the arm's reach).
 
 The shipped selector (``models/ld.pt``, its record ``models/ld.json``) is
-``wtfg train handover --method ld --seed 0``: 10 demonstrations (10/10 succeed) + 8 rounds of 4
-(successes per round 3, 4, 4, 3, 2, 1, 0, 0 of 4 as β falls from 0.5 to 0.004), 22 540 rows,
-about 11 min on 2 cores. On the held-out seeds 100-119
-(``wtfg run handover --policy ld --episodes 20 --seed 100``) it completes 10/20 handovers; the
-previous selector (4 rounds, β 0.5 then 0, lift labelled straight up only) completed 7/20 on the
-same seeds, and one trained with the carry correction but the old β schedule (5 rounds) 4/20.
-In the evaluation grid (``wtfg eval handover --methods ld --seeds 5 --episodes 20 --no-sweeps``,
-on the evaluation's disjoint seeds) it completes 53/100, 4/10 in its first 2 episodes per seed
-(on the overlapping seeds used before, 7/10; the previous selector 2/10). All ten
-failures grasp the object and stall with the receiver still 9-31 cm from its grasp point (the
-object does not reach the handover point within the 500 steps); in the later DAgger rounds the same happens
-to the selector's own rollouts (expert phase ``lift``, ``sideways`` or ``approach`` at the end).
+``wtfg train handover --method ld --seed 0``; what it and its predecessors reached is in
+results/README.md ("Training notes").
 
 ``rl`` is PPO on the joint two-arm selector (:mod:`.rl`, table ``tab:handover_rl_settings``) at a
 budget this machine affords; the shipped ``models/rl.pt`` starts from the LD selector (see

@@ -3,28 +3,18 @@
 * ``rl``: PPO with per-robot GAE against the central critic on
   :class:`~wtfg.tasks.pressure_plate.modulated.PressurePlateModulatorEnv` (N ∈ {2, 3, 4} robots
   per episode, the team reward with the hold budget of :mod:`wtfg.tasks.pressure_plate.stage`).
-  From fresh weights PPO learned nothing here: 40 iterations (35k team steps, 39 min) of the
-  bounded reward raised the mean return from about −10 to 10–30, and the greedy policy reached
-  no stage in 10 held-out episodes (with the paper's unbounded
-  reward, 8 iterations ended parked on the left plate). The shipped ``models/rl.pt`` is PPO
-  *started from the LD modulator* (``wtfg train pressure-plate --method rl --init
-  tasks/pressure_plate/models/ld.pt --iterations 16``: 14.7k team steps, 12 min): RL fine-tuning
-  from demonstrations, not the paper's RL from scratch.
+  The shipped ``models/rl.pt`` is PPO *started from the LD modulator* (``wtfg train
+  pressure-plate --method rl --init tasks/pressure_plate/models/ld.pt --iterations 16``): RL
+  fine-tuning from demonstrations, not the paper's RL from scratch, which learned nothing here
+  within the budgets tried (results/README.md, "Training notes").
 * ``ld``: :func:`train_ld`, DAgger on the E.3 oracle: the modulator's selector is fitted by
   cross-entropy to the oracle's labels of the states *its own* rollouts visit (the first round
   follows the oracle, later rounds mix in the learner with a decaying share ``β``, the labelled
   states accumulate). This departs from the paper's LD, PPO with a per-step expert bonus
-  (:class:`wtfg.supervised.ExpertBonus`, 0.3 per agreeing robot), which was too weak against the
-  paper's unbounded plate-holding reward: three robots parked on the left plate for the whole
-  episode earn 320–380 per robot (seeds 5, 6 at N = 3), the oracle's solution 66–73, and even
-  with the bonus the parked team's return is three times the solver's (the hold budget, now the
-  default, removes that trap).
-  The oracle answers at every state, so supervised learning on the learner's states needs no
-  exploration and no reward. The shipped ``models/ld.pt`` (seed 0, the defaults: 8 rounds, 32
-  episodes, 7293 team steps, 24 min on a loaded 2-core machine) reaches a mean stage fraction of
-  0.867 at N = 3 (24 of 30 episodes solved; ``wtfg eval pressure-plate --methods ld --seeds 3
-  --episodes 10 --no-sweeps``); its greedy choice agreed with the oracle on 76 % of the
-  robot-steps of its last round's own rollouts (20 % before training).
+  (:class:`wtfg.supervised.ExpertBonus`), which was too weak against the paper's unbounded
+  plate-holding reward (results/README.md, "Training notes"). The oracle answers at every
+  state, so supervised learning on the learner's states needs no exploration and no reward. The
+  shipped ``models/ld.pt`` is seed 0 with the defaults (8 rounds of 32 episodes).
 * end-to-end baselines: :class:`PressurePlateDirectEnv`, every robot's flat observation (zero
   slots up to ``max_robots`` so one network serves every team size) and the quadrotor's in, every
   velocity out, the env's own team reward.
