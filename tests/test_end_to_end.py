@@ -1,31 +1,63 @@
-"""End-to-end baselines: every encoder is causal over its window and trains; direct PPO improves a toy task."""
+"""End-to-end baselines on Stable-Baselines3: the encoders as SB3 features extractors, seeded vector envs,
+frozen normalisation, reproducible and resumable training, and a policy that learns a toy task."""
 
 from __future__ import annotations
+
+import csv
+import dataclasses
 
 import numpy as np
 import pytest
 import torch
+from gymnasium.spaces import Box
 
-from wtfg.end_to_end import KINDS, DirectPolicy, DirectPPO, HistoryEncoder, SelectiveSSM
+from wtfg.end_to_end import (
+    FORMAT,
+    KINDS,
+    WINDOW,
+    FlatEnv,
+    HistoryEncoder,
+    SeededEpisodes,
+    SelectiveSSM,
+    WindowExtractor,
+    load_agent,
+    vector_env,
+    windows,
+)
+from wtfg.learning import TaskTraining, run_direct_episode, task_training, train_task
+from wtfg.models import load_direct
 from wtfg.ppo import PPOConfig
-from wtfg.training import train
 
 
 class PointEnv:
-    """A 1-D point must reach a target: obs (position, target), action velocity, reward −|error|."""
+    """A 1-D point must reach a target: obs (position, target), action velocity, reward −|error|; not a
+    gymnasium.Env (the trainer adapts it). The final info says whether it ended within 0.1 of the target."""
 
     def reset(self, seed=None):
         rng = np.random.default_rng(seed)
-        self.x, self.target, self.t = 0.0, float(rng.uniform(-1, 1)), 0
+        self.x, self.target, self.t, self.total = 0.0, float(rng.uniform(-1, 1)), 0, 0.0
         return np.array([self.x, self.target]), {}
 
     def step(self, action):
         self.x += 0.2 * float(np.clip(action[0], -1, 1))
         self.t += 1
-        return np.array([self.x, self.target]), -abs(self.x - self.target), False, self.t >= 10, {}
+        r = -abs(self.x - self.target)
+        self.total += r
+        done = self.t >= 10
+        info = {"reached": abs(self.x - self.target) < 0.1, "return": self.total} if done else {}
+        return np.array([self.x, self.target]), r, False, done, info
 
 
-@pytest.mark.parametrize("kind", ["rnn", "mamba", "transformer"])
+POINT = TaskTraining(name="demo", direct_env=PointEnv, direct_dims=(2, 1),
+                     ppo=PPOConfig(frames_per_batch=400, minibatch=100, epochs=5, lr_policy=3e-3))
+
+
+def _rows(path):
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.mark.parametrize("kind", ["mamba", "transformer"])
 def test_sequence_encoders_are_causal(kind):
     torch.manual_seed(0)
     enc = HistoryEncoder(kind, 3, window=6)
@@ -45,37 +77,171 @@ def test_sequence_encoders_are_causal(kind):
 
 
 def test_unknown_encoder_is_named_in_the_error():
-    with pytest.raises(ValueError, match="choose one of mlp, rnn, mamba, transformer"):
+    with pytest.raises(ValueError, match="choose one of mlp, mamba, transformer"):
         HistoryEncoder("lstm", 2, 4)
+    with pytest.raises(ValueError, match="RecurrentPPO"):
+        HistoryEncoder("rnn", 2, 4)
+
+
+@pytest.mark.parametrize("kind", ["mlp", "mamba", "transformer"])
+def test_each_extractor_encodes_a_stacked_window(kind):
+    torch.manual_seed(0)
+    ext = WindowExtractor(Box(-np.inf, np.inf, (WINDOW * 5,), np.float32), kind=kind, window=WINDOW)
+    x = torch.randn(3, WINDOW * 5)
+    out = ext(x)
+    assert out.shape == (3, 64) == (3, ext.features_dim) and torch.isfinite(out).all()
+    assert torch.allclose(out, ext.encoder(x.view(3, WINDOW, 5)))
+    x2 = x.clone()
+    x2[:, -5:] += 3.0  # the newest frame changes the features
+    assert not torch.allclose(ext(x2), out)
+    with pytest.raises(ValueError, match="no window"):
+        WindowExtractor(Box(-1, 1, (WINDOW * 5 + 1,), np.float32), kind=kind, window=WINDOW)
+
+
+def test_frame_stack_layout_is_what_the_extractor_reads():
+    """VecFrameStack concatenates frames oldest first: ``windows`` gives (B, W, F) with the newest last."""
+    from stable_baselines3.common.vec_env import VecFrameStack
+
+    env = VecFrameStack(vector_env(PointEnv, (2, 1), seed=0, n_envs=1), 3)
+    first = env.reset()
+    w = windows(torch.as_tensor(first), 3)[0]
+    assert w.shape == (3, 2) and torch.all(w[:2] == 0) and w[2, 1] != 0  # zeros before the first frame
+    obs, *_ = env.step(np.array([[1.0]]))
+    w = windows(torch.as_tensor(obs), 3)[0]
+    assert torch.allclose(w[1], torch.as_tensor(first[0, 4:], dtype=w.dtype))
+    assert w[2, 0] == pytest.approx(0.2) and w[2, 1] == w[1, 1]  # the newest frame: moved by 0.2
+    env.close()
+
+
+def test_every_env_plays_its_own_seed_sequence():
+    seen = []
+
+    class Recording(PointEnv):
+        def reset(self, seed=None):
+            seen.append(seed)
+            return super().reset(seed)
+
+    env = SeededEpisodes(FlatEnv(Recording(), (2, 1)), first=7, stride=3, episode=2)
+    for _ in range(3):
+        obs, _ = env.reset(seed=12345)  # a vector env's seed is ignored
+    assert seen == [7 + 6, 7 + 9, 7 + 12] and obs.dtype == np.float32 and obs in env.observation_space
+    seen.clear()
+    venv = vector_env(Recording, (2, 1), seed=2, n_envs=1)
+    venv.seed(99)
+    venv.reset()
+    for _ in range(10):  # one whole episode: the auto-reset plays the next seed
+        venv.step(np.zeros((1, 1)))
+    assert seen == [2 * 1_000_003, 2 * 1_000_003 + 1]
+
+
+def test_the_flat_env_adapter_passes_sb3s_check():
+    from stable_baselines3.common.env_checker import check_env
+    from wtfg.tasks.demo.training import DemoDirectEnv
+
+    env = FlatEnv(DemoDirectEnv(), task_training("demo").direct_dims)
+    check_env(env, warn=False)
 
 
 @pytest.mark.parametrize("kind", KINDS)
-def test_every_baseline_runs_a_ppo_iteration(kind, tmp_path):
-    torch.manual_seed(0)
-    ppo = DirectPPO(DirectPolicy(kind, 2, 1, window=4), PPOConfig(frames_per_batch=20, minibatch=10, epochs=1))
-    curve = train(ppo, PointEnv(), 1, tmp_path, seed=0)
-    assert len(curve) == 1 and np.isfinite(float(curve[0]["policy_loss"]))
+def test_every_baseline_trains_writes_a_plain_model_and_plays(kind, tmp_path):
+    r = train_task("demo", kind, seed=1, out=tmp_path, iterations=1, frames_per_batch=64, envs=1)
+    assert r["iterations"] == 1 and r["frames"] == 64 and r["trainer"].endswith("RecurrentPPO" if kind == "rnn"
+                                                                                 else " PPO")
+    state = torch.load(tmp_path / "model.pt", weights_only=True)  # plain data: no pickled classes
+    assert state["format"] == FORMAT and state["spec"]["encoder"] == kind and state["task"] == "demo"
+    assert torch.load(tmp_path / "checkpoint.pt", weights_only=True)["iteration"] == 1
+    agent = load_direct("demo", kind, tmp_path / "model.pt")
+    d = agent.distribution(torch.zeros(2, agent.window, 5))
+    assert d.mean.shape == (2, 2) and torch.isfinite(d.mean).all()
+    info = run_direct_episode("demo", kind, 3, checkpoint=tmp_path / "model.pt")
+    assert isinstance(info, dict)
+    if kind == "rnn":
+        assert agent.window == 1 and "lstm_actor.weight_ih_l0" in state["state_dict"]
+    else:
+        assert any(k.startswith("pi_features_extractor.encoder.") for k in state["state_dict"])
 
 
-def test_direct_ppo_improves_the_point_task(tmp_path):
-    torch.manual_seed(0)
-    ppo = DirectPPO(DirectPolicy("mlp", 2, 1, window=2),
-                    PPOConfig(lr_policy=3e-3, lr_critic=3e-3, frames_per_batch=400, minibatch=100, epochs=5))
+def test_the_same_seed_gives_the_same_run_and_another_seed_another(tmp_path):
+    def curve(seed, name):
+        train_task(POINT, "mlp", seed=seed, out=tmp_path / name, iterations=2, frames_per_batch=40, envs=1)
+        return [{k: v for k, v in r.items() if k != "wall_s"} for r in _rows(tmp_path / name / "curve.csv")]
 
-    def greedy_return():
-        env, total = PointEnv(), 0.0
-        from wtfg.end_to_end import History
+    a, b, c = curve(0, "a"), curve(0, "b"), curve(1, "c")
+    assert a == b and len(a) == 2 and a != c
+    assert [int(r["episodes"]) for r in a] == [4, 8] and "reached_rate" in a[0]  # the final infos' yes/no rates
 
-        for s in range(500, 520):
-            obs, _ = env.reset(seed=s)
-            hist = History(2)
-            w, done = hist.reset(obs), False
-            while not done:
-                obs, r, term, trunc, _ = env.step(ppo.act(w, greedy=True))
-                w, done, total = hist.push(obs), term or trunc, total + r
-        return total / 20
 
-    before = greedy_return()
-    train(ppo, PointEnv(), 15, tmp_path, seed=0)
-    after = greedy_return()
-    assert after > before + 0.5, (before, after)
+def test_resume_continues_the_iteration_count_and_the_weights(tmp_path):
+    out = tmp_path / "run"
+    train_task(POINT, "transformer", out=out, iterations=1, frames_per_batch=40, envs=1)
+    first = torch.load(out / "model.pt", weights_only=True)
+    r = train_task(POINT, "transformer", out=out, iterations=3, frames_per_batch=40, envs=1)
+    rows = _rows(out / "curve.csv")
+    assert [int(x["iteration"]) for x in rows] == [1, 2, 3] and [int(x["frames"]) for x in rows] == [40, 80, 120]
+    assert r["iterations"] == 3 and r["frames"] == 120 and r["episodes"] == 12
+    ckpt = torch.load(out / "checkpoint.pt", weights_only=True)
+    # 12 finished, the one in flight at the interruption (episode 4) skipped, the 14th in flight: no seed replays
+    assert ckpt["iteration"] == 3 and ckpt["started"] == [14]
+    last = torch.load(out / "model.pt", weights_only=True)
+    assert any(not torch.equal(first["state_dict"][k], last["state_dict"][k]) for k in first["state_dict"])
+    assert not torch.equal(first["normalization"]["mean"], last["normalization"]["mean"])
+    again = train_task(POINT, "transformer", out=out, iterations=3, frames_per_batch=40, envs=1)
+    assert again["iterations"] == 3 and len(_rows(out / "curve.csv")) == 3  # done: nothing more to train
+    with pytest.raises(ValueError, match="resumes a run of"):
+        train_task(POINT, "transformer", out=out, iterations=4, frames_per_batch=40, envs=2)
+
+
+def test_normalisation_is_saved_with_the_model_and_frozen_at_evaluation(tmp_path):
+    train_task(POINT, "mlp", out=tmp_path, iterations=2, frames_per_batch=40, envs=1)
+    agent, state = load_agent(tmp_path / "model.pt")
+    ckpt = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
+    norm = state["normalization"]
+    assert torch.equal(norm["mean"], ckpt["obs_rms"]["mean"]) and torch.equal(norm["var"], ckpt["obs_rms"]["var"])
+    before = agent.mean.copy()
+    obs = np.array([0.3, -0.5])
+    expected = np.clip((obs - norm["mean"].numpy()) / np.sqrt(norm["var"].numpy() + norm["epsilon"]), -10, 10)
+    assert np.allclose(agent.normalize(obs), expected, atol=1e-6)
+    run_direct_episode(POINT, "mlp", 5, checkpoint=tmp_path / "model.pt", env=PointEnv())
+    assert np.array_equal(agent.mean, before)
+    # the greedy episode is deterministic
+    a = run_direct_episode(POINT, "mlp", 5, checkpoint=tmp_path / "model.pt", env=PointEnv())
+    b = run_direct_episode(POINT, "mlp", 5, checkpoint=tmp_path / "model.pt", env=PointEnv())
+    assert a == b and set(a) == {"reached", "return"}
+
+
+def test_subprocess_vector_envs_train(tmp_path):
+    r = train_task(POINT, "mlp", out=tmp_path, iterations=1, frames_per_batch=40, envs=2)
+    assert r["sb3"]["n_envs"] == 2 and r["frames"] == 40 and r["episodes"] == 4
+    started = torch.load(tmp_path / "checkpoint.pt", weights_only=True)["started"]
+    assert started == [3, 3]  # each env: two finished, one in flight
+
+
+def test_bad_budgets_and_old_models_are_refused_with_clear_errors(tmp_path):
+    with pytest.raises(ValueError, match="multiple of the 3 vector envs"):
+        train_task(POINT, "mlp", out=tmp_path / "a", iterations=1, frames_per_batch=40, envs=3)
+    with pytest.raises(ValueError, match="envs sets the vector envs"):
+        train_task("demo", "rl", out=tmp_path / "b", envs=2)
+    old = {"task": "demo", "method": "mlp", "spec": {"kind": "direct", "encoder": "mlp", "obs_dim": 5, "action_dim": 2},
+           "state_dict": {"actor.0.net.0.weight": torch.zeros(64, 40)}}  # the in-house DirectPPO's model.pt
+    torch.save(old, tmp_path / "old.pt")
+    with pytest.raises(ValueError, match="earlier in-house DirectPPO trainer.*retrain it with `wtfg train demo "
+                                         "--method mlp`"):
+        load_direct("demo", "mlp", tmp_path / "old.pt")
+    train_task(POINT, "mlp", out=tmp_path / "c", iterations=1, frames_per_batch=40, envs=1)
+    with pytest.raises(ValueError, match="not a search end-to-end baseline"):
+        load_direct("search", "mlp", tmp_path / "c" / "model.pt")
+
+
+@pytest.mark.parametrize("kind", ["mlp", "rnn"])
+def test_trained_baseline_beats_the_untrained_one_on_the_point_task(kind, tmp_path):
+    task = dataclasses.replace(POINT, ppo=dataclasses.replace(POINT.ppo, frames_per_batch=400))
+
+    def greedy(path):
+        infos = [run_direct_episode(task, kind, s, checkpoint=path, env=PointEnv()) for s in range(500, 520)]
+        return np.mean([i["return"] for i in infos]), np.mean([i["reached"] for i in infos])
+
+    train_task(task, kind, out=tmp_path / "a", iterations=1, frames_per_batch=40, envs=1)
+    before = greedy(tmp_path / "a" / "model.pt")
+    train_task(task, kind, out=tmp_path / "b", iterations=12, envs=1)
+    after = greedy(tmp_path / "b" / "model.pt")
+    assert after[0] > before[0] + 0.5 and after[1] > before[1], (before, after)

@@ -1,35 +1,86 @@
 """End-to-end baselines: direct-action PPO policies on flattened observations (paper section 5).
 
 The comparison the paper draws: the same rewards, terminations and budget, but the policy maps
-raw observations straight to actions, with no world factor. Four encoders of the recent
-observation history (``window`` steps, the oldest repeated at an episode's start):
+raw observations straight to actions, with no world factor. Trained, as in the paper, with
+Stable-Baselines3: ``stable_baselines3.PPO`` for three encoders of the last :data:`WINDOW`
+observations (stacked by ``VecFrameStack``: the newest last, zeros before an episode's first), each
+the policy's features extractor (:class:`WindowExtractor` around :class:`HistoryEncoder`):
 
 * ``mlp`` — the flattened window through a two-layer MLP;
-* ``rnn`` — a GRU over the window;
 * ``mamba`` — a selective state-space block (Mamba's S6 recurrence: input-dependent step
   ``Δ_t``, input and output matrices ``B_t``, ``C_t``, ``h_t = exp(Δ_t A) h_{t−1} + Δ_t B_t u_t``),
   written in plain torch so no CUDA kernels are needed;
-* ``transformer`` — a causal transformer encoder over the window with learned positions.
+* ``transformer`` — a causal transformer encoder over the window with learned positions;
 
-Each gives a Gaussian over the actions (state-independent log-std) and, with its own encoder, a
-value. :class:`DirectPPO` trains them on a Gymnasium-style single-agent environment with the
-same GAE and clipped surrogate as :mod:`wtfg.ppo` (one "robot").
+and ``rnn``, ``sb3_contrib.RecurrentPPO``'s LSTM policy (``MlpLstmPolicy``, 64 units, separate
+actor and critic LSTMs) on one observation per step, its memory the LSTM state over the whole
+episode. **The recurrent baseline is an LSTM now, not the GRU over the window of the earlier
+in-house trainer.**
+
+Every policy has separate actor and critic extractors (``share_features_extractor=False``), one
+64-unit tanh layer on each, a Gaussian over the actions with a state-independent log-std
+(initially log 0.5), and SB3's single Adam at the task's ``lr_policy`` (``lr_critic`` is unused).
+
+**Normalisation.** ``VecNormalize`` normalises observations (before stacking, so the window holds
+normalised frames) and rewards (by the running std of the discounted return, ``gamma`` the
+task's). Its statistics are saved with the model and applied frozen at evaluation
+(:class:`DirectAgent`); the rewards are normalised only for learning: returns and rates in the
+curve are the env's own.
+
+**Seeding.** ``n_envs`` copies of the task's flat env (``SubprocVecEnv``; ``DummyVecEnv`` for one)
+each play their own seed sequence: env ``i``'s episode ``k`` resets with seed
+``1 000 003·seed + n_envs·k + i`` (:class:`SeededEpisodes`; for one env the earlier trainer's
+``1 000 003·seed + k``, far from the evaluation's seeds), and SB3 is seeded with ``seed`` (torch,
+numpy, the action space), so a seed gives one training run, whatever the machine.
+
+**Files** (``out/``), written by :func:`train_direct`:
+
+* ``model.pt`` — the trained policy, ``torch.save`` of plain data (loads with
+  ``torch.load(weights_only=True)``): ``format`` (:data:`FORMAT`), ``task``, ``method``, ``spec``
+  (encoder, algorithm, sizes, window), ``state_dict`` (the SB3 policy's), ``normalization``
+  (the observation mean and variance, clip and epsilon) and the action bounds;
+* ``checkpoint.pt`` — to resume, rewritten atomically after every iteration: the SB3 model's own
+  ``.zip`` (policy, optimiser, step count; as bytes), the ``VecNormalize`` statistics (observations
+  and returns), the iteration, frames, episodes and every env's next episode index; also plain
+  data. ``PPO.load(io.BytesIO(torch.load(p)["sb3"]))`` reads the model;
+* ``curve.csv`` / ``curve.png`` — one row per PPO iteration (``frames_per_batch`` steps over all
+  envs): ``iteration``, ``frames``, ``episodes`` (finished so far), ``mean_return`` (of the
+  episodes that finished in it; ``nan`` when none did), SB3's losses, ``wall_s`` and the yes/no
+  rates of the finished episodes' final ``info`` (``success_rate`` …).
+
+Running again with the same ``out`` resumes from the checkpoint (the curve cut back to it): the
+iteration count, weights, optimiser and statistics continue; the episodes that were in flight
+are not continued (each env starts its next seed), so a resumed run is not bit-identical to an
+uninterrupted one.
 """
 
 from __future__ import annotations
 
+import functools
+import io
 import math
-from dataclasses import dataclass
+import time
+from pathlib import Path
 
+import gymnasium
 import numpy as np
 import torch
 from torch import nn
 from torch.distributions import Normal
 
 from wtfg.modulator import mlp
-from wtfg.ppo import PPOConfig, clipped_surrogate, normalize_advantages, per_robot_gae
 
 KINDS = ("mlp", "rnn", "mamba", "transformer")
+ENCODERS = ("mlp", "mamba", "transformer")
+"""The kinds that are a :class:`HistoryEncoder` over a window (``rnn`` is RecurrentPPO's LSTM)."""
+
+WINDOW, HIDDEN, INIT_STD, CLIP_OBS = 8, 64, 0.5, 10.0
+DIRECT_ENVS = 4
+"""Vector envs of a run unless told otherwise: fixed, so a seed gives the same run on any machine."""
+FORMAT = "wtfg-sb3-direct/1"
+"""``model.pt``'s and ``checkpoint.pt``'s ``format``: files of the earlier in-house trainer have none."""
+SEED_STRIDE = 1_000_003
+_SB3_INFO = ("episode", "terminal_observation", "TimeLimit.truncated")  # what the vector env adds to infos
 
 
 class SelectiveSSM(nn.Module):
@@ -66,17 +117,18 @@ class SelectiveSSM(nn.Module):
 
 
 class HistoryEncoder(nn.Module):
-    """``(B, W, F)`` observation windows → ``(B, H)`` features, by one of :data:`KINDS`."""
+    """``(B, W, F)`` observation windows → ``(B, H)`` features, by one of :data:`ENCODERS`."""
 
-    def __init__(self, kind: str, obs_dim: int, window: int, hidden: int = 64):
+    def __init__(self, kind: str, obs_dim: int, window: int, hidden: int = HIDDEN):
         super().__init__()
-        if kind not in KINDS:
-            raise ValueError(f"unknown end-to-end encoder {kind!r}; choose one of {', '.join(KINDS)}")
+        if kind == "rnn":
+            raise ValueError("the rnn baseline is sb3_contrib's RecurrentPPO LSTM policy, not a window encoder; "
+                             f"window encoders: {', '.join(ENCODERS)}")
+        if kind not in ENCODERS:
+            raise ValueError(f"unknown end-to-end encoder {kind!r}; choose one of {', '.join(ENCODERS)}")
         self.kind, self.window = kind, window
         if kind == "mlp":
             self.net = mlp([obs_dim * window, hidden, hidden], nn.Tanh)
-        elif kind == "rnn":
-            self.net = nn.GRU(obs_dim, hidden, batch_first=True)
         else:
             self.embed = nn.Linear(obs_dim, hidden)
             if kind == "mamba":
@@ -90,59 +142,49 @@ class HistoryEncoder(nn.Module):
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         if self.kind == "mlp":
             return self.net(obs.flatten(1))
-        if self.kind == "rnn":
-            return self.net(obs)[1][-1]
         x = self.embed(obs)
         if self.kind == "mamba":
             return self.net(x)[:, -1]
         return self.net(x + self.position, src_mask=self.causal, is_causal=True)[:, -1]
 
 
-class DirectPolicy(nn.Module):
-    """Actor and critic of an end-to-end baseline (separate encoders of the same kind)."""
-
-    def __init__(self, kind: str, obs_dim: int, action_dim: int, *, window: int = 8, hidden: int = 64,
-                 init_std: float = 0.5):
-        super().__init__()
-        self.kind, self.window = kind, window
-        self.actor = nn.Sequential(HistoryEncoder(kind, obs_dim, window, hidden), nn.Linear(hidden, action_dim))
-        self.critic = nn.Sequential(HistoryEncoder(kind, obs_dim, window, hidden), nn.Linear(hidden, 1))
-        self.log_std = nn.Parameter(torch.full((action_dim,), math.log(init_std)))
-
-    def distribution(self, windows: torch.Tensor) -> Normal:
-        return Normal(self.actor(windows), self.log_std.exp())
-
-    def value(self, windows: torch.Tensor) -> torch.Tensor:
-        return self.critic(windows).squeeze(-1)
+def windows(stacked: torch.Tensor, window: int) -> torch.Tensor:
+    """``VecFrameStack``'s ``(B, W·F)`` observations (frames concatenated, oldest first) → ``(B, W, F)``."""
+    return stacked.reshape(stacked.shape[0], window, stacked.shape[1] // window)
 
 
-class History:
-    """The last ``window`` observations, the first one repeated until the window fills."""
+def _extractor_class():
+    from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 
-    def __init__(self, window: int):
-        self.window, self.items = window, []
+    class WindowExtractor(BaseFeaturesExtractor):
+        """SB3 features extractor: a stacked window ``(B, W·F)`` → :class:`HistoryEncoder` → ``(B, hidden)``."""
 
-    def reset(self, obs) -> torch.Tensor:
-        self.items = [torch.as_tensor(np.asarray(obs, dtype=np.float32))] * self.window
-        return self.tensor()
+        def __init__(self, observation_space, kind: str = "mlp", window: int = WINDOW, hidden: int = HIDDEN):
+            super().__init__(observation_space, features_dim=hidden)
+            size = int(observation_space.shape[0])
+            if size % window:
+                raise ValueError(f"a stacked observation of {size} numbers is no window of {window} frames")
+            self.window = window
+            self.encoder = HistoryEncoder(kind, size // window, window, hidden)
 
-    def push(self, obs) -> torch.Tensor:
-        self.items = self.items[1:] + [torch.as_tensor(np.asarray(obs, dtype=np.float32))]
-        return self.tensor()
+        def forward(self, observations: torch.Tensor) -> torch.Tensor:
+            return self.encoder(windows(observations, self.window))
 
-    def tensor(self) -> torch.Tensor:
-        return torch.stack(self.items)
+    WindowExtractor.__module__, WindowExtractor.__qualname__ = __name__, "WindowExtractor"
+    return WindowExtractor
 
 
-@dataclass
-class _Batch:
-    windows: torch.Tensor
-    actions: torch.Tensor
-    log_probs: torch.Tensor
-    advantages: torch.Tensor
-    targets: torch.Tensor
-    episode_returns: list
-    metrics: dict
+def _window_extractor():
+    cls = globals().get("WindowExtractor")
+    if cls is None:
+        cls = globals()["WindowExtractor"] = _extractor_class()
+    return cls
+
+
+def __getattr__(name):  # WindowExtractor subclasses stable_baselines3's: defined when first asked for
+    if name == "WindowExtractor":
+        return _window_extractor()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def episode_rates(finals: list[dict]) -> dict:
@@ -154,83 +196,382 @@ def episode_rates(finals: list[dict]) -> dict:
             if all(isinstance(f.get(k), (bool, np.bool_)) for f in finals)}
 
 
-class DirectPPO:
-    """PPO for a :class:`DirectPolicy` on a Gymnasium-style env (``reset(seed=)``, ``step(action)``)."""
+# ---------------------------------------------------------------------------------------------- envs
 
-    def __init__(self, policy: DirectPolicy, config: PPOConfig | None = None):
-        self.policy, self.config = policy, config or PPOConfig()
-        actor = list(policy.actor.parameters()) + [policy.log_std]
-        self.actor_opt = torch.optim.Adam(actor, lr=self.config.lr_policy)
-        self.critic_opt = torch.optim.Adam(policy.critic.parameters(), lr=self.config.lr_critic)
 
-    def state_dict(self) -> dict:
-        return {"policy": self.policy.state_dict(), "actor_opt": self.actor_opt.state_dict(),
-                "critic_opt": self.critic_opt.state_dict()}
+class FlatEnv(gymnasium.Env):
+    """A task's flat env with ``reset(seed=)`` / ``step(action)`` as a ``gymnasium.Env``.
 
-    def load_state_dict(self, state: dict) -> None:
-        self.policy.load_state_dict(state["policy"])
-        self.actor_opt.load_state_dict(state["actor_opt"])
-        self.critic_opt.load_state_dict(state["critic_opt"])
+    Spaces from ``direct_dims``: observations ``Box(-inf, inf, (obs_dim,), float32)``, actions
+    ``Box(-1, 1, (action_dim,), float32)`` (the flat envs take velocities in units of the speeds and
+    clip them).
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, env, dims):
+        obs_dim, action_dim = (int(d) for d in dims)
+        self.env = env
+        self.observation_space = gymnasium.spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32)
+        self.action_space = gymnasium.spaces.Box(-1.0, 1.0, (action_dim,), np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        obs, info = self.env.reset(seed=seed)
+        return np.asarray(obs, dtype=np.float32), dict(info)
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(np.asarray(action, dtype=float))
+        return np.asarray(obs, dtype=np.float32), float(reward), bool(terminated), bool(truncated), dict(info)
+
+    def close(self):
+        if hasattr(self.env, "close"):
+            self.env.close()
+
+
+def as_gymnasium(env, dims) -> gymnasium.Env:
+    """``env`` itself when it is a ``gymnasium.Env`` (checked against ``dims``), else a :class:`FlatEnv`."""
+    if not isinstance(env, gymnasium.Env):
+        return FlatEnv(env, dims)
+    obs, act = env.observation_space.shape, env.action_space.shape
+    if (obs, act) != ((int(dims[0]),), (int(dims[1]),)):
+        raise ValueError(f"{type(env).__name__}: observation and action shapes {obs}, {act} differ from the "
+                         f"task's direct_dims {tuple(dims)}")
+    return env
+
+
+class SeededEpisodes(gymnasium.Wrapper):
+    """Each reset plays the next seed of its own sequence: ``first + stride·k`` for episode ``k``.
+
+    The seed a vector env passes (SB3 seeds only the first reset) is ignored. ``episode``: the
+    index of the next episode (a resumed run's).
+    """
+
+    def __init__(self, env, first: int, stride: int = 1, episode: int = 0):
+        super().__init__(env)
+        self.first, self.stride, self.episode = int(first), int(stride), int(episode)
+
+    def reset(self, *, seed=None, options=None):
+        seed = self.first + self.stride * self.episode
+        self.episode += 1
+        return self.env.reset(seed=seed, options=options)
+
+
+def _make_env(factory, dims, first: int, stride: int, episode: int):
+    from stable_baselines3.common.monitor import Monitor
+
+    torch.set_num_threads(1)  # in a worker process: one core per env
+    return Monitor(SeededEpisodes(as_gymnasium(factory(), dims), first, stride, episode))
+
+
+def vector_env(factory, dims, *, seed: int, n_envs: int, episodes=None):
+    """``n_envs`` seeded copies of ``factory()`` (``SubprocVecEnv``, or ``DummyVecEnv`` for one).
+
+    Env ``i``'s episode ``k`` plays seed ``SEED_STRIDE·seed + n_envs·k + i``; ``episodes[i]``: env
+    ``i``'s first ``k`` (default 0).
+    """
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+
+    episodes = [0] * n_envs if episodes is None else list(episodes)
+    fns = [functools.partial(_make_env, factory, tuple(dims), SEED_STRIDE * seed + i, n_envs, episodes[i])
+           for i in range(n_envs)]
+    return DummyVecEnv(fns) if n_envs == 1 else SubprocVecEnv(fns)
+
+
+# --------------------------------------------------------------------------------------- the models
+
+
+def _policy_kwargs(kind: str, window: int = WINDOW, hidden: int = HIDDEN) -> dict:
+    common = {"net_arch": {"pi": [hidden], "vf": [hidden]}, "activation_fn": nn.Tanh,
+              "log_std_init": math.log(INIT_STD)}
+    if kind == "rnn":
+        return {**common, "lstm_hidden_size": hidden, "n_lstm_layers": 1, "shared_lstm": False,
+                "enable_critic_lstm": True}
+    return {**common, "features_extractor_class": _window_extractor(),
+            "features_extractor_kwargs": {"kind": kind, "window": window, "hidden": hidden},
+            "share_features_extractor": False}
+
+
+def _algorithm(kind: str):
+    if kind == "rnn":
+        from sb3_contrib import RecurrentPPO
+
+        return RecurrentPPO, "MlpLstmPolicy"
+    from stable_baselines3 import PPO
+
+    return PPO, "MlpPolicy"
+
+
+def _check_kind(kind: str) -> None:
+    if kind not in KINDS:
+        raise ValueError(f"unknown end-to-end baseline {kind!r}; choose one of {', '.join(KINDS)}")
+
+
+def _stats(rms) -> dict:
+    return {"mean": torch.as_tensor(np.asarray(rms.mean, dtype=np.float64)),
+            "var": torch.as_tensor(np.asarray(rms.var, dtype=np.float64)), "count": float(rms.count)}
+
+
+def _set_stats(rms, stats: dict) -> None:
+    rms.mean = stats["mean"].numpy().astype(np.float64).reshape(np.shape(rms.mean))
+    rms.var = stats["var"].numpy().astype(np.float64).reshape(np.shape(rms.var))
+    rms.count = float(stats["count"])
+
+
+def _normalization(norm) -> dict:
+    return {**_stats(norm.obs_rms), "clip_obs": float(norm.clip_obs), "epsilon": float(norm.epsilon)}
+
+
+def _save_atomic(path: Path, state: dict) -> None:
+    from wtfg.checkpoint import save_checkpoint
+
+    save_checkpoint(path, state)
+
+
+def _read(path: Path) -> dict:
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # torch raises several kinds for a damaged or foreign file
+        raise ValueError(f"{path}: not a readable wtfg end-to-end file ({type(err).__name__}: {err}); "
+                         "delete it to start over or pass another file") from None
+
+
+class _Recorder:
+    """Counts the finished episodes of the rollouts (their returns and final infos) and every env's episodes."""
+
+    def __init__(self, started: list[int]):
+        self.started = list(started)
+        self.returns, self.finals = [], []
+
+    def callback(self):
+        from stable_baselines3.common.callbacks import BaseCallback
+
+        recorder = self
+
+        class _Callback(BaseCallback):
+            def _on_step(self) -> bool:
+                for i, (done, info) in enumerate(zip(self.locals["dones"], self.locals["infos"])):
+                    if done:
+                        recorder.returns.append(float(info["episode"]["r"]))
+                        recorder.finals.append({k: v for k, v in info.items() if k not in _SB3_INFO})
+                        recorder.started[i] += 1
+                return True
+
+        return _Callback()
+
+
+def train_direct(factory, dims, kind: str, config, iterations: int, out, *, seed: int = 0,
+                 n_envs: int = DIRECT_ENVS, progress: bool = False, meta: dict | None = None) -> list[dict]:
+    """Train the ``kind`` baseline on ``factory()`` for ``iterations`` PPO iterations into ``out``; returns the curve.
+
+    ``config``: a :class:`wtfg.ppo.PPOConfig` (``frames_per_batch`` steps per iteration over all
+    envs, ``minibatch``, ``epochs``, ``lr_policy``, ``gamma``, ``lam``, ``clip``, ``entropy_coef``,
+    ``critic_coef``, ``max_grad_norm``). ``meta``: ``task``/``method`` for ``model.pt``. Resumes
+    from ``out/checkpoint.pt`` when there is one (module docstring).
+    """
+    from stable_baselines3.common.logger import Logger
+    from stable_baselines3.common.vec_env import VecFrameStack, VecNormalize
+    from tqdm import tqdm
+
+    from wtfg.training import read_curve
+
+    _check_kind(kind)
+    fpb = int(config.frames_per_batch)
+    if n_envs < 1 or fpb % n_envs or fpb // n_envs < 2:
+        raise ValueError(f"frames_per_batch {fpb} must be a multiple of the {n_envs} vector envs, at least 2 "
+                         f"steps each")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    ckpt, curve_path = out / "checkpoint.pt", out / "curve.csv"
+    state = _read(ckpt) if ckpt.exists() else None
+    if state is not None:
+        if state.get("format") != FORMAT:
+            raise ValueError(f"{ckpt} was written by the earlier in-house end-to-end trainer; delete {out} "
+                             "(or pass another --out) to train with Stable-Baselines3")
+        mine = {"kind": kind, "n_envs": n_envs, "frames_per_batch": fpb, "seed": seed}
+        theirs = {k: state.get(k) for k in mine}
+        if theirs != mine:
+            raise ValueError(f"{ckpt} resumes a run of {theirs}, not {mine}: pass another --out")
+    started = state["started"] if state else [0] * n_envs
+    venv = vector_env(factory, dims, seed=seed, n_envs=n_envs, episodes=started)
+    norm = VecNormalize(venv, norm_obs=True, norm_reward=True, clip_obs=CLIP_OBS, gamma=config.gamma)
+    env = norm if kind == "rnn" else VecFrameStack(norm, WINDOW)
+    algorithm, policy = _algorithm(kind)
+    try:
+        if state is not None:
+            _set_stats(norm.obs_rms, state["obs_rms"])
+            _set_stats(norm.ret_rms, state["ret_rms"])
+            model = algorithm.load(io.BytesIO(state["sb3"]), env=env, device="cpu")
+            model.set_random_seed(seed + SEED_STRIDE * int(state["iteration"]))
+            start, episodes = int(state["iteration"]), int(state["episodes"])
+            curve = [r for r in read_curve(curve_path) if int(r["iteration"]) <= start]
+        else:
+            model = algorithm(policy, env, learning_rate=config.lr_policy, n_steps=fpb // n_envs,
+                              batch_size=min(int(config.minibatch), fpb), n_epochs=config.epochs, gamma=config.gamma,
+                              gae_lambda=config.lam, clip_range=config.clip, ent_coef=config.entropy_coef,
+                              vf_coef=config.critic_coef, max_grad_norm=config.max_grad_norm,
+                              policy_kwargs=_policy_kwargs(kind), seed=seed, device="cpu", verbose=0)
+            start, episodes, curve = 0, 0, []
+        model.set_logger(Logger(folder=None, output_formats=[]))
+        recorder = _Recorder([s + 1 for s in started])  # the first reset begins one episode per env
+        callback = recorder.callback()
+        t0 = time.perf_counter() - (float(curve[-1]["wall_s"]) if curve else 0.0)
+        for it in tqdm(range(start, iterations), desc=f"PPO ({kind})", disable=not progress, initial=start,
+                       total=iterations):
+            recorder.returns, recorder.finals = [], []
+            model.learn(fpb, callback=callback, reset_num_timesteps=False, log_interval=None)
+            logged = model.logger.name_to_value
+            episodes += len(recorder.returns)
+            row = {"iteration": it + 1, "frames": int(model.num_timesteps), "episodes": episodes,
+                   "mean_return": float(np.mean(recorder.returns)) if recorder.returns else float("nan"),
+                   "policy_loss": float(logged.get("train/policy_gradient_loss", float("nan"))),
+                   "critic_loss": float(logged.get("train/value_loss", float("nan"))),
+                   "entropy": -float(logged.get("train/entropy_loss", float("nan"))),
+                   "wall_s": time.perf_counter() - t0, **episode_rates(recorder.finals)}
+            curve.append(row)
+            _write_curve(curve_path, curve)
+            buffer = io.BytesIO()
+            model.save(buffer)
+            _save_atomic(ckpt, {"format": FORMAT, "kind": kind, "n_envs": n_envs, "frames_per_batch": fpb,
+                                "seed": seed, "sb3": buffer.getvalue(), "obs_rms": _stats(norm.obs_rms),
+                                "ret_rms": _stats(norm.ret_rms), "iteration": it + 1, "episodes": episodes,
+                                "frames": int(model.num_timesteps), "started": list(recorder.started)})
+        meta = meta or {}
+        _save_atomic(out / "model.pt", {
+            "format": FORMAT, "task": meta.get("task"), "method": meta.get("method", kind),
+            "spec": {"kind": "direct", "encoder": kind, "algorithm": algorithm.__name__, "obs_dim": int(dims[0]),
+                     "action_dim": int(dims[1]), "window": 1 if kind == "rnn" else WINDOW, "hidden": HIDDEN},
+            "state_dict": model.policy.state_dict(), "normalization": _normalization(norm),
+            "action_low": torch.as_tensor(model.action_space.low, dtype=torch.float32),
+            "action_high": torch.as_tensor(model.action_space.high, dtype=torch.float32)})
+    finally:
+        env.close()
+    _plot(out / "curve.png", curve)
+    return curve
+
+
+def _write_curve(path: Path, curve: list[dict]) -> None:
+    import csv
+
+    from wtfg.training import FIELDS
+
+    fields = list(FIELDS) + [k for row in curve for k in row if k not in FIELDS]
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(dict.fromkeys(fields)), restval="")
+        w.writeheader()
+        w.writerows(curve)
+    tmp.replace(path)
+
+
+def _plot(path: Path, curve: list[dict]) -> None:
+    from wtfg.training import _plot_curve
+
+    rows = [r for r in curve if math.isfinite(float(r["mean_return"]))]  # the iterations in which episodes ended
+    rates = [k for k in (rows[-1] if rows else {}) if k.endswith("_rate")]
+    _plot_curve(path, [r for r in rows if all(r.get(k, "") != "" for k in rates)])
+
+
+# ------------------------------------------------------------------------------------- a trained one
+
+
+class DirectAgent:
+    """A trained baseline from ``model.pt``: the SB3 policy with its frozen observation normalisation.
+
+    :meth:`reset` at an episode's start, then :meth:`act` on each raw observation (its window of
+    normalised frames, or the LSTM state, is kept here). :meth:`distribution` gives the action
+    Gaussian for a batch of raw observation windows ``(B, W, F)`` (``window`` frames: 1 for the
+    LSTM, whose memory runs over the frames given, from a zero state).
+    """
+
+    def __init__(self, policy, spec: dict, normalization: dict):
+        self.policy, self.spec = policy, spec
+        self.kind, self.window, self.obs_dim = spec["encoder"], int(spec["window"]), int(spec["obs_dim"])
+        self.mean = normalization["mean"].numpy()
+        self.std = np.sqrt(normalization["var"].numpy() + normalization["epsilon"])
+        self.clip = float(normalization["clip_obs"])
+        self.reset()
+
+    def eval(self):
+        self.policy.set_training_mode(False)
+        return self
+
+    def normalize(self, obs) -> np.ndarray:
+        """``VecNormalize``'s observation normalisation with the training's final (frozen) statistics."""
+        return np.clip((np.asarray(obs, dtype=np.float64) - self.mean) / self.std, -self.clip, self.clip
+                       ).astype(np.float32)
+
+    def reset(self) -> None:
+        self.frames = np.zeros((max(self.window, 1), self.obs_dim), dtype=np.float32)
+        self.state, self.start = None, True
+
+    def act(self, obs, *, greedy: bool = True) -> np.ndarray:
+        """The action for raw observation ``obs`` (the mean when ``greedy``, else a sample)."""
+        x = self.normalize(obs)
+        if self.kind == "rnn":
+            action, self.state = self.policy.predict(x, state=self.state, episode_start=np.array([self.start]),
+                                                     deterministic=greedy)
+        else:
+            self.frames = np.concatenate([self.frames[1:], x[None]])
+            action, _ = self.policy.predict(self.frames.reshape(-1), deterministic=greedy)
+        self.start = False
+        return np.asarray(action)
 
     @torch.no_grad()
-    def act(self, window: torch.Tensor, *, greedy: bool = False, generator=None) -> np.ndarray:
-        d = self.policy.distribution(window.unsqueeze(0))
-        a = d.mean if greedy else d.mean + d.stddev * torch.randn(d.mean.shape, generator=generator)
-        return a[0].numpy()
+    def distribution(self, raw_windows: torch.Tensor) -> Normal:
+        """The action Gaussian after ``(B, W, F)`` raw observations (oldest first)."""
+        B, W, F = raw_windows.shape
+        x = torch.as_tensor(self.normalize(raw_windows.numpy().reshape(-1, F))).view(B, W, F)
+        if self.kind == "rnn":
+            lstm = self.policy.lstm_actor
+            zeros = torch.zeros(lstm.num_layers, B, lstm.hidden_size)
+            dist, _ = self.policy.get_distribution(x.transpose(0, 1).reshape(W * B, F), (zeros, zeros),
+                                                   torch.zeros(W * B))
+            d = dist.distribution
+            return Normal(d.mean.view(W, B, -1)[-1], d.stddev.view(W, B, -1)[-1])
+        if W != self.window:
+            raise ValueError(f"a {self.kind} baseline sees windows of {self.window} frames, got {W}")
+        return self.policy.get_distribution(x.reshape(B, W * F)).distribution
 
-    @torch.no_grad()
-    def collect(self, env, frames: int, seeds, generator: torch.Generator) -> _Batch:
-        cfg, hist = self.config, History(self.policy.window)
-        W, A, LP, ADV, TG, returns, finals = [], [], [], [], [], [], []
-        while len(W) < frames:
-            obs, _ = env.reset(seed=next(seeds))
-            window, done, rewards, values, dones, ret = hist.reset(obs), False, [], [], [], 0.0
-            while not done:
-                d = self.policy.distribution(window.unsqueeze(0))
-                a = d.mean + d.stddev * torch.randn(d.mean.shape, generator=generator)
-                W.append(window)
-                A.append(a[0])
-                LP.append(d.log_prob(a).sum(-1)[0])
-                values.append(self.policy.value(window.unsqueeze(0))[0])
-                obs, r, terminated, truncated, info = env.step(a[0].numpy())
-                done = bool(terminated or truncated)
-                rewards.append(float(r))
-                ret += float(r)
-                window = hist.push(obs)
-                dones.append(float(terminated))
-            # bootstrap a truncated episode from its last state, not a terminated one
-            values.append(torch.zeros(()) if terminated else self.policy.value(window.unsqueeze(0))[0])
-            T = len(rewards)
-            adv, tg = per_robot_gae(torch.tensor(rewards).view(T, 1), torch.stack(values),
-                                    torch.tensor(dones), torch.ones(T, 1, dtype=torch.bool), cfg.gamma, cfg.lam)
-            ADV.extend(adv[:, 0])
-            TG.extend(tg)
-            returns.append(ret)
-            finals.append(info)
-        return _Batch(torch.stack(W), torch.stack(A), torch.stack(LP), torch.stack(ADV), torch.stack(TG), returns,
-                      episode_rates(finals))
 
-    def update(self, batch: _Batch, generator: torch.Generator) -> dict:
-        cfg = self.config
-        n, stats, k = len(batch.actions), {"policy_loss": 0.0, "critic_loss": 0.0, "entropy": 0.0}, 0
-        ones = torch.ones(n, 1, dtype=torch.bool)
-        for _ in range(cfg.epochs):
-            for idx in torch.randperm(n, generator=generator).split(cfg.minibatch):
-                d = self.policy.distribution(batch.windows[idx])
-                lp = d.log_prob(batch.actions[idx]).sum(-1, keepdim=True)
-                adv = normalize_advantages(batch.advantages[idx].unsqueeze(1), ones[idx])
-                policy_loss = clipped_surrogate(lp, batch.log_probs[idx].unsqueeze(1), adv, ones[idx], cfg.clip)
-                entropy = d.entropy().sum(-1).mean()
-                critic_loss = ((self.policy.value(batch.windows[idx]) - batch.targets[idx]) ** 2).mean()
-                loss = policy_loss - cfg.entropy_coef * entropy + cfg.critic_coef * critic_loss
-                self.actor_opt.zero_grad()
-                self.critic_opt.zero_grad()
-                loss.backward()
-                nn.utils.clip_grad_norm_(self.policy.parameters(), cfg.max_grad_norm)
-                self.actor_opt.step()
-                self.critic_opt.step()
-                stats["policy_loss"] += policy_loss.item()
-                stats["critic_loss"] += critic_loss.item()
-                stats["entropy"] += entropy.item()
-                k += 1
-        return {key: v / max(k, 1) for key, v in stats.items()}
+def load_agent(path: str | Path) -> tuple[DirectAgent, dict]:
+    """The :class:`DirectAgent` in a ``model.pt`` written by :func:`train_direct`, and the file's contents.
+
+    A model of the earlier in-house trainer (no ``format``) is refused with a message that says to retrain.
+    """
+    from gymnasium.spaces import Box
+
+    path = Path(path)
+    state = _read(path)
+    spec = state.get("spec", {}) if isinstance(state, dict) else {}
+    if not isinstance(state, dict) or state.get("format") != FORMAT:
+        raise ValueError(f"{path} holds a {state.get('task')!r} {state.get('method')!r} end-to-end model of the "
+                         f"earlier in-house DirectPPO trainer, which this wtfg no longer reads: retrain it with "
+                         f"`wtfg train {state.get('task') or 'TASK'} --method {spec.get('encoder') or 'METHOD'}` "
+                         f"(Stable-Baselines3)")
+    kind = spec["encoder"]
+    _check_kind(kind)
+    obs = Box(-np.inf, np.inf, (int(spec["obs_dim"]) * int(spec["window"]),), np.float32)
+    act = Box(state["action_low"].numpy(), state["action_high"].numpy(), dtype=np.float32)
+    if kind == "rnn":
+        from sb3_contrib.common.recurrent.policies import RecurrentActorCriticPolicy as Policy
+    else:
+        from stable_baselines3.common.policies import ActorCriticPolicy as Policy
+    policy = Policy(obs, act, lambda _: 0.0, **_policy_kwargs(kind, int(spec["window"]), int(spec["hidden"])))
+    try:
+        policy.load_state_dict(state["state_dict"])
+    except RuntimeError as e:
+        raise ValueError(f"{path} was saved by a {kind} baseline of another architecture than this wtfg's "
+                         f"({str(e).splitlines()[-1].strip()}); retrain it") from None
+    return DirectAgent(policy, spec, state["normalization"]).eval(), state
+
+
+def play_episode(agent: DirectAgent, env, seed: int) -> dict:
+    """One greedy episode of ``agent`` on ``env`` from ``reset(seed=seed)``; returns the final ``info``."""
+    agent.reset()
+    obs, _ = env.reset(seed=seed)
+    done, info = False, {}
+    while not done:
+        obs, _, terminated, truncated, info = env.step(agent.act(obs, greedy=True))
+        done = bool(terminated or truncated)
+    return info

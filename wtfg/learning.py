@@ -8,7 +8,9 @@ its default budgets. Methods:
 * ``rl`` — PPO on the modulator with per-robot advantages (:mod:`wtfg.ppo`);
 * ``ld`` — the same PPO with the expert bonus (:class:`wtfg.supervised.ExpertBonus`), or the
   task's own demonstration learner where it has one (the handover's soft-label selector);
-* ``mlp``, ``rnn``, ``mamba``, ``transformer`` — direct-action PPO (:mod:`wtfg.end_to_end`).
+* ``mlp``, ``rnn``, ``mamba``, ``transformer`` — direct-action PPO with Stable-Baselines3
+  (:mod:`wtfg.end_to_end`: SB3 ``PPO`` over a window of frames, sb3-contrib's ``RecurrentPPO``
+  LSTM for ``rnn``; ``VecNormalize``; ``envs`` vector envs).
 
 ``init`` (``--init PATH``) starts ``rl``/``ld`` PPO from a trained modulator's weights instead of
 a fresh one (for instance the task's LD model: RL fine-tuning from demonstrations); the paper's
@@ -16,12 +18,15 @@ RL starts fresh. The record names the file it started from.
 
 Everything goes to ``out``: ``curve.csv``/``curve.png``, ``checkpoint.pt`` (resumable) and
 ``model.pt`` (the trained policy with what is needed to rebuild it), plus ``training.json``
-(method, seed, budget, frames, wall time).
+(method, seed, budget, frames, wall time). For the end-to-end baselines both ``.pt`` files are
+:mod:`wtfg.end_to_end`'s (plain data, ``torch.load(weights_only=True)``; the checkpoint holds
+the SB3 ``.zip`` and the ``VecNormalize`` statistics).
 """
 
 from __future__ import annotations
 
 import json
+import math
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
@@ -30,7 +35,7 @@ from pathlib import Path
 import torch
 
 from wtfg.checkpoint import save_checkpoint
-from wtfg.end_to_end import KINDS, DirectPolicy, DirectPPO
+from wtfg.end_to_end import DIRECT_ENVS, KINDS, WINDOW
 from wtfg.ppo import PPO, PPOConfig
 from wtfg.supervised import ExpertBonus
 from wtfg.training import read_curve, train
@@ -47,7 +52,9 @@ class TaskTraining:
         modulator_env: ``() → ModulatorEnv`` (with ``expert()`` if the task has an oracle).
         modulator: ``() → nn.Module`` the task factor (a :class:`wtfg.modulator.PathModulator`).
         critic: ``() → nn.Module`` the centralised critic.
-        direct_env: ``() → env`` with ``reset(seed=)`` / ``step(action)`` for the baselines.
+        direct_env: ``() → env`` with ``reset(seed=)`` / ``step(action)`` for the baselines: a
+            ``gymnasium.Env``, or a plain one that :class:`wtfg.end_to_end.FlatEnv` gives Box spaces
+            from ``direct_dims``; picklable where the baselines train on several envs (subprocesses).
         direct_dims: ``(observation size, action size)`` of ``direct_env``.
         ppo: the task's PPO settings (budget per iteration etc.).
         iterations: default PPO iterations per method (key ``"default"`` for the rest).
@@ -84,7 +91,8 @@ def task_training(name) -> TaskTraining:
 
 def train_task(task: TaskTraining | str, method: str, *, seed: int = 0, out, iterations: int | None = None,
                frames_per_batch: int | None = None, progress: bool = False, init=None,
-               critic_warmup: int | None = None, policy_lr: float | None = None, workers: int | None = None) -> dict:
+               critic_warmup: int | None = None, policy_lr: float | None = None, workers: int | None = None,
+               envs: int | None = None) -> dict:
     """Train ``method`` on ``task`` into ``out`` (resuming a run found there); returns the training record.
 
     ``init``: a task-factor ``model.pt`` of this task whose weights PPO starts from (``rl``, or
@@ -93,6 +101,9 @@ def train_task(task: TaskTraining | str, method: str, *, seed: int = 0, out, ite
     ``policy_lr``: the actor's Adam step size (default: the task's, table ``tab:hyperparams``).
     ``workers``: episode processes, for a task whose own RL trainer plays episodes in parallel (the
     handover's; default: every core); the other trainers play in this process.
+    ``envs``: the vector envs of an end-to-end baseline (default :data:`wtfg.end_to_end.DIRECT_ENVS`,
+    each in its own process; 1 plays in this one). ``frames_per_batch`` is over all of them, and
+    the number is part of the run: another gives another run of the same seed.
     """
     task = task if isinstance(task, TaskTraining) else task_training(task)
     if method not in METHODS:
@@ -104,10 +115,18 @@ def train_task(task: TaskTraining | str, method: str, *, seed: int = 0, out, ite
                          f"--method {method} otherwise")
     if workers is not None:
         if not own_rl:
+            where = (f"plays {DIRECT_ENVS} vector envs, each in its own process" if method in KINDS
+                     else "plays its episodes in this process")
             raise ValueError(f"--workers sets the episode processes of the handover's rl trainer; {task.name} "
-                             f"--method {method} plays its episodes in this process (leave --workers out)")
+                             f"--method {method} {where} (leave --workers out)")
         if workers < 1:
             raise ValueError(f"--workers must be >= 1, got {workers}")
+    if envs is not None:
+        if method not in KINDS:
+            raise ValueError(f"envs sets the vector envs of an end-to-end baseline ({', '.join(KINDS)}), "
+                             f"not of --method {method}")
+        if envs < 1:
+            raise ValueError(f"envs must be >= 1, got {envs}")
     if method in task.unavailable:
         raise ValueError(f"{task.name}: method {method!r} is not available: {task.unavailable[method]}")
     out = Path(out)
@@ -131,27 +150,33 @@ def train_task(task: TaskTraining | str, method: str, *, seed: int = 0, out, ite
         extra = {} if workers is None else {"workers": workers}
         record = task.rl(out, seed, progress, iterations=iterations, config=config, init=init, **extra)
         curve = read_curve(out / "curve.csv")
-    else:
-        if ppo_on_modulator:
-            if init is not None:
-                from wtfg.models import load_policy
+    elif method in KINDS:
+        from wtfg.end_to_end import train_direct
 
-                policy = load_policy(task.modulator, task.name, method, init).train()
-            else:
-                policy = task.modulator()
-            trainer = PPO(policy, task.critic(), config)
-            env = task.modulator_env()
-            if method == "ld":
-                env = ExpertBonus(env, task.bonus)
-            spec = {"kind": "modulator"}
+        n_envs = envs or DIRECT_ENVS
+        curve = train_direct(task.direct_env, task.direct_dims, method, config, iterations, out, seed=seed,
+                             n_envs=n_envs, progress=progress, meta={"task": task.name, "method": method})
+        finite = [float(r["mean_return"]) for r in curve if math.isfinite(float(r["mean_return"]))]
+        record = {"trainer": "stable-baselines3 " + ("RecurrentPPO" if method == "rnn" else "PPO"),
+                  "iterations": len(curve), "frames": int(curve[-1]["frames"]) if curve else 0,
+                  "episodes": int(curve[-1]["episodes"]) if curve else 0,
+                  "final_mean_return": finite[-1] if finite else float("nan"),
+                  "sb3": {"n_envs": n_envs, "n_steps": config.frames_per_batch // n_envs,
+                          "batch_size": min(config.minibatch, config.frames_per_batch),
+                          "window": 1 if method == "rnn" else WINDOW, "normalize": "VecNormalize(obs, reward)"}}
+    else:
+        if init is not None:
+            from wtfg.models import load_policy
+
+            policy = load_policy(task.modulator, task.name, method, init).train()
         else:
-            obs_dim, action_dim = task.direct_dims
-            policy = DirectPolicy(method, obs_dim, action_dim)
-            trainer = DirectPPO(policy, config)
-            env = task.direct_env()
-            spec = {"kind": "direct", "encoder": method, "obs_dim": obs_dim, "action_dim": action_dim}
+            policy = task.modulator()
+        trainer = PPO(policy, task.critic(), config)
+        env = task.modulator_env()
+        if method == "ld":
+            env = ExpertBonus(env, task.bonus)
         curve = train(trainer, env, iterations, out, seed=seed, progress=progress)
-        save_checkpoint(out / "model.pt", {"task": task.name, "method": method, "spec": spec,
+        save_checkpoint(out / "model.pt", {"task": task.name, "method": method, "spec": {"kind": "modulator"},
                                            "state_dict": policy.state_dict()})
         record = {"iterations": len(curve), "frames": int(curve[-1]["frames"]) if curve else 0,
                   "episodes": int(curve[-1]["episodes"]) if curve else 0,
@@ -169,17 +194,12 @@ def train_task(task: TaskTraining | str, method: str, *, seed: int = 0, out, ite
 
 
 def run_direct_episode(task: TaskTraining | str, method: str, seed: int, *, checkpoint=None, env=None) -> dict:
-    """One greedy episode of a trained end-to-end baseline; returns the env's final ``info`` (its metrics)."""
-    from wtfg.end_to_end import History
+    """One greedy (deterministic) episode of a trained end-to-end baseline on ``env`` (default: the task's
+    flat env) from ``reset(seed=seed)``, its observations normalised with the training's frozen statistics;
+    returns the env's final ``info`` (its metrics)."""
+    from wtfg.end_to_end import play_episode
     from wtfg.models import load_direct
 
     task = task if isinstance(task, TaskTraining) else task_training(task)
-    policy = load_direct(task.name, method, checkpoint)
-    ppo, env = DirectPPO(policy), env if env is not None else task.direct_env()
-    history = History(policy.window)
-    obs, _ = env.reset(seed=seed)
-    window, done, info = history.reset(obs), False, {}
-    while not done:
-        obs, _, terminated, truncated, info = env.step(ppo.act(window, greedy=True))
-        window, done = history.push(obs), terminated or truncated
-    return info
+    agent = load_direct(task.name, method, checkpoint)
+    return play_episode(agent, env if env is not None else task.direct_env(), seed)

@@ -40,18 +40,19 @@ def load_policy(factory, task: str, method: str, checkpoint: str | Path | None =
 
 
 def load_direct(task: str, method: str, checkpoint: str | Path | None = None):
-    """An end-to-end baseline (``mlp``, ``rnn``, ``mamba``, ``transformer``) trained by ``wtfg train``."""
-    from wtfg.end_to_end import DirectPolicy
+    """An end-to-end baseline (``mlp``, ``rnn``, ``mamba``, ``transformer``) trained by ``wtfg train``.
+
+    Returns a :class:`wtfg.end_to_end.DirectAgent` (the SB3 policy with its frozen observation
+    normalisation). A model of the earlier in-house trainer is refused with a message to retrain.
+    """
+    from wtfg.end_to_end import load_agent
 
     path = Path(checkpoint) if checkpoint else shipped_model(task, method)
     if not path.is_file():
         raise ValueError(f"no trained '{method}' baseline for {task} at {path}: train one with "
                          f"`wtfg train {task} --method {method} --out DIR` and pass DIR/model.pt")
-    state = load_checkpoint(path)
-    spec = state.get("spec", {})
-    if state.get("task") != task or spec.get("kind") != "direct":
+    agent, state = load_agent(path)
+    if state.get("task") != task or state.get("spec", {}).get("kind") != "direct":
         raise ValueError(f"{path} holds a {state.get('task')!r} {state.get('method')!r} model, "
                          f"not a {task} end-to-end baseline")
-    policy = DirectPolicy(spec["encoder"], spec["obs_dim"], spec["action_dim"])
-    policy.load_state_dict(state["state_dict"])
-    return policy.eval()
+    return agent
