@@ -36,6 +36,7 @@ def main() -> None:
     torch.set_num_threads(1)
 
     from wtfg.tasks.demo.point_robot import DemoConfig, PointRobotWorld, build_graph
+
     from wtfg.rules import Steepest
 
     config = DemoConfig(steps=args.steps + 1, seed=args.seed)

@@ -33,8 +33,9 @@ def search_episode():
     pytest.importorskip("pymunk")
 
     def play_search(policy, seed, env=None, graph=None, policy_config=None, checkpoint=None):
-        from wtfg.episodes import play
         from wtfg.tasks.search.task import TASK
+
+        from wtfg.episodes import play
 
         given = {"env": env, "graph": graph, "policy": policy_config}
         configs = {**TASK.default_configs(), **{k: v for k, v in given.items() if v is not None}}

@@ -35,7 +35,6 @@ def test_following_the_tsp_expert_through_the_modulator_env_collects_every_targe
 
 
 def test_a_trained_model_runs_as_a_search_policy(tmp_path, search_episode):
-    from wtfg.tasks.search.policies import PolicyConfig
 
     torch.manual_seed(0)
     path = save_checkpoint(tmp_path / "model.pt", {"task": "search", "method": "rl", "spec": {"kind": "modulator"},
@@ -57,7 +56,6 @@ def test_a_trained_model_runs_as_a_search_policy(tmp_path, search_episode):
 
 
 def test_search_ld_is_ppo_on_the_reward_plus_the_tsp_experts_bonus(tmp_path, search_episode):
-    from wtfg.tasks.search.policies import PolicyConfig
 
     from wtfg.learning import task_training, train_task
     from wtfg.supervised import ExpertBonus

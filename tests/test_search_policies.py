@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 import torch
 from wtfg.tasks.search.env import SearchConfig
-from wtfg.episodes import run_episodes
-from wtfg.tasks.search.task import TASK
 from wtfg.tasks.search.metrics import episode_metrics, task_efficiency
 from wtfg.tasks.search.policies import TspExpert
+from wtfg.tasks.search.task import TASK
 from wtfg.tasks.search.tsp import enumerate_open_paths, path_length, shortest_open_path
 
 from wtfg.cli import main
+from wtfg.episodes import run_episodes
 from wtfg.runlog import RunLogReader
 
 

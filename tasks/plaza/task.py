@@ -11,9 +11,10 @@ from wtfg.task import Estimation, Task
 
 
 def _add_arguments(p) -> None:
-    from wtfg.cli.options import add_config_arguments
     from wtfg.tasks.plaza.experiment import RunConfig
     from wtfg.tasks.plaza.graphs import GRAPHS, PlazaConfig
+
+    from wtfg.cli.options import add_config_arguments
 
     p.add_argument("--dataset", default="Plaza1",
                    help="Plaza1, Plaza2 or a path to a Plaza .mat file (default: %(default)s)")
@@ -25,9 +26,10 @@ def _add_arguments(p) -> None:
 
 
 def _run(args, out, progress):
-    from wtfg.cli.options import config_from_args
     from wtfg.tasks.plaza.experiment import RunConfig, run_plaza
     from wtfg.tasks.plaza.graphs import PlazaConfig
+
+    from wtfg.cli.options import config_from_args
 
     return run_plaza(args.dataset, args.graph, bias=args.bias, out=out, config=config_from_args(PlazaConfig, args),
                      run=config_from_args(RunConfig, args), progress=progress)
