@@ -28,26 +28,40 @@ import time
 import numpy as np
 import torch
 
+from wtfg.episodes import play
+
 
 def _median_ms(xs) -> float:
     return 1e3 * float(np.median(xs))
 
 
+def _episodes(env):
+    """The search task's episodes on the world ``env`` (the task's other options at their defaults)."""
+    from wtfg.tasks.search.task import TASK
+
+    return TASK.episodes({**TASK.default_configs(), "env": env})
+
+
+def _frames(env, seed: int):
+    """The frames of one max-grad episode on ``env``."""
+    with _episodes(env) as eps:
+        return play(eps, "max-grad", seed).rollout.frames
+
+
 def env_rates(targets: int, episodes: int, seed: int) -> list[tuple[str, float, float]]:
     from wtfg.tasks.search.env import GROUND, QUADROTOR, SearchConfig, SearchEnv
-    from wtfg.tasks.search.experiment import _build, run_episode
-    from wtfg.tasks.search.graph import GraphConfig
     from wtfg.tasks.search.policies import POLICIES
 
     env = SearchConfig(targets=targets)
     rows = []
     for name in POLICIES:
-        built = _build(env, GraphConfig())
-        steps, t0, eff = 0, time.perf_counter(), []
-        for k in range(episodes):
-            tr = run_episode(name, seed + k, env, built=built)
-            steps += tr.metrics.steps
-            eff.append(tr.metrics.efficiency)
+        with _episodes(env) as eps:
+            policy = eps.policy(name)
+            steps, t0, eff = 0, time.perf_counter(), []
+            for k in range(episodes):
+                m = play(eps, policy, seed + k, keep=False).metrics
+                steps += m["steps"]
+                eff.append(m["efficiency"])
         rows.append((name, steps / (time.perf_counter() - t0), float(np.mean(eff))))
     e = SearchEnv(env)
     rng = np.random.default_rng(seed)
@@ -64,13 +78,12 @@ def env_rates(targets: int, episodes: int, seed: int) -> list[tuple[str, float, 
 
 def graph_costs(target_counts, steps: int, seed: int, repeat: int):
     from wtfg.tasks.search.env import SearchConfig
-    from wtfg.tasks.search.experiment import run_episode
     from wtfg.tasks.search.graph import build_search_graph
 
     recorded = {}
     for M in target_counts:
         env = SearchConfig(targets=M, max_steps=steps)
-        recorded[M] = (env, run_episode("max-grad", seed, env, keep=True).frames)
+        recorded[M] = (env, _frames(env, seed))
     best: dict[int, tuple] = {}
     for _ in range(repeat):  # the sizes take turns, so a burst of load on the shared machine hits them all
         for M, (env, frames) in recorded.items():
@@ -93,12 +106,11 @@ def graph_costs(target_counts, steps: int, seed: int, repeat: int):
 def map_layouts(blocks, steps: int, seed: int):
     from wtfg.tasks.planar import builders
     from wtfg.tasks.search.env import SearchConfig
-    from wtfg.tasks.search.experiment import run_episode
 
     from wtfg.graph import Graph
 
     env = SearchConfig(targets=3, max_steps=steps)
-    frames = run_episode("max-grad", seed, env, keep=True).frames
+    frames = _frames(env, seed)
     rows = []
     for bc in blocks:
         g = Graph()
