@@ -19,12 +19,10 @@ records and, given a ``curve`` path, rewrites that table.
 Each task supplies what differs: how one round's rows are collected given ``β_k`` and the current
 model (``collect``), how a model is fitted on the aggregated rows (``fit``: a fresh model or the
 given one trained further), how two rounds' rows merge (``merge``, default :func:`merge_rows`), and
-optionally the record of a round and per-round checkpoints. The users:
-
-* :func:`train_dagger` below: the 2-D tasks' gradient-path modulator (the pressure plate's LD,
-  :mod:`wtfg.tasks.pressure_plate.training`) on any :class:`wtfg.ppo.ModulatorEnv` with an oracle;
-* :func:`wtfg.tasks.handover.training.train_dagger`: the handover's per-arm selector, refitted from
-  fresh weights on soft labels of the state-read expert each round.
+optionally the record of a round and per-round checkpoints. :func:`train_dagger` below is the
+loop for a gradient-path modulator on any :class:`wtfg.ppo.ModulatorEnv` with an oracle (the
+pressure plate's LD); a task whose learner differs supplies its own collection and fit (the
+handover's per-arm selector, refitted from fresh weights on soft labels each round).
 
 The 2-D tasks' learning from demonstrations (paper appendix E.3) gives the modulator a dense
 per-robot teaching signal: the oracle's path for every robot at every step. The paper adds it as
