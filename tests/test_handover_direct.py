@@ -99,7 +99,7 @@ def test_train_and_run_an_end_to_end_baseline(handover_env, tmp_path):
     from wtfg.training import read_curve
 
     task = dataclasses.replace(TRAINING, direct_env=lambda: HandoverDirectEnv(handover_env))
-    record = train_task(task, "mlp", seed=0, out=tmp_path, iterations=2, frames_per_batch=HANDOVER_HORIZON)
+    record = train_task(task, "mlp", seed=0, out=tmp_path, iterations=2, frames_per_batch=HANDOVER_HORIZON, envs=1)
     assert record["frames"] == 2 * HANDOVER_HORIZON and record["episodes"] == 2
     curve = read_curve(tmp_path / "curve.csv")
     assert len(curve) == 2
