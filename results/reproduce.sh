@@ -37,7 +37,7 @@ for m in mlp rnn mamba transformer; do
   wtfg train pressure-plate --method "$m" --seed 0 --out "$OUT/train/pressure-plate/$m"
 done
 wtfg train handover --method ld --seed 0 --out "$OUT/train/handover/ld"
-# handover rl: PPO on the joint selector, started from one fitted to the shipped LD selector's decisions
+# handover rl: MaskablePPO on the joint selector, started from one fitted to the shipped LD selector's decisions
 # (from fresh weights it stayed at AICON's level within 26k steps; results/README.md)
 wtfg train handover --method rl --seed 0 --init tasks/handover/models/ld.pt --critic-warmup 2 --policy-lr 1e-4 \
   --out "$OUT/train/handover/rl"

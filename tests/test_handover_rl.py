@@ -1,15 +1,15 @@
-"""Handover RL: the shaped reward, the joint PPO's advantages and update, seeded episodes, training and resume.
+"""Handover RL: the shaped reward, the selector MDP and its masks, MaskablePPO on the joint selector, resume.
 
-The reward and PPO tests need no simulator (hand-made states, scripted episodes); the episode and
-training tests run a few 10-15-step episodes.
+The reward, prior and PPO tests need no simulator (hand-made states, a toy masked env); the
+episode and training tests run a few 6-12-step episodes.
 """
 
 from __future__ import annotations
 
-import itertools
 from dataclasses import replace
 from types import SimpleNamespace
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch
@@ -17,8 +17,6 @@ from wtfg.tasks.handover.learned import CHOICES, FEATURES, STAY
 from wtfg.tasks.handover.obstacles import Box
 from wtfg.tasks.handover.rl import (
     HANDOVER_PPO,
-    JointCritic,
-    JointPPO,
     RewardConfig,
     handover_points,
     joint_selector,
@@ -97,80 +95,54 @@ def test_gradient_norms_enter_on_a_log_scale():
     assert np.allclose(scaled_log_norm([0.0, 1e-12, 1e-6, 1.0]), [0.0, 0.0, 0.5, 1.0])
 
 
-class _ScriptedEpisodes:
-    """Stands in for :class:`SelectorEpisodes`: fixed features, actions sampled from the selector.
+class _ToyEnv(gym.Env):
+    """The selector's spaces on fixed random features: reward 1 when the giver chooses ``good``.
 
-    Reward 1 at each step where the giver chose candidate ``good``; episodes of ``T`` steps, the
-    odd-numbered ones terminated, the rest truncated.
+    Some receiver choices are masked invalid; episodes of ``T`` steps, truncated.
     """
 
-    def __init__(self, T: int = 6, good: int = 2):
+    def __init__(self, T: int = 8, good: int = 2):
+        from wtfg.tasks.handover.rl import ACTION_SPACE, OBSERVATION_SPACE
+
+        self.observation_space, self.action_space = OBSERVATION_SPACE, ACTION_SPACE
         self.T, self.good = T, good
-        self.features = torch.randn(T + 1, 2, FEATURES, generator=torch.Generator().manual_seed(3))
-        self.masks = torch.ones(T + 1, 2, CHOICES, dtype=torch.bool)
-        self.masks[:, 1, :3] = False  # some receiver candidates invalid
+        self.x = torch.randn(2 * FEATURES, generator=torch.Generator().manual_seed(3)).numpy()
+        self.mask = np.ones((2, CHOICES), bool)
+        self.mask[1, :3] = False
+        self.invalid = 0
 
-    def play(self, state_dict, seeds, sample_seeds):
-        model = joint_selector(None)  # random features: no gradient norms for a prior to read
-        model.load_state_dict(state_dict)
-        out = []
-        for s, z in zip(seeds, sample_seeds):
-            g = torch.Generator().manual_seed(z)
-            with torch.no_grad():
-                p = model(self.features[: self.T], self.masks[: self.T]).probs
-            a = torch.multinomial(p.reshape(-1, CHOICES), 1, generator=g).view(self.T, 2)
-            rewards = (a[:, 0] == self.good).float()
-            out.append({"features": self.features, "masks": self.masks, "actions": a, "rewards": rewards,
-                        "terminated": s % 2 == 1, "success": False, "grasped": True,
-                        "steps": self.T})
-        return out
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        return self.x, {}
 
+    def action_masks(self):
+        return self.mask.reshape(-1)
 
-def test_joint_ppo_advantages_are_the_textbook_gae_of_each_episode():
-    torch.manual_seed(0)
-    ppo = JointPPO(joint_selector(None), JointCritic(), HANDOVER_PPO)
-    eps = _ScriptedEpisodes()
-    batch = ppo.collect(eps, 10, itertools.count(0), torch.Generator().manual_seed(0))
-    assert len(batch.actions) == 4 * eps.T  # a group of four episodes fills 10 frames
-    with torch.no_grad():
-        v = ppo.critic(eps.features).numpy()
-    gamma, lam = HANDOVER_PPO.gamma, HANDOVER_PPO.lam
-    for e in range(4):
-        terminated = e % 2 == 1
-        r = batch.actions[e * eps.T:(e + 1) * eps.T, 0].eq(eps.good).float().numpy()
-        values = v.copy()
-        if terminated:
-            values[-1] = 0.0  # nothing follows a terminal state; a truncated one bootstraps
-        adv, running = np.zeros(eps.T), 0.0
-        for t in reversed(range(eps.T)):
-            delta = r[t] + gamma * values[t + 1] - values[t]
-            running = delta + gamma * lam * running
-            adv[t] = running
-        got = batch.advantages[e * eps.T:(e + 1) * eps.T].numpy()
-        assert np.allclose(got, adv, atol=1e-5), (e, got, adv)
-        assert np.allclose(batch.targets[e * eps.T:(e + 1) * eps.T].numpy(), adv + values[:-1], atol=1e-5)
-    # the old log-probabilities are the joint ones: the sum over both arms
-    with torch.no_grad():
-        lp = ppo.selector(batch.features, batch.masks).log_prob(batch.actions).sum(-1)
-    assert torch.allclose(lp, batch.log_probs, atol=1e-6)
-    assert not ppo.selector(batch.features, batch.masks).probs[:, 1, :3].gt(1e-6).any()  # masked stays masked
+    def step(self, action):
+        self.t += 1
+        self.invalid += int(not self.mask[1, int(action[1])])
+        return self.x, float(int(action[0]) == self.good), False, self.t >= self.T, {}
 
 
-def test_joint_ppo_learns_to_prefer_the_rewarded_candidate():
-    torch.manual_seed(0)
-    ppo = JointPPO(joint_selector(None), JointCritic(), replace(HANDOVER_PPO, lr_policy=3e-3, minibatch=24))
-    eps = _ScriptedEpisodes(T=12, good=2)
-    g = torch.Generator().manual_seed(0)
-    seeds = itertools.count(0)
+def test_maskable_ppo_learns_the_rewarded_choice_and_never_takes_a_masked_one():
+    from sb3_contrib import MaskablePPO
+    from wtfg.tasks.handover.rl import SelectorNet, greedy_choices
+
+    env = _ToyEnv()
+    model = MaskablePPO(SelectorNet, env, learning_rate=3e-3, n_steps=64, batch_size=32, n_epochs=4,
+                        policy_kwargs={"steepest_prior": None}, seed=0, device="cpu")
+    x, m = torch.as_tensor(env.x)[None], torch.as_tensor(env.action_masks())[None]
 
     def p_good():
         with torch.no_grad():
-            return float(ppo.selector(eps.features[:-1], eps.masks[:-1]).probs[:, 0, eps.good].mean())
+            return float(model.policy.get_distribution(x, action_masks=m).distributions[0].probs[0, env.good])
 
     before = p_good()
-    for _ in range(15):
-        ppo.update(ppo.collect(eps, 40, seeds, g), g)
+    model.learn(1280)
     assert p_good() > max(0.5, 3 * before), (before, p_good())
+    assert env.invalid == 0  # every sampled receiver choice was a valid one
+    assert int(greedy_choices(model.policy, x, m)[0, 0]) == env.good
 
 
 HANDOVER_HORIZON = 12
@@ -181,53 +153,82 @@ def short_env(handover_env):
     return handover_env
 
 
-def test_sampled_episodes_are_seeded_and_their_rewards_come_from_the_frames(short_env):
+def test_selector_env_is_a_gymnasium_env_whose_rewards_come_from_the_frames(short_env):
+    # gymnasium's passive checks on valid actions (its check_env samples unmasked, invalid ones)
+    from gymnasium.utils.passive_env_checker import (
+        check_action_space,
+        check_observation_space,
+        env_reset_passive_checker,
+        env_step_passive_checker,
+    )
     from wtfg.tasks.handover.episodes import HandoverEpisodes
-    from wtfg.tasks.handover.rl import play_episode
+    from wtfg.tasks.handover.rl import SelectorEnv
 
-    torch.manual_seed(0)
-    state = joint_selector().state_dict()
-    eps = HandoverEpisodes({"env": short_env.config}, env=short_env)
-    a = play_episode(state, 100, 7, episodes=eps)
-    b = play_episode(state, 100, 7, episodes=eps)
-    c = play_episode(state, 100, 8, episodes=eps)
-    assert a["steps"] == 12 and a["features"].shape == (13, 2, FEATURES) and a["masks"].shape == (13, 2, CHOICES)
-    assert torch.equal(a["actions"], b["actions"]) and torch.equal(a["rewards"], b["rewards"])
-    assert not torch.equal(a["actions"], c["actions"])  # other sampling noise, other choices
-    assert torch.isfinite(a["rewards"]).all() and not a["terminated"]
-    assert a["masks"][:, :, STAY].all()  # "stay" is always a choice
-    assert bool(a["masks"][:-1].gather(2, a["actions"].unsqueeze(-1)).all())  # only valid choices are taken
+    env = SelectorEnv(episodes=HandoverEpisodes({"env": short_env.config}, env=short_env))
+    check_observation_space(env.observation_space)
+    check_action_space(env.action_space)
+    first, _ = env_reset_passive_checker(env, seed=100)
+    obs, _ = env.reset(seed=100)
+    assert np.array_equal(first, obs)  # the seed gives the scenario
+    assert obs.shape == (2 * FEATURES,) and env.action_masks().shape == (2 * CHOICES,)
+    rng, steps, returns, done, info = np.random.default_rng(0), 0, 0.0, False, {}
+    while not done:
+        m = env.action_masks().reshape(2, CHOICES)
+        assert m[:, STAY].all()  # "stay" is always a choice
+        a = [rng.choice(np.flatnonzero(m[i])) for i in range(2)]
+        obs, r, terminated, truncated, info = env_step_passive_checker(env, a)
+        assert np.isfinite(r) and np.isfinite(obs).all()
+        returns, steps, done = returns + r, steps + 1, terminated or truncated
+    assert steps == HANDOVER_HORIZON and truncated and not terminated
+    assert info["steps"] == steps and info["return"] == pytest.approx(returns) and info["success"] is False
+    env.reset(seed=100)
+    bad = np.flatnonzero(~env.action_masks().reshape(2, CHOICES)[0])
+    if len(bad):
+        with pytest.raises(ValueError, match="one valid choice per arm"):
+            env.step([bad[0], STAY])
 
 
-def test_training_writes_a_loadable_selector_and_resumes_to_the_same_curve(tmp_path):
+def test_training_writes_a_loadable_selector_is_seeded_and_resumes(tmp_path):
     pytest.importorskip("robosuite")
     from wtfg.tasks.handover.env import EnvConfig
-    from wtfg.tasks.handover.rl import train_rl
+    from wtfg.tasks.handover.rl import FORMAT, load_selector, train_rl
 
-    from wtfg.models import load_policy
     from wtfg.training import read_curve
 
-    cfg = replace(HANDOVER_PPO, frames_per_batch=20, minibatch=20, epochs=2)
-    small = EnvConfig(horizon=8)
-    first = train_rl(tmp_path / "a", 0, iterations=1, config=cfg, workers=1, env_config=small)
-    assert first["iterations"] == 1 and first["frames"] == 4 * 8 and first["episodes"] == 4
-    resumed = train_rl(tmp_path / "a", 0, iterations=2, config=cfg, workers=1, env_config=small)
-    straight = train_rl(tmp_path / "b", 0, iterations=2, config=cfg, workers=1, env_config=small)
-    assert resumed["iterations"] == straight["iterations"] == 2
-    ra, rb = read_curve(tmp_path / "a" / "curve.csv"), read_curve(tmp_path / "b" / "curve.csv")
-    for key in ("frames", "episodes", "mean_return", "policy_loss", "success_rate", "grasp_rate"):
-        assert [r[key] for r in ra] == [r[key] for r in rb], key
-    model = load_policy(joint_selector, "handover", "rl", tmp_path / "a" / "model.pt")
-    other = load_policy(joint_selector, "handover", "rl", tmp_path / "b" / "model.pt")
-    for k, v in model.state_dict().items():
-        assert torch.equal(v, other.state_dict()[k]), k
+    cfg = replace(HANDOVER_PPO, frames_per_batch=16, minibatch=16, epochs=2)
+    kw = dict(config=cfg, envs=1, env_config=EnvConfig(horizon=8))
+    first = train_rl(tmp_path / "a", 0, iterations=1, **kw)
+    assert first["iterations"] == 1 and first["frames"] == 16 and first["episodes"] == 2
+    assert first["trainer"] == "sb3-contrib MaskablePPO"
+    resumed = train_rl(tmp_path / "a", 0, iterations=2, **kw)
+    assert resumed["iterations"] == 2 and resumed["frames"] == 32
+    twice = [train_rl(tmp_path / f"b{i}", 0, iterations=2, **kw) for i in range(2)]
+    ra, rb = (read_curve(tmp_path / f"b{i}" / "curve.csv") for i in range(2))
+    for key in ("frames", "episodes", "mean_return", "policy_loss", "success_rate", "giver_grasped_rate"):
+        assert [r[key] for r in ra] == [r[key] for r in rb], key  # same seed, same run
+    assert twice[0]["final_mean_return"] == twice[1]["final_mean_return"]
+    a, b = load_selector(tmp_path / "b0" / "model.pt"), load_selector(tmp_path / "b1" / "model.pt")
+    for k, v in a.state_dict().items():
+        assert torch.equal(v, b.state_dict()[k]), k
+    assert torch.load(tmp_path / "a" / "model.pt", weights_only=True)["format"] == FORMAT
     assert (tmp_path / "a" / "curve.png").is_file()
+    with pytest.raises(ValueError, match="resumes a run of"):
+        train_rl(tmp_path / "a", 0, iterations=3, **{**kw, "config": replace(cfg, frames_per_batch=32)})
+
+
+def test_an_old_jointppo_model_is_refused_with_a_message_to_retrain(tmp_path):
+    from wtfg.tasks.handover.rl import load_selector
+
+    from wtfg.checkpoint import save_checkpoint
+
+    save_checkpoint(tmp_path / "model.pt", {"task": "handover", "method": "rl", "spec": {"kind": "modulator"},
+                                            "state_dict": {}})
+    with pytest.raises(ValueError, match="retrain it with `wtfg train handover --method rl`"):
+        load_selector(tmp_path / "model.pt")
 
 
 def test_steepest_prior_makes_the_untrained_selector_choose_the_steepest_valid_path():
-    from wtfg.tasks.handover.rl import GRADIENT_NORMS, SteepestJointSelector
-
-    from wtfg.modulator import JointSelector
+    from wtfg.tasks.handover.rl import GRADIENT_NORMS, greedy_choices
 
     torch.manual_seed(0)
     x = torch.randn(64, 2, FEATURES) * 0.1
@@ -236,19 +237,18 @@ def test_steepest_prior_makes_the_untrained_selector_choose_the_steepest_valid_p
     mask = torch.ones(64, 2, CHOICES, dtype=torch.bool)
     mask[::3, 0, 0] = False  # the first real path of the giver invalid on some steps
     model = joint_selector(1e3)
-    assert isinstance(model, SteepestJointSelector)
-    greedy = model(x, mask).probs.argmax(-1)
+    greedy = greedy_choices(model, x.flatten(1), mask.flatten(1))
     # exhaustive reference: the largest gradient norm among the valid real paths
     best = norms.masked_fill(~mask[..., :3], -1.0).argmax(-1)
     assert torch.equal(greedy, best)
     plain = joint_selector(None)
-    assert type(plain) is JointSelector and not torch.equal(plain(x, mask).probs.argmax(-1), best)
+    assert plain.log_beta is None and not torch.equal(greedy_choices(plain, x.flatten(1), mask.flatten(1)), best)
     with pytest.raises(ValueError, match="positive"):
         joint_selector(0.0)
 
 
 def test_fit_joint_reproduces_a_rule_for_both_arms():
-    from wtfg.tasks.handover.rl import fit_joint
+    from wtfg.tasks.handover.rl import fit_joint, greedy_choices
 
     torch.manual_seed(0)
     x = torch.randn(2000, 2, FEATURES)
@@ -257,11 +257,11 @@ def test_fit_joint_reproduces_a_rule_for_both_arms():
     # the rule: the giver takes the sign pattern of two features, the receiver "stay" or candidate 1
     y = torch.stack([(x[:, 0, 0] > 0).long() * 2 + (x[:, 0, 1] > 0).long(),
                      torch.where(x[:, 1, 2] > 0, torch.tensor(STAY), torch.tensor(1))], dim=1)
+    x, mask = x.flatten(1), mask.flatten(1)
     model = joint_selector(None)
-    before = float((model(x, mask).probs.argmax(-1) == y).float().mean())
+    before = float((greedy_choices(model, x, mask) == y).float().mean())
     fit_joint(model, x[:1600], mask[:1600], y[:1600], epochs=60)
-    with torch.no_grad():
-        after = float((model(x[1600:], mask[1600:]).probs.argmax(-1) == y[1600:]).float().mean())
+    after = float((greedy_choices(model, x[1600:], mask[1600:]) == y[1600:]).float().mean())
     assert after > 0.9 and after > before + 0.4, (before, after)
 
 
@@ -272,14 +272,33 @@ def test_training_from_the_ld_selector_records_the_fit_and_resumes(tmp_path):
 
     from wtfg.models import shipped_model
 
-    cfg = replace(HANDOVER_PPO, frames_per_batch=16, minibatch=16, epochs=1, critic_warmup=1)
-    kw = dict(config=cfg, workers=1, env_config=EnvConfig(horizon=6), init=shipped_model("handover", "ld"),
+    cfg = replace(HANDOVER_PPO, frames_per_batch=12, minibatch=12, epochs=1, critic_warmup=1)
+    kw = dict(config=cfg, envs=1, env_config=EnvConfig(horizon=6), init=shipped_model("handover", "ld"),
               distill_episodes=3)
     first = train_rl(tmp_path, 0, iterations=1, **kw)
+    fitted = torch.load(tmp_path / "model.pt", weights_only=True)["state_dict"]
     assert first["distill_episodes"] == 3 and first["distill_steps"] == 3 * 6
     assert 0.0 <= first["held_out_agreement"] <= 1.0 and (tmp_path / "distill.json").is_file()
     resumed = train_rl(tmp_path, 0, iterations=2, **kw)  # reads distill.json, does not refit
     assert resumed["iterations"] == 2 and resumed["fit_loss"] == first["fit_loss"]
+    assert fitted["action_net.weight"].abs().sum() > 0
+
+
+def test_the_critic_warm_up_holds_the_actor(tmp_path):
+    pytest.importorskip("robosuite")
+    from wtfg.tasks.handover.env import EnvConfig
+    from wtfg.tasks.handover.rl import joint_selector, train_rl
+
+    cfg = replace(HANDOVER_PPO, frames_per_batch=12, minibatch=12, epochs=1, critic_warmup=1)
+    train_rl(tmp_path, 0, iterations=1, config=cfg, envs=1, env_config=EnvConfig(horizon=6))
+    torch.manual_seed(0)  # train_rl seeds torch with the run's seed before it builds the selector
+    start = joint_selector().state_dict()
+    held = torch.load(tmp_path / "model.pt", weights_only=True)["state_dict"]
+    actor = [k for k in start if k.startswith(("mlp_extractor.policy_net", "action_net", "log_beta"))]
+    critic = [k for k in start if k.startswith(("mlp_extractor.value_net", "value_net"))]
+    assert actor and critic
+    assert all(torch.equal(held[k], start[k]) for k in actor)
+    assert not all(torch.equal(held[k], start[k]) for k in critic)
 
 
 def test_shipped_rl_selector_runs_as_a_policy_and_counts_its_choices(short_env, tmp_path):
@@ -294,18 +313,3 @@ def test_shipped_rl_selector_runs_as_a_policy_and_counts_its_choices(short_env, 
     assert r["steps"] == 12 and np.isfinite(r["receiver_distance"]) and len(s["outputs"]["logs"]) == 1
     assert sum(r["choices"]["giver"].values()) > 0  # it moved the giver along candidates
     assert all(sum(r["choices"][arm].values()) <= 12 for arm in ("giver", "receiver"))  # "stay" is no candidate
-
-
-@pytest.mark.slow
-def test_training_does_not_depend_on_the_number_of_workers(tmp_path):
-    pytest.importorskip("robosuite")
-    from wtfg.tasks.handover.env import EnvConfig
-    from wtfg.tasks.handover.rl import train_rl
-
-    from wtfg.training import read_curve
-
-    cfg = replace(HANDOVER_PPO, frames_per_batch=20, minibatch=20, epochs=1)
-    for w in (1, 2):
-        train_rl(tmp_path / f"w{w}", 0, iterations=2, config=cfg, workers=w, env_config=EnvConfig(horizon=8))
-    a, b = read_curve(tmp_path / "w1" / "curve.csv"), read_curve(tmp_path / "w2" / "curve.csv")
-    assert [(r["mean_return"], r["policy_loss"]) for r in a] == [(r["mean_return"], r["policy_loss"]) for r in b]

@@ -95,16 +95,16 @@ def test_unknown_task_and_method_give_clear_errors(tmp_path, capsys):
     assert set(METHODS) == {"rl", "ld", "mlp", "rnn", "mamba", "transformer"}
 
 
-def test_workers_is_refused_where_the_trainer_plays_in_one_process(tmp_path, capsys):
-    with pytest.raises(ValueError, match="--workers sets the episode processes"):
-        train_task("demo", "rl", out=tmp_path, workers=2)
-    assert main(["train", "demo", "--method", "mlp", "--workers", "2", "--out", str(tmp_path)]) == 2
-    assert "leave --workers out" in capsys.readouterr().err
-    with pytest.raises(ValueError, match="--workers must be >= 1"):
-        train_task("handover", "rl", out=tmp_path, workers=0)
+def test_envs_is_refused_where_the_trainer_plays_in_one_process(tmp_path, capsys):
+    with pytest.raises(ValueError, match="--envs sets the vector envs"):
+        train_task("demo", "rl", out=tmp_path, envs=2)
+    assert main(["train", "demo", "--method", "ld", "--envs", "2", "--out", str(tmp_path)]) == 2
+    assert "leave --envs out" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="--envs must be >= 1"):
+        train_task("handover", "rl", out=tmp_path, envs=0)
 
 
-def test_workers_reaches_a_task_s_own_rl_trainer(tmp_path):
+def test_envs_reaches_a_task_s_own_rl_trainer(tmp_path):
     import dataclasses
 
     seen = {}
@@ -114,11 +114,11 @@ def test_workers_reaches_a_task_s_own_rl_trainer(tmp_path):
         return {}
 
     task = dataclasses.replace(task_training("demo"), rl=rl)
-    train_task(task, "rl", out=tmp_path / "a", workers=3)
-    assert seen["workers"] == 3
+    train_task(task, "rl", out=tmp_path / "a", envs=3)
+    assert seen["envs"] == 3
     seen.clear()
     train_task(task, "rl", out=tmp_path / "b")
-    assert "workers" not in seen, "without --workers the trainer keeps its own default"
+    assert "envs" not in seen, "without --envs the trainer keeps its own default"
 
 
 def test_the_demo_modulator_env_exposes_both_paths_and_an_expert():

@@ -12,7 +12,6 @@ from wtfg.checkpoint import load_checkpoint, save_checkpoint
 from wtfg.dagger import DaggerConfig, dagger, dagger_episode, merge_rows, train_dagger
 from wtfg.modulator import (
     ArmSelector,
-    JointSelector,
     ModulatorInput,
     PathModulator,
     robot_ids,
@@ -308,14 +307,11 @@ def test_checkpoints_round_trip_and_reject_a_damaged_file(tmp_path):
     assert not (tmp_path / "c.pt.tmp").exists()
 
 
-def test_handover_selectors_respect_the_validity_mask_and_fit_soft_labels():
+def test_the_handover_ld_selector_respects_the_validity_mask_and_fits_soft_labels():
     torch.manual_seed(0)
     feats = torch.randn(32, 2, 10)
     mask = torch.ones(32, 2, 7, dtype=torch.bool)
     mask[:, :, 4:] = False
-    joint = JointSelector(10)
-    choice = joint(feats, mask).sample()
-    assert choice.shape == (32, 2) and (choice < 4).all()
     arm = ArmSelector(10)
     labels = torch.zeros(32, 2, 7)
     labels[..., 0], labels[..., 2] = 0.7, 0.3

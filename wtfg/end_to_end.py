@@ -29,7 +29,7 @@ curve are the env's own.
 
 **Seeding.** ``n_envs`` copies of the task's flat env (``SubprocVecEnv``; ``DummyVecEnv`` for one)
 each play their own seed sequence: env ``i``'s episode ``k`` resets with seed
-``1 000 003·seed + n_envs·k + i`` (:class:`SeededEpisodes`; for one env the earlier trainer's
+``1 000 003·seed + n_envs·k + i`` (:func:`wtfg.sb3.vector_env`; for one env the earlier trainer's
 ``1 000 003·seed + k``, far from the evaluation's seeds), and SB3 is seeded with ``seed`` (torch,
 numpy, the action space), so a seed gives one training run, whatever the machine.
 
@@ -48,18 +48,16 @@ numpy, the action space), so a seed gives one training run, whatever the machine
   episodes that finished in it; ``nan`` when none did), SB3's losses, ``wall_s`` and the yes/no
   rates of the finished episodes' final ``info`` (``success_rate`` …).
 
-Running again with the same ``out`` resumes from the checkpoint (the curve cut back to it): the
-iteration count, weights, optimiser and statistics continue; the episodes that were in flight
-are not continued (each env starts its next seed), so a resumed run is not bit-identical to an
-uninterrupted one.
+The iteration loop, curve and checkpoint are :func:`wtfg.sb3.learn`'s. Running again with the
+same ``out`` resumes from the checkpoint (the curve cut back to it): the iteration count,
+weights, optimiser and statistics continue; the episodes that were in flight are not continued
+(each env starts its next seed), so a resumed run is not bit-identical to an uninterrupted one.
 """
 
 from __future__ import annotations
 
 import functools
-import io
 import math
-import time
 from pathlib import Path
 
 import gymnasium
@@ -68,7 +66,9 @@ import torch
 from torch import nn
 from torch.distributions import Normal
 
+from wtfg import sb3
 from wtfg.modulator import mlp
+from wtfg.sb3 import SeededEpisodes  # noqa: F401  (re-exported: the baselines' seeding)
 
 KINDS = ("mlp", "rnn", "mamba", "transformer")
 ENCODERS = ("mlp", "mamba", "transformer")
@@ -79,8 +79,6 @@ DIRECT_ENVS = 4
 """Vector envs of a run unless told otherwise: fixed, so a seed gives the same run on any machine."""
 FORMAT = "wtfg-sb3-direct/1"
 """``model.pt``'s and ``checkpoint.pt``'s ``format``: files of the earlier in-house trainer have none."""
-SEED_STRIDE = 1_000_003
-_SB3_INFO = ("episode", "terminal_observation", "TimeLimit.truncated")  # what the vector env adds to infos
 
 
 class SelectiveSSM(nn.Module):
@@ -187,15 +185,6 @@ def __getattr__(name):  # WindowExtractor subclasses stable_baselines3's: define
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-def episode_rates(finals: list[dict]) -> dict:
-    """``{"KEY_rate": share}`` of every yes/no entry that all episodes' final ``info`` carry (``success`` …)."""
-    if not finals:
-        return {}
-    keys = [k for k, v in finals[0].items() if isinstance(v, (bool, np.bool_))]
-    return {f"{k}_rate": float(np.mean([bool(f[k]) for f in finals])) for k in keys
-            if all(isinstance(f.get(k), (bool, np.bool_)) for f in finals)}
-
-
 # ---------------------------------------------------------------------------------------------- envs
 
 
@@ -240,42 +229,14 @@ def as_gymnasium(env, dims) -> gymnasium.Env:
     return env
 
 
-class SeededEpisodes(gymnasium.Wrapper):
-    """Each reset plays the next seed of its own sequence: ``first + stride·k`` for episode ``k``.
-
-    The seed a vector env passes (SB3 seeds only the first reset) is ignored. ``episode``: the
-    index of the next episode (a resumed run's).
-    """
-
-    def __init__(self, env, first: int, stride: int = 1, episode: int = 0):
-        super().__init__(env)
-        self.first, self.stride, self.episode = int(first), int(stride), int(episode)
-
-    def reset(self, *, seed=None, options=None):
-        seed = self.first + self.stride * self.episode
-        self.episode += 1
-        return self.env.reset(seed=seed, options=options)
-
-
-def _make_env(factory, dims, first: int, stride: int, episode: int):
-    from stable_baselines3.common.monitor import Monitor
-
-    torch.set_num_threads(1)  # in a worker process: one core per env
-    return Monitor(SeededEpisodes(as_gymnasium(factory(), dims), first, stride, episode))
+def _flat_env(factory, dims) -> gymnasium.Env:
+    return as_gymnasium(factory(), dims)
 
 
 def vector_env(factory, dims, *, seed: int, n_envs: int, episodes=None):
-    """``n_envs`` seeded copies of ``factory()`` (``SubprocVecEnv``, or ``DummyVecEnv`` for one).
-
-    Env ``i``'s episode ``k`` plays seed ``SEED_STRIDE·seed + n_envs·k + i``; ``episodes[i]``: env
-    ``i``'s first ``k`` (default 0).
-    """
-    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
-
-    episodes = [0] * n_envs if episodes is None else list(episodes)
-    fns = [functools.partial(_make_env, factory, tuple(dims), SEED_STRIDE * seed + i, n_envs, episodes[i])
-           for i in range(n_envs)]
-    return DummyVecEnv(fns) if n_envs == 1 else SubprocVecEnv(fns)
+    """``n_envs`` seeded copies of the task's flat env ``factory()`` (:func:`wtfg.sb3.vector_env`)."""
+    return sb3.vector_env(functools.partial(_flat_env, factory, tuple(dims)), seed=seed, n_envs=n_envs,
+                          episodes=episodes)
 
 
 # --------------------------------------------------------------------------------------- the models
@@ -322,44 +283,6 @@ def _normalization(norm) -> dict:
     return {**_stats(norm.obs_rms), "clip_obs": float(norm.clip_obs), "epsilon": float(norm.epsilon)}
 
 
-def _save_atomic(path: Path, state: dict) -> None:
-    from wtfg.checkpoint import save_checkpoint
-
-    save_checkpoint(path, state)
-
-
-def _read(path: Path) -> dict:
-    try:
-        return torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # torch raises several kinds for a damaged or foreign file
-        raise ValueError(f"{path}: not a readable wtfg end-to-end file ({type(err).__name__}: {err}); "
-                         "delete it to start over or pass another file") from None
-
-
-class _Recorder:
-    """Counts the finished episodes of the rollouts (their returns and final infos) and every env's episodes."""
-
-    def __init__(self, started: list[int]):
-        self.started = list(started)
-        self.returns, self.finals = [], []
-
-    def callback(self):
-        from stable_baselines3.common.callbacks import BaseCallback
-
-        recorder = self
-
-        class _Callback(BaseCallback):
-            def _on_step(self) -> bool:
-                for i, (done, info) in enumerate(zip(self.locals["dones"], self.locals["infos"])):
-                    if done:
-                        recorder.returns.append(float(info["episode"]["r"]))
-                        recorder.finals.append({k: v for k, v in info.items() if k not in _SB3_INFO})
-                        recorder.started[i] += 1
-                return True
-
-        return _Callback()
-
-
 def train_direct(factory, dims, kind: str, config, iterations: int, out, *, seed: int = 0,
                  n_envs: int = DIRECT_ENVS, progress: bool = False, meta: dict | None = None) -> list[dict]:
     """Train the ``kind`` baseline on ``factory()`` for ``iterations`` PPO iterations into ``out``; returns the curve.
@@ -369,11 +292,9 @@ def train_direct(factory, dims, kind: str, config, iterations: int, out, *, seed
     ``critic_coef``, ``max_grad_norm``). ``meta``: ``task``/``method`` for ``model.pt``. Resumes
     from ``out/checkpoint.pt`` when there is one (module docstring).
     """
-    from stable_baselines3.common.logger import Logger
     from stable_baselines3.common.vec_env import VecFrameStack, VecNormalize
-    from tqdm import tqdm
 
-    from wtfg.training import read_curve
+    from wtfg.checkpoint import save_checkpoint
 
     _check_kind(kind)
     fpb = int(config.frames_per_batch)
@@ -382,16 +303,14 @@ def train_direct(factory, dims, kind: str, config, iterations: int, out, *, seed
                          f"steps each")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    ckpt, curve_path = out / "checkpoint.pt", out / "curve.csv"
-    state = _read(ckpt) if ckpt.exists() else None
+    ckpt = out / "checkpoint.pt"
+    settings = {"kind": kind, "n_envs": n_envs, "frames_per_batch": fpb, "seed": seed}
+    state = sb3.read_state(ckpt, "wtfg end-to-end") if ckpt.exists() else None
     if state is not None:
         if state.get("format") != FORMAT:
             raise ValueError(f"{ckpt} was written by the earlier in-house end-to-end trainer; delete {out} "
                              "(or pass another --out) to train with Stable-Baselines3")
-        mine = {"kind": kind, "n_envs": n_envs, "frames_per_batch": fpb, "seed": seed}
-        theirs = {k: state.get(k) for k in mine}
-        if theirs != mine:
-            raise ValueError(f"{ckpt} resumes a run of {theirs}, not {mine}: pass another --out")
+        sb3.check_resume(state, settings, ckpt)
     started = state["started"] if state else [0] * n_envs
     venv = vector_env(factory, dims, seed=seed, n_envs=n_envs, episodes=started)
     norm = VecNormalize(venv, norm_obs=True, norm_reward=True, clip_obs=CLIP_OBS, gamma=config.gamma)
@@ -401,43 +320,19 @@ def train_direct(factory, dims, kind: str, config, iterations: int, out, *, seed
         if state is not None:
             _set_stats(norm.obs_rms, state["obs_rms"])
             _set_stats(norm.ret_rms, state["ret_rms"])
-            model = algorithm.load(io.BytesIO(state["sb3"]), env=env, device="cpu")
-            model.set_random_seed(seed + SEED_STRIDE * int(state["iteration"]))
-            start, episodes = int(state["iteration"]), int(state["episodes"])
-            curve = [r for r in read_curve(curve_path) if int(r["iteration"]) <= start]
+            model = sb3.load_model(algorithm, state, env)
         else:
             model = algorithm(policy, env, learning_rate=config.lr_policy, n_steps=fpb // n_envs,
                               batch_size=min(int(config.minibatch), fpb), n_epochs=config.epochs, gamma=config.gamma,
                               gae_lambda=config.lam, clip_range=config.clip, ent_coef=config.entropy_coef,
                               vf_coef=config.critic_coef, max_grad_norm=config.max_grad_norm,
                               policy_kwargs=_policy_kwargs(kind), seed=seed, device="cpu", verbose=0)
-            start, episodes, curve = 0, 0, []
-        model.set_logger(Logger(folder=None, output_formats=[]))
-        recorder = _Recorder([s + 1 for s in started])  # the first reset begins one episode per env
-        callback = recorder.callback()
-        t0 = time.perf_counter() - (float(curve[-1]["wall_s"]) if curve else 0.0)
-        for it in tqdm(range(start, iterations), desc=f"PPO ({kind})", disable=not progress, initial=start,
-                       total=iterations):
-            recorder.returns, recorder.finals = [], []
-            model.learn(fpb, callback=callback, reset_num_timesteps=False, log_interval=None)
-            logged = model.logger.name_to_value
-            episodes += len(recorder.returns)
-            row = {"iteration": it + 1, "frames": int(model.num_timesteps), "episodes": episodes,
-                   "mean_return": float(np.mean(recorder.returns)) if recorder.returns else float("nan"),
-                   "policy_loss": float(logged.get("train/policy_gradient_loss", float("nan"))),
-                   "critic_loss": float(logged.get("train/value_loss", float("nan"))),
-                   "entropy": -float(logged.get("train/entropy_loss", float("nan"))),
-                   "wall_s": time.perf_counter() - t0, **episode_rates(recorder.finals)}
-            curve.append(row)
-            _write_curve(curve_path, curve)
-            buffer = io.BytesIO()
-            model.save(buffer)
-            _save_atomic(ckpt, {"format": FORMAT, "kind": kind, "n_envs": n_envs, "frames_per_batch": fpb,
-                                "seed": seed, "sb3": buffer.getvalue(), "obs_rms": _stats(norm.obs_rms),
-                                "ret_rms": _stats(norm.ret_rms), "iteration": it + 1, "episodes": episodes,
-                                "frames": int(model.num_timesteps), "started": list(recorder.started)})
+        curve = sb3.learn(model, fpb, iterations, out, seed=seed, state=state, started=started, desc=f"PPO ({kind})",
+                          progress=progress, checkpoint=lambda: {"format": FORMAT, **settings,
+                                                                 "obs_rms": _stats(norm.obs_rms),
+                                                                 "ret_rms": _stats(norm.ret_rms)})
         meta = meta or {}
-        _save_atomic(out / "model.pt", {
+        save_checkpoint(out / "model.pt", {
             "format": FORMAT, "task": meta.get("task"), "method": meta.get("method", kind),
             "spec": {"kind": "direct", "encoder": kind, "algorithm": algorithm.__name__, "obs_dim": int(dims[0]),
                      "action_dim": int(dims[1]), "window": 1 if kind == "rnn" else WINDOW, "hidden": HIDDEN},
@@ -446,30 +341,7 @@ def train_direct(factory, dims, kind: str, config, iterations: int, out, *, seed
             "action_high": torch.as_tensor(model.action_space.high, dtype=torch.float32)})
     finally:
         env.close()
-    _plot(out / "curve.png", curve)
     return curve
-
-
-def _write_curve(path: Path, curve: list[dict]) -> None:
-    import csv
-
-    from wtfg.training import FIELDS
-
-    fields = list(FIELDS) + [k for row in curve for k in row if k not in FIELDS]
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(dict.fromkeys(fields)), restval="")
-        w.writeheader()
-        w.writerows(curve)
-    tmp.replace(path)
-
-
-def _plot(path: Path, curve: list[dict]) -> None:
-    from wtfg.training import _plot_curve
-
-    rows = [r for r in curve if math.isfinite(float(r["mean_return"]))]  # the iterations in which episodes ended
-    rates = [k for k in (rows[-1] if rows else {}) if k.endswith("_rate")]
-    _plot_curve(path, [r for r in rows if all(r.get(k, "") != "" for k in rates)])
 
 
 # ------------------------------------------------------------------------------------- a trained one
@@ -542,7 +414,7 @@ def load_agent(path: str | Path) -> tuple[DirectAgent, dict]:
     from gymnasium.spaces import Box
 
     path = Path(path)
-    state = _read(path)
+    state = sb3.read_state(path, "wtfg end-to-end")
     spec = state.get("spec", {}) if isinstance(state, dict) else {}
     if not isinstance(state, dict) or state.get("format") != FORMAT:
         raise ValueError(f"{path} holds a {state.get('task')!r} {state.get('method')!r} end-to-end model of the "

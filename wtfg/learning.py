@@ -59,7 +59,7 @@ class TaskTraining:
         ppo: the task's PPO settings (budget per iteration etc.).
         iterations: default PPO iterations per method (key ``"default"`` for the rest).
         ld: the task's own learner from demonstrations, ``(out, seed, progress) → dict``, or None.
-        rl: the task's own RL trainer, ``(out, seed, progress, iterations=, config=, init=[, workers=]) → dict``,
+        rl: the task's own RL trainer, ``(out, seed, progress, iterations=, config=, init=[, envs=]) → dict``,
             or None
             (PPO on ``modulator`` with per-robot advantages otherwise).
         unavailable: method → why the task does not offer it here.
@@ -91,18 +91,16 @@ def task_training(name) -> TaskTraining:
 
 def train_task(task: TaskTraining | str, method: str, *, seed: int = 0, out, iterations: int | None = None,
                frames_per_batch: int | None = None, progress: bool = False, init=None,
-               critic_warmup: int | None = None, policy_lr: float | None = None, workers: int | None = None,
-               envs: int | None = None) -> dict:
+               critic_warmup: int | None = None, policy_lr: float | None = None, envs: int | None = None) -> dict:
     """Train ``method`` on ``task`` into ``out`` (resuming a run found there); returns the training record.
 
     ``init``: a task-factor ``model.pt`` of this task whose weights PPO starts from (``rl``, or
     ``ld`` trained by PPO with the bonus); a resumed run takes its weights from its checkpoint.
     ``critic_warmup``: PPO iterations that fit only the critic first (default: the task's, 0).
     ``policy_lr``: the actor's Adam step size (default: the task's, table ``tab:hyperparams``).
-    ``workers``: episode processes, for a task whose own RL trainer plays episodes in parallel (the
-    handover's; default: every core); the other trainers play in this process.
     ``envs``: the vector envs of an end-to-end baseline (default :data:`wtfg.end_to_end.DIRECT_ENVS`,
-    each in its own process; 1 plays in this one). ``frames_per_batch`` is over all of them, and
+    each in its own process; 1 plays in this one) or of a task's own rl trainer (the handover's
+    MaskablePPO; its default). ``frames_per_batch`` is over all of them, and
     the number is part of the run: another gives another run of the same seed.
     """
     task = task if isinstance(task, TaskTraining) else task_training(task)
@@ -113,20 +111,13 @@ def train_task(task: TaskTraining | str, method: str, *, seed: int = 0, out, ite
     if init is not None and not (ppo_on_modulator or own_rl):
         raise ValueError(f"--init starts PPO on the task factor from a trained modulator; {task.name} trains "
                          f"--method {method} otherwise")
-    if workers is not None:
-        if not own_rl:
-            where = (f"plays {DIRECT_ENVS} vector envs, each in its own process" if method in KINDS
-                     else "plays its episodes in this process")
-            raise ValueError(f"--workers sets the episode processes of the handover's rl trainer; {task.name} "
-                             f"--method {method} {where} (leave --workers out)")
-        if workers < 1:
-            raise ValueError(f"--workers must be >= 1, got {workers}")
     if envs is not None:
-        if method not in KINDS:
-            raise ValueError(f"envs sets the vector envs of an end-to-end baseline ({', '.join(KINDS)}), "
-                             f"not of --method {method}")
+        if method not in KINDS and not own_rl:
+            raise ValueError(f"--envs sets the vector envs of an end-to-end baseline ({', '.join(KINDS)}) or of "
+                             f"a task's own rl trainer (the handover's); {task.name} --method {method} plays its "
+                             "episodes in this process (leave --envs out)")
         if envs < 1:
-            raise ValueError(f"envs must be >= 1, got {envs}")
+            raise ValueError(f"--envs must be >= 1, got {envs}")
     if method in task.unavailable:
         raise ValueError(f"{task.name}: method {method!r} is not available: {task.unavailable[method]}")
     out = Path(out)
@@ -147,7 +138,7 @@ def train_task(task: TaskTraining | str, method: str, *, seed: int = 0, out, ite
     if method == "ld" and task.ld is not None:
         record = task.ld(out, seed, progress)
     elif own_rl:
-        extra = {} if workers is None else {"workers": workers}
+        extra = {} if envs is None else {"envs": envs}
         record = task.rl(out, seed, progress, iterations=iterations, config=config, init=init, **extra)
         curve = read_curve(out / "curve.csv")
     elif method in KINDS:

@@ -12,9 +12,9 @@
   ``κ_r = κ_base + Δκ_r`` with ``Δκ_r ~ N(loc, softplus(raw)²)``; :class:`AdmissibleHead` — the
   general law of eq. ``policy``: ``κ = softmax(z_κ)`` over the paths and ``Ξ = Exp(sym z_Ξ)``,
   with Gaussian exploration on ``(z_κ, z_Ξ)`` when it is trained by reinforcement.
-* The handover selectors of appendix B.2: :class:`JointSelector` (RL: both arms' features
-  flattened, MLP of width 64, one categorical per arm over the candidates) and
-  :class:`ArmSelector` (LD: per-arm MLP of width 32, masked softmax, shared by both arms).
+* The handover's LD selector of appendix B.2: :class:`ArmSelector` (per-arm MLP of width 32,
+  masked softmax, shared by both arms). Its RL selector is a Stable-Baselines3 policy
+  (:class:`wtfg.tasks.handover.rl.SelectorNet`, trained by ``MaskablePPO``).
 
 Batched inputs are :class:`ModulatorInput`; every mask is ``True`` where a slot is real/valid.
 """
@@ -265,23 +265,6 @@ def masked_logits(logits: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     if mask.shape != logits.shape:
         raise ValueError(f"mask shape {tuple(mask.shape)} does not match logits {tuple(logits.shape)}")
     return logits.masked_fill(~mask, NEG)
-
-
-class JointSelector(nn.Module):
-    """Handover RL selector: both arms' features flattened, one categorical per arm (appendix B.2)."""
-
-    def __init__(self, arm_features: int, *, arms: int = 2, candidates: int = 7, width: int = 64):
-        super().__init__()
-        self.arms, self.candidates = arms, candidates
-        self.net = mlp([arms * arm_features, width, width, arms * candidates], nn.Tanh)
-
-    def logits(self, features: torch.Tensor) -> torch.Tensor:
-        """``features (B, arms, F)`` → unmasked logits ``(B, arms, K)``."""
-        return self.net(features.flatten(1)).view(-1, self.arms, self.candidates)
-
-    def forward(self, features: torch.Tensor, mask: torch.Tensor) -> Categorical:
-        """``features (B, arms, F)``, ``mask (B, arms, K)`` → a categorical per arm ``(B, arms)``."""
-        return Categorical(logits=masked_logits(self.logits(features), mask))
 
 
 class ArmSelector(nn.Module):

@@ -49,9 +49,9 @@ def make_policy(kind: str, driver, checkpoint: str | Path | None = None):
             from wtfg.tasks.handover.learned import SelectorPolicy, selector
 
             return SelectorPolicy(load_policy(selector, "handover", "ld", path))
-        from wtfg.tasks.handover.rl import JointSelectorPolicy, joint_selector
+        from wtfg.tasks.handover.rl import JointSelectorPolicy, load_selector
 
-        return JointSelectorPolicy(load_policy(joint_selector, "handover", "rl", path))
+        return JointSelectorPolicy(load_selector(path))
     return AiconPolicy() if kind == "aicon" else ExpertPolicy(driver)
 
 

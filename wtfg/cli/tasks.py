@@ -194,8 +194,7 @@ def _train(args) -> int:
     try:
         r = train_task(args.task, args.method, seed=args.seed, out=out, iterations=args.iterations,
                        frames_per_batch=args.frames_per_batch, progress=not args.quiet, init=args.init,
-                       critic_warmup=args.critic_warmup, policy_lr=args.policy_lr, workers=args.workers,
-                       envs=args.envs)
+                       critic_warmup=args.critic_warmup, policy_lr=args.policy_lr, envs=args.envs)
     except (ValueError, FileNotFoundError) as err:
         return _fail("train", err)
     head = f"wtfg train {r['task']} --method {r['method']} --seed {r['seed']}:"
@@ -238,12 +237,9 @@ def add_train(sub) -> None:
     tr.add_argument("--policy-lr", type=float, default=None, metavar="LR",
                     help="the PPO actor's learning rate (default: the task's, 3e-4; smaller keeps an --init "
                     "model closer to where it started)")
-    tr.add_argument("--workers", type=int, default=None, metavar="N",
-                    help="episode processes of a task's own rl trainer (the handover's; default: every core; "
-                    "the other trainers play in one process)")
     tr.add_argument("--envs", type=int, default=None, metavar="N",
-                    help="vector envs (each its own process) of an end-to-end baseline (default: 4, so a seed "
-                    "gives the same run on any machine)")
+                    help="vector envs (each its own process) of an end-to-end baseline (default: 4) or of the "
+                    "handover's rl (default: 2); fixed defaults, so a seed gives the same run on any machine")
     tr.add_argument("--quiet", action="store_true", help="no progress bar")
     tr.set_defaults(func=_train)
 
