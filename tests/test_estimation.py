@@ -160,7 +160,7 @@ def test_standalone_gtsam_estimator_and_twin_equal_kalman_filter():
         prior = est.belief
         post = est.update([acc], bound)
         assert_belief(post, kf, what=f"GTSAM at step {k + 1}")
-        tw = twin_update(spec, prior, [acc], twin, post.mean)
+        tw = twin_update(spec, prior, [acc], twin)
         assert_belief(tw, kf, what=f"twin at step {k + 1}")
 
 
@@ -193,7 +193,7 @@ def test_control_dependent_process_noise_equals_a_kalman_filter_with_that_noise(
         prior = est.belief
         post = est.update([acc], bound)
         assert_belief(post, kf, what=f"GTSAM at step {k + 1}")
-        assert_belief(twin_update(spec, prior, [acc], twin, post.mean), kf, what=f"twin at step {k + 1}")
+        assert_belief(twin_update(spec, prior, [acc], twin), kf, what=f"twin at step {k + 1}")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -252,7 +252,7 @@ def test_one_directional_interconnection_folds_other_estimate_as_measurement():
             x_post = res.beliefs["x"]
             zt = torch.tensor(z["rel"], dtype=F64).unsqueeze(0)
             tf = TwinFactor(ic, 0, (None, x_post.mean.unsqueeze(0), zt), (None, x_post.cov, world.sensors["rel"].cov))
-            tw = twin_update(world.structure.estimators["b"], prior_b, [], [tf], res.beliefs["b"].mean)
+            tw = twin_update(world.structure.estimators["b"], prior_b, [], [tf])
             assert_belief(tw, kf_b, what=f"twin of b at step {k + 1}")
         assert_belief(res.beliefs["b"], kf_b, what=f"b at step {k + 1}")
     assert 50 < n_rel < 150

@@ -159,9 +159,18 @@ class RecursiveEstimator:
         prior: initial belief (a :class:`Belief`, or ``(mean, cov)``).
         process: the motion model (default :class:`Static`).
         process_noise: ``(n, n)`` covariance per step (or variances, or a scalar variance).
-        lag: smoother lag, in steps.
-        reanchor_every: every this many steps the smoother restarts from the marginal of its
-            latest state, so memory and per-step work stay bounded on any run length.
+        lag: ``None`` (the default): a filter — each update starts GTSAM from the estimator's
+            last marginal (a prior factor on the previous state), adds the process and
+            measurement factors and takes one Gauss–Newton step at the predicted mean, which is
+            exactly the update the torch twin differentiates (:mod:`wtfg.surrogate`), so the
+            gradient paths are the exact derivative of the estimate. An int: a fixed-lag
+            smoother over that many steps, whose iSAM2 relinearises an earlier state that moved
+            by more than 0.1 and re-solves the window (better estimates on strongly nonlinear
+            data, e.g. range-only localisation); the paths of a step in which it did
+            (``StepResult.relinearized``) differentiate the filter step, not the re-solve.
+        reanchor_every: a smoother restarts from the marginal of its latest state every this
+            many steps, so memory and per-step work stay bounded on any run length (at least
+            ``lag``; unused by a filter).
     """
 
     name: str
@@ -169,7 +178,7 @@ class RecursiveEstimator:
     prior: object
     process: ProcessModel = field(default_factory=Static)
     process_noise: object = 1e-6
-    lag: int = 5
+    lag: int | None = None
     reanchor_every: int = 200
     Q: torch.Tensor = field(init=False, repr=False, compare=False)
 
@@ -188,5 +197,6 @@ class RecursiveEstimator:
                 "(use a small variance such as 1e-9 for a quantity that does not move)"
             )
         object.__setattr__(self, "Q", Q)
-        if self.lag < 1 or self.reanchor_every < self.lag:
-            raise ValueError(f"estimator '{self.name}': need lag >= 1 and reanchor_every >= lag")
+        if self.lag is not None and (self.lag < 1 or self.reanchor_every < self.lag):
+            raise ValueError(f"estimator '{self.name}': a smoother needs lag >= 1 steps and reanchor_every >= lag "
+                             f"(got lag={self.lag}, reanchor_every={self.reanchor_every}); lag=None is a filter")

@@ -163,7 +163,7 @@ def predicted_belief(spec, prior: Belief, controls: Sequence[torch.Tensor]) -> B
     from wtfg.surrogate import twin_update
 
     with torch.no_grad():
-        return twin_update(spec, prior, [c.detach() for c in controls], (), prior.mean).detach()
+        return twin_update(spec, prior, [c.detach() for c in controls], ()).detach()
 
 
 class UpdateRecorder:

@@ -92,18 +92,21 @@ class GtsamEstimator:
     """The running state of one :class:`RecursiveEstimator`: a GTSAM fixed-lag smoother.
 
     Args:
-        spec: the estimator description.
-        relinearize_threshold: iSAM2 relinearisation threshold.
+        spec: the estimator description (``lag=None``: a filter; an int: a fixed-lag smoother).
+
+    After each :meth:`update`, :attr:`relinearized` is the number of earlier states the smoother
+    relinearised in it (always 0 for a filter, whose update is exactly the twin's).
     """
 
-    def __init__(self, spec: RecursiveEstimator, *, relinearize_threshold: float = 0.1):
+    def __init__(self, spec: RecursiveEstimator):
         import gtsam  # imported here so `import wtfg` stays light
 
         self._gtsam = gtsam
         self.spec = spec
         self._params = gtsam.ISAM2Params()
-        self._params.setRelinearizeThreshold(relinearize_threshold)
+        self._params.setRelinearizeThreshold(0.1)
         self._params.relinearizeSkip = 1
+        self.relinearized = 0
         # QR, not Cholesky: a broad prior next to a tiny process noise (a static quantity not yet
         # measured, prior variance / process noise >= ~1e7) is indefinite for Cholesky.
         self._params.setFactorization("QR")
@@ -129,7 +132,7 @@ class GtsamEstimator:
 
     def _anchor(self, belief: Belief) -> None:
         gtsam = self._gtsam
-        self._smoother = gtsam.IncrementalFixedLagSmoother(float(self.spec.lag), self._params)
+        self._smoother = gtsam.IncrementalFixedLagSmoother(float(self.spec.lag or 1), self._params)
         graph, values, stamps = gtsam.NonlinearFactorGraph(), gtsam.Values(), gtsam.FixedLagSmootherKeyTimestampMap()
         mean, cov = belief.numpy()
         graph.add(gtsam.PriorFactorVector(self._key, mean, gtsam.noiseModel.Gaussian.Covariance(cov)))
@@ -162,7 +165,10 @@ class GtsamEstimator:
             the belief over the new state (mean and marginal covariance).
         """
         gtsam = self._gtsam
-        if self._since_anchor >= self.spec.reanchor_every:
+        if self.spec.lag is None:
+            if self._since_anchor:  # a filter: every update from the last marginal
+                self._anchor(self.belief)
+        elif self._since_anchor >= self.spec.reanchor_every:
             self._anchor(self.belief)
         prev, key = self._key, self._key + 1
         u = [c.detach().reshape(1, -1) for c in controls]
@@ -186,8 +192,10 @@ class GtsamEstimator:
         x0 = (self.predict_mean(u) if predicted is None else predicted).reshape(-1).numpy()
         values.insert(key, x0)
         stamps.insert((key, float(self.step + 1)))
+        before = gtsam.Values(self._smoother.getLinearizationPoint()) if self.spec.lag is not None else None
         try:
             self._smoother.update(graph, values, stamps)
+            self.relinearized = 0 if before is None else self._moved(before)
             mean = self._smoother.calculateEstimateVector(key)
             cov = self._smoother.marginalCovariance(key)
         except RuntimeError as err:
@@ -200,6 +208,12 @@ class GtsamEstimator:
         self._since_anchor += 1
         self.belief = Belief(torch.from_numpy(mean.copy()), torch.from_numpy(0.5 * (cov + cov.T)))
         return self.belief
+
+    def _moved(self, before) -> int:
+        """How many of the states in ``before`` (a linearisation point) the last update relinearised."""
+        after = self._smoother.getLinearizationPoint()
+        return sum(1 for k in before.keys()
+                   if after.exists(k) and not np.array_equal(before.atVector(k), after.atVector(k)))
 
     def _process_noise(self, u: list[torch.Tensor]):
         with torch.no_grad():

@@ -90,6 +90,9 @@ class StepResult:
             paths carry zero gradients).
         paths: the per-path gradients w.r.t. the actions applied in this step (``None`` when
             gradients were not requested).
+        relinearized: the estimators whose smoother relinearised an earlier state in this step
+            (their paths differentiate the filter step, not the re-solve; see
+            :attr:`RecursiveEstimator.relinearize`).
     """
 
     step: int
@@ -97,6 +100,7 @@ class StepResult:
     goal_costs: dict[str, float]
     goal_available: dict[str, bool]
     paths: object | None
+    relinearized: tuple[str, ...] = ()
 
 
 class AiconGraph:
@@ -178,7 +182,8 @@ class AiconGraph:
             from wtfg.paths import compute_paths
 
             paths = compute_paths(self, records, u, avail)
-        return StepResult(self.step_count, beliefs, costs, avail, paths)
+        relinearized = tuple(n for n in self.order if self.estimators[n].relinearized)
+        return StepResult(self.step_count, beliefs, costs, avail, paths, relinearized)
 
     def _goal_values(self, beliefs: Mapping[str, Belief]) -> tuple[dict[str, float], dict[str, bool]]:
         costs, avail = {}, {}
@@ -223,8 +228,8 @@ class AiconGraph:
             noise = folded_noise(ic, slot, values, covs, jac)
             bound.append(BoundFactor(ic, slot, tuple(values), noise, (res, jac[slot])))
             used.append((ic, slot))
-        belief = est.update(controls, bound, predicted=mean_pred)
-        return _Record(prior, tuple(used), belief.mean)
+        est.update(controls, bound, predicted=mean_pred)
+        return _Record(prior, tuple(used))
 
     def _inputs(self, ic: Interconnection, z: dict, u: dict):
         values, covs = [], []
@@ -287,4 +292,3 @@ class _Record:
 
     prior: Belief
     used: tuple[tuple[Interconnection, int], ...]
-    linearization: torch.Tensor

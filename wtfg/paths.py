@@ -187,7 +187,7 @@ def compute_paths(
                     covs.append(b.cov)
             factors.append(TwinFactor(ic, slot, tuple(values), tuple(covs)))
         controls = [act[a] for a in s.estimators[n].process.controls]
-        twin[n] = twin_update(s.estimators[n], records[n].prior, controls, factors, records[n].linearization)
+        twin[n] = twin_update(s.estimators[n], records[n].prior, controls, factors)
         leaves[n] = store
 
     def live(k: str) -> bool:

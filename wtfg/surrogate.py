@@ -1,21 +1,31 @@
-"""The differentiable torch twin of one estimator update.
+r"""The differentiable torch twin of one estimator update.
 
-The twin is an EKF-form step built from the *same* process model and interconnection residuals
-as the GTSAM factors, linearised at the GTSAM estimate ``x̂``:
+The twin is the update GTSAM performs, written in torch from the *same* process model and
+interconnection residuals as the GTSAM factors. GTSAM's incremental smoother inserts the new
+state at the predicted mean ``μ⁻`` and takes one Gauss–Newton step with every factor linearised
+there; in EKF form that step is
 
 .. math::
 
-    μ^- = f(μ_{t-1}, u), \\quad P^- = F P F^T + Q, \\quad
-    r_j = h_j(x̂, v_j) + H_j (μ^- - x̂), \\quad
-    K = P^- H^T (H P^- H^T + R)^{-1}, \\quad
-    μ^+ = μ^- - K r, \\quad P^+ = P^- - K H P^-,
+    μ^- = f(μ_{t-1}, u), \quad P^- = F P F^T + Q, \quad
+    r_j = h_j(μ^-, v_j), \quad H_j = ∂h_j/∂x\,(μ^-, v_j), \quad
+    K = P^- H^T (H P^- H^T + R)^{-1}, \quad
+    μ^+ = μ^- - K r, \quad P^+ = P^- - K H P^-,
 
-with ``R`` the folded noise of each factor, all Jacobians taken at ``x̂`` (the GTSAM factor
-folds its noise at ``μ⁻``, the only point known before the update; the two coincide for linear
-factors). On a linear-Gaussian graph this is the Kalman filter
-and agrees with GTSAM to round-off; in general it gives the local sensitivities
-``∂x_i'/∂x_k`` (through ``v_j`` and ``R``) and ``∂x_i'/∂a`` (through ``f``) that the gradient
-paths chain together.
+with ``R`` each factor's noise with the other inputs' uncertainty folded in at ``μ⁻`` (as the
+GTSAM factor folds it). The linearisation point ``μ⁻`` is itself a function of the action and
+of the inputs, and the twin keeps that dependence (``H``, ``R`` and ``K`` are differentiated
+too), so its mean and covariance are GTSAM's and their derivatives are the exact derivatives of
+GTSAM's reported estimate w.r.t. the action ``u`` and every input ``v_j`` — what the gradient
+paths chain together. On a linear-Gaussian graph this is the Kalman filter.
+
+**Where it is not GTSAM's.** GTSAM's smoother keeps the last ``lag`` states and, at the next
+update, relinearises an earlier state whose estimate moved by more than its threshold (0.1);
+that re-solves the window jointly. The twin differentiates the filter step from the previous
+reported belief, which is what the smoother computes whenever no earlier state is relinearised
+(always for linear factors and for ``lag = 1``); after a relinearisation the paths are the
+derivative of the filter step and differ from the smoother's by that re-solve (small where the
+estimates have settled; measured in ``benchmarks/bench_gradients.py``).
 """
 
 from __future__ import annotations
@@ -52,16 +62,14 @@ def twin_update(
     prior: Belief,
     controls: Sequence[torch.Tensor],
     factors: Sequence[TwinFactor],
-    linearization: torch.Tensor,
 ) -> Belief:
-    """One differentiable estimator update.
+    """One differentiable estimator update, linearised at the predicted mean (module docstring).
 
     Args:
         spec: the estimator.
         prior: belief after the previous step (a constant).
         controls: ``(c_k,)`` actions driving the process model (differentiable).
         factors: the available interconnections' evidence.
-        linearization: ``(n,)`` the GTSAM estimate of the new state (a constant).
 
     Returns:
         the updated belief; its mean and covariance carry the autograd graph.
@@ -74,17 +82,16 @@ def twin_update(
     cov_pred = F @ prior.cov @ F.T + (spec.Q if Q is None else Q)
     if not factors:
         return Belief(mean_pred, cov_pred)
-    x_hat = linearization.detach().unsqueeze(0)
+    x_lin = mean_pred.unsqueeze(0)  # where GTSAM linearises; differentiable, so H, R and K are too
     Hs, rs, Rs = [], [], []
     for f in factors:
         ic = f.interconnection
-        at_hat = list(f.values)
-        at_hat[f.slot] = x_hat
-        res, jac = ic.linearize(*at_hat)
-        H = jac[f.slot][0]
-        Hs.append(H)
-        rs.append(res[0] + H @ (mean_pred - x_hat[0]))
-        Rs.append(folded_noise(ic, f.slot, at_hat, f.covs, jac))
+        at = list(f.values)
+        at[f.slot] = x_lin
+        res, jac = ic.linearize(*at)
+        Hs.append(jac[f.slot][0])
+        rs.append(res[0])
+        Rs.append(folded_noise(ic, f.slot, at, f.covs, jac))
     if len(factors) == 1:
         H, r, R = Hs[0], rs[0], Rs[0]
     else:
