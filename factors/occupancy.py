@@ -62,7 +62,7 @@ class MaskedGridObservation(Interconnection):
     sensors (a map split into bands keeps each estimator small; GTSAM's dense elimination of
     one ``G²``-dimensional state costs far more than that of a few bands).
     Jacobians (diagonal on the block): ``∂h/∂o = diag(m)``, ``∂h/∂m = diag(o - z)``,
-    ``∂h/∂z = -diag(m)``. Give the mask sensor zero noise (it is known which cells were seen)
+    ``∂h/∂z = -diag(m)``. Make the mask sensor exact (``Sensor(..., exact=True)``: it is known which cells were seen)
     and the value sensor the reading noise; ``floor`` keeps the noise of unseen rows positive.
 
     Args:

@@ -46,7 +46,8 @@ def linear_graph() -> Graph:
         Action("accel", 2),
         Sensor("position", 2, SIGMA_Z**2),
         RecursiveEstimator("x", 4, (M0, P0), ConstantVelocity(), process_noise=Q, lag=3),
-        DirectMeasurement("position_fix", "x", "position", indices=(0, 1)),
+        # no gate: compared with the textbook KF, which uses every reading (a 0.999 gate drops 1 in 1000)
+        DirectMeasurement("position_fix", "x", "position", indices=(0, 1), gate=None),
     )
 
 

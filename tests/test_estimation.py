@@ -94,8 +94,9 @@ def cv_graph(*, lag: int = 5, reanchor_every: int = 30):
         Sensor("pos", 2, POS_R),
         Sensor("vel", 2, VEL_R),
         RecursiveEstimator("x", 4, PRIOR, LinearProcess(F, B, "acc"), Q4, lag=lag, reanchor_every=reanchor_every),
-        DirectMeasurement("x_pos", "x", "pos", indices=[0, 1]),
-        DirectMeasurement("x_vel", "x", "vel", indices=[2, 3]),
+        # the readings are random numbers, not the model's: no innovation gate, so every one is used as the KF does
+        DirectMeasurement("x_pos", "x", "pos", indices=[0, 1], gate=None),
+        DirectMeasurement("x_vel", "x", "vel", indices=[2, 3], gate=None),
         Goal("reach", ("x",), lambda b: (b.mean[:2] ** 2).sum()),
     )
     return g.build()
@@ -210,7 +211,8 @@ def relative_ic():
     """``h(b, x, rel) = b - M x - rel``: the object ``b`` seen relative to the robot, feeding only ``b``."""
     Mt = torch.tensor(M, dtype=F64)
     return FunctionInterconnection(
-        "b_rel", ("b", "x", "rel"), 2, lambda b, x, rel: b - x @ Mt.T - rel, noise=REL_NOISE, updates=["b"]
+        "b_rel", ("b", "x", "rel"), 2, lambda b, x, rel: b - x @ Mt.T - rel, noise=REL_NOISE, updates=["b"],
+        gate=None,  # random readings (not the model's), all used as the textbook KF does
     )
 
 
@@ -222,7 +224,7 @@ def test_one_directional_interconnection_folds_other_estimate_as_measurement():
         Sensor("rel", 2, REL_R),
         RecursiveEstimator("x", 4, PRIOR, LinearProcess(F, B, "acc"), Q4),
         RecursiveEstimator("b", 2, PRIOR_B, process_noise=QB),
-        DirectMeasurement("x_pos", "x", "pos", indices=[0, 1]),
+        DirectMeasurement("x_pos", "x", "pos", indices=[0, 1], gate=None),
         relative_ic(),
         Goal("near", ("b", "x"), lambda b, x: ((b.mean - x.mean[:2]) ** 2).sum()),
     ).build()

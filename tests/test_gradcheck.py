@@ -122,6 +122,7 @@ def _factor_graph(case, lag=None):
     dims = [v.shape[1] for v in values]
     names = [f"x{k}" if k < 2 else f"s{k}" for k in range(len(dims))]
     ic.name, ic.inputs, ic.updates = "ic", tuple(names), ("x0",)
+    ic.gate = None  # the sampled readings are not the model's; gating is tested elsewhere
     comps = [Action("u", dims[0]), Action("w", dims[1]),
              RecursiveEstimator("x0", dims[0], prior=(values[0][0], [0.05**2] * dims[0]), process=Velocity("u", 0.05),
                                 lag=lag, process_noise=1e-4),

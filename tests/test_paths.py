@@ -190,8 +190,9 @@ def test_path_gradients_equal_analytic_kalman_sensitivities():
         Sensor("zy", 2, Ry),
         RecursiveEstimator("x", 2, ([0.1, 0.2], [1.0, 0.5]), Velocity("a", DT, gain=S), Qx),
         RecursiveEstimator("y", 2, ([0.0, 1.0], [2.0, 2.0]), process_noise=Qy),
-        DirectMeasurement("mx", "x", "zx", 2),
-        FunctionInterconnection("c", ("y", "x", "zy"), 2, lambda y, x, z: y - x @ _t(Mx).T - z, updates=["y"]),
+        DirectMeasurement("mx", "x", "zx", 2, gate=None),  # random readings: every one used, as the reference
+        FunctionInterconnection("c", ("y", "x", "zy"), 2, lambda y, x, z: y - x @ _t(Mx).T - z, updates=["y"],
+                                gate=None),
         Goal("gx", ("x",), lambda b: 0.5 * ((b.mean - _t(t)) ** 2).sum()),
         Goal("gy", ("y",), lambda b: (b.mean**3).sum()),
     ).build()

@@ -17,6 +17,13 @@ from wtfg.belief import DTYPE, Belief, as_tensor
 from wtfg.interconnection import _covariance, autograd_jacobians
 
 
+def _check_dim(kind: str, name, dim) -> int:
+    """``dim`` as a positive int, or an error that names the component."""
+    if isinstance(dim, bool) or not isinstance(dim, int) or dim < 1:
+        raise ValueError(f"{kind} '{name}': dim must be a positive integer (the number of components), got {dim!r}")
+    return dim
+
+
 @dataclass(frozen=True)
 class Sensor:
     """A named measurement with its noise, fed each step by a driver (or missing).
@@ -24,16 +31,28 @@ class Sensor:
     Args:
         name: unique name in the graph.
         dim: measurement dimension.
-        noise: ``(dim, dim)`` covariance, ``(dim,)`` variances or a scalar variance.
+        noise: ``(dim, dim)`` covariance, ``(dim,)`` variances or a scalar variance; positive
+            definite.
+        exact: a known input rather than a reading (e.g. the mask of which grid cells were
+            seen): no noise and no outlier gate.
     """
 
     name: str
     dim: int
     noise: object = 1.0
+    exact: bool = False
     cov: torch.Tensor = field(init=False, repr=False, compare=False)
 
     def __post_init__(self):
-        object.__setattr__(self, "cov", _covariance(self.noise, self.dim, f"sensor '{self.name}' noise"))
+        _check_dim("sensor", self.name, self.dim)
+        if self.exact:
+            object.__setattr__(self, "cov", torch.zeros(self.dim, self.dim, dtype=DTYPE))
+            return
+        cov = _covariance(self.noise, self.dim, f"sensor '{self.name}' noise")
+        if torch.linalg.eigvalsh(cov).min() <= 0:
+            raise ValueError(f"sensor '{self.name}': noise must be positive definite, got {self.noise!r}; give the "
+                             "reading's variance (e.g. noise=1e-6), or exact=True for a known input such as a mask")
+        object.__setattr__(self, "cov", cov)
 
 
 @dataclass(frozen=True)
@@ -52,10 +71,14 @@ class Action:
     high: object = None
 
     def __post_init__(self):
+        _check_dim("action", self.name, self.dim)
         for which in ("low", "high"):
             bound = getattr(self, which)
             if bound is not None:
                 t = as_tensor(bound, name=f"action '{self.name}' {which}").expand(self.dim).clone()
+                if bool(torch.isnan(t).any()):
+                    raise ValueError(f"action '{self.name}': {which} bound {bound} is NaN; give a number or None "
+                                     "(unbounded)")
                 object.__setattr__(self, f"_{which}", t)
         if self.low is not None and self.high is not None and bool((self._low > self._high).any()):
             raise ValueError(f"action '{self.name}': low {self.low} exceeds high {self.high}")
@@ -88,7 +111,12 @@ class Goal:
     available: Callable[..., bool] | None = None
 
     def __post_init__(self):
-        object.__setattr__(self, "inputs", tuple(self.inputs))
+        inputs = (self.inputs,) if isinstance(self.inputs, str) else tuple(self.inputs)
+        if not inputs:
+            raise ValueError(f"goal '{self.name}' reads no estimator: give inputs=('estimator', ...)")
+        if not callable(self.cost):
+            raise ValueError(f"goal '{self.name}': cost must be a function of the input beliefs, got {self.cost!r}")
+        object.__setattr__(self, "inputs", inputs)
 
 
 class ProcessModel(abc.ABC):
@@ -183,7 +211,11 @@ class RecursiveEstimator:
     Q: torch.Tensor = field(init=False, repr=False, compare=False)
 
     def __post_init__(self):
+        _check_dim("estimator", self.name, self.dim)
         prior = self.prior if isinstance(self.prior, Belief) else Belief.of(*self.prior)
+        if not bool(torch.isfinite(prior.mean).all()):
+            raise ValueError(f"estimator '{self.name}': prior mean {prior.mean.tolist()} is not finite; start it "
+                             "from a number (with a broad covariance where it is unknown)")
         if prior.dim != self.dim:
             raise ValueError(f"estimator '{self.name}': prior has dimension {prior.dim}, expected {self.dim}")
         _covariance(prior.cov, self.dim, f"estimator '{self.name}' prior covariance")

@@ -147,6 +147,15 @@ class GtsamEstimator:
             u = [c.reshape(1, -1) for c in controls]
             return self.spec.process.predict(self.belief.mean.unsqueeze(0), *u)[0]
 
+    def predicted_cov(self, controls: Sequence[torch.Tensor]) -> torch.Tensor:
+        """``(n, n)`` the predicted covariance ``P⁻ = F P Fᵀ + Q`` of the next update (the twin's)."""
+        with torch.no_grad():
+            x = self.belief.mean.unsqueeze(0)
+            u = [c.reshape(1, -1) for c in controls]
+            F = self.spec.process.jacobians(x, *u)[0][0]
+            Q = self.spec.process.noise(x, *u)
+            return F @ self.belief.cov @ F.T + (self.spec.Q if Q is None else Q)
+
     def update(
         self, controls: Sequence[torch.Tensor], factors: Sequence[BoundFactor], *, predicted: torch.Tensor | None = None
     ) -> Belief:
@@ -249,14 +258,19 @@ class GtsamEstimator:
 
     def _describe_failure(self, factors, err, x0: np.ndarray) -> str:
         names = ["process"] + [f"interconnection '{f.interconnection.name}'" for f in factors]
-        bad = [f"'{f.interconnection.name}'" for f in factors if not _finite_at(f, x0)]
+        bad = [f for f in factors if not _finite_at(f, x0)]
+        extreme = {n: v[0].tolist() for f in bad for n, v, k in zip(f.interconnection.inputs, f.values, range(99))
+                   if k != f.slot and v is not None and not bool((torch.isfinite(v) & (v.abs() < 1e100)).all())}
         cause = (
-            f"interconnection {', '.join(bad)} returns a non-finite residual or Jacobian at the predicted "
-            "state: fix that factor or its inputs."
+            f"interconnection {', '.join(repr(f.interconnection.name) for f in bad)} returns a non-finite residual or "
+            "Jacobian at the predicted state: fix that factor or its inputs."
             if bad else
             "The system is ill-posed: check that these factors constrain the state and that their noise "
             "is positive definite."
         )
+        if extreme:
+            cause += (f" Its inputs {extreme} are not finite or beyond 1e100: check that reading, or the estimate "
+                      "it comes from (an outlier past an ungated interconnection?).")
         return (
             f"estimator '{self.name}' (dim {self.spec.dim}) could not be updated at step {self.step + 1}: "
             f"{err}. Factors in this update: {', '.join(names)}. {cause}"

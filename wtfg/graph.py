@@ -6,13 +6,26 @@ existing one: the update order of the existing estimators and the gradient paths
 pass through the new component stay as they were, the path set only grows.
 
 One control step (:meth:`AiconGraph.step`): the estimators update in order on GTSAM, each with
-the evidence of its incident interconnections whose inputs are available; then the torch twin
-of every update that lies on a gradient path is evaluated and the per-path gradients
-``∇ᵖ_a g_k`` are chained (:mod:`wtfg.paths`).
+the evidence of its incident interconnections whose inputs are available and whose readings
+pass their innovation gate; then the torch twin of every update that lies on a gradient path is
+evaluated and the per-path gradients ``∇ᵖ_a g_k`` are chained (:mod:`wtfg.paths`). A step is all
+or nothing: if any part fails, the graph is left as it was before it.
+
+**Innovation gating.** An interconnection that reads a sensor (not an ``exact`` one) checks each
+reading before it enters the update: its normalised innovation ``ε = rᵀ S⁻¹ r`` — the residual
+``r`` at the predicted mean, ``S = H P⁻ Hᵀ + R`` with the predicted covariance ``P⁻`` and the
+folded noise ``R`` — against the ``gate`` quantile of ``χ²(m)`` (0.999 by default). A reading
+beyond it is skipped, counted (:attr:`AiconGraph.rejections`), reported in the step's
+``StepResult.rejected`` (and the run log's ``/diagnostics``) and warned about once per
+interconnection. Two rules keep the gate from starving an estimator that is far off: ``P⁻``
+includes the prior, so an estimator that starts broad accepts what it has not yet learnt; and
+after :data:`REACQUIRE` consecutive rejections an interconnection's next reading is accepted
+(with a warning), as a tracker re-acquires a lost target.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 import warnings
 from collections.abc import Mapping
@@ -27,6 +40,8 @@ from wtfg.interconnection import Interconnection, folded_noise
 from wtfg.wiring import GraphError, Wiring, _unknown, _UnknownNameError
 
 _KINDS = (Sensor, RecursiveEstimator, Interconnection, Action, Goal)
+REACQUIRE = 5
+"""Consecutive rejected readings of one interconnection after which its next reading is accepted."""
 
 
 class Graph:
@@ -92,7 +107,8 @@ class StepResult:
             gradients were not requested).
         relinearized: the estimators whose smoother relinearised an earlier state in this step
             (their paths differentiate the filter step, not the re-solve; see
-            :attr:`RecursiveEstimator.relinearize`).
+            ``RecursiveEstimator.lag``).
+        rejected: the interconnections whose reading failed its innovation gate this step.
     """
 
     step: int
@@ -101,6 +117,7 @@ class StepResult:
     goal_available: dict[str, bool]
     paths: object | None
     relinearized: tuple[str, ...] = ()
+    rejected: tuple[str, ...] = ()
 
 
 class AiconGraph:
@@ -114,6 +131,9 @@ class AiconGraph:
         self.estimators = {n: GtsamEstimator(structure.estimators[n]) for n in self.order}
         self.paths = enumerate_paths(structure)
         self._on_path = {n for p in self.paths for n in p.trace[1:-1]}
+        self._gated = {ic.name: ic.gate for ic in structure.interconnections.values()
+                       if ic.gate is not None and any(n in structure.sensors and not structure.sensors[n].exact
+                                                      for n in ic.inputs)}
         self.reset()
 
     @property
@@ -135,6 +155,10 @@ class AiconGraph:
             e.reset(priors.get(n))
         self.step_count = 0
         self._last = None
+        self.rejections: dict[str, int] = dict.fromkeys(self._gated, 0)
+        """Readings each gated interconnection has rejected since the last reset."""
+        self._in_row: dict[str, int] = dict.fromkeys(self._gated, 0)
+        self._warned: set[str] = set()
 
     @property
     def beliefs(self) -> dict[str, Belief]:
@@ -165,27 +189,32 @@ class AiconGraph:
         """
         z = self._measurements(measurements)
         u = self._actions(actions or {})
-        records = {}
+        records, last, count, gate = {}, self._last, self.step_count, _GateLog(dict(self._in_row))
         try:
             for n in self.order:
-                records[n] = self._update(n, z, u)
+                records[n] = self._update(n, z, u, gate)
+            self._last = (records, z, u)
+            self.step_count += 1
+            beliefs = self.beliefs
+            costs, avail = self._goal_values(beliefs, records, z)
+            paths = None
+            if gradients and self.paths:
+                from wtfg.paths import compute_paths
+
+                paths = compute_paths(self, records, u, avail)
         except Exception:
             for n, r in records.items():  # all or nothing: the estimators already updated go back
                 self.estimators[n].restore(r.prior)
+            self._last, self.step_count = last, count
             raise
-        self.step_count += 1
-        self._last = (records, z, u)
-        beliefs = self.beliefs
-        costs, avail = self._goal_values(beliefs)
-        paths = None
-        if gradients and self.paths:
-            from wtfg.paths import compute_paths
-
-            paths = compute_paths(self, records, u, avail)
+        self._in_row = gate.in_row
+        for name in gate.rejected:
+            self.rejections[name] += 1
+        self._warn(gate)
         relinearized = tuple(n for n in self.order if self.estimators[n].relinearized)
-        return StepResult(self.step_count, beliefs, costs, avail, paths, relinearized)
+        return StepResult(self.step_count, beliefs, costs, avail, paths, relinearized, tuple(gate.rejected))
 
-    def _goal_values(self, beliefs: Mapping[str, Belief]) -> tuple[dict[str, float], dict[str, bool]]:
+    def _goal_values(self, beliefs: Mapping[str, Belief], records=None, z=None):
         costs, avail = {}, {}
         with torch.no_grad():
             for g in self.goals.values():
@@ -194,10 +223,24 @@ class AiconGraph:
                 costs[g.name] = float(g.cost(*args))
                 if not math.isfinite(costs[g.name]):
                     raise FloatingPointError(
-                        f"goal '{g.name}' evaluated to {costs[g.name]} at step {self.step_count}: check its cost "
-                        "function on these beliefs (a division by a vanishing distance or covariance?)"
+                        f"goal '{g.name}' evaluated to {costs[g.name]} at step {self.step_count}"
+                        f"{self._blame(g, records, z)}; the step was undone (the graph is as before it)"
                     )
         return costs, avail
+
+    def _blame(self, goal: Goal, records, z) -> str:
+        """Where a goal's non-finite value comes from: its inputs' beliefs and the readings that fed them."""
+        if records is None:
+            return ": check its cost function on these beliefs (a division by a vanishing distance or covariance?)"
+        beliefs = {n: self.estimators[n].belief for n in goal.inputs}
+        big = [n for n, b in beliefs.items()
+               if not bool(torch.isfinite(b.mean).all()) or float(b.mean.abs().max()) > 1e100]
+        if not big:
+            return ": check its cost function on these beliefs (a division by a vanishing distance or covariance?)"
+        readings = {k: z[k][0].tolist() for n in big for ic, _ in records[n].used for k in ic.inputs if k in z}
+        return (f" on the beliefs of {big} (means {[beliefs[n].mean.tolist() for n in big]}), updated this step with "
+                f"readings {readings}: check those readings (an outlier past the innovation gate, or an ungated "
+                "interconnection?)")
 
     def total_gradients(self) -> dict[tuple[str, str], torch.Tensor]:
         """Full autograd gradient of every goal w.r.t. every action, for the last step.
@@ -212,12 +255,12 @@ class AiconGraph:
         _, avail = self._goal_values(self.beliefs)
         return compute_paths(self, records, u, avail, connected=True)
 
-    def _update(self, name: str, z: dict, u: dict):
+    def _update(self, name: str, z: dict, u: dict, gate: _GateLog):
         est = self.estimators[name]
         prior = est.belief
         controls = [u[a] for a in est.spec.process.controls]
         mean_pred = est.predict_mean(controls).unsqueeze(0)
-        bound, used = [], []
+        bound, used, cov_pred = [], [], None
         for ic, slot in self.structure.feeds[name]:
             if any(n in self.sensors and n not in z for n in ic.inputs):
                 continue
@@ -226,10 +269,26 @@ class AiconGraph:
             with torch.no_grad():
                 res, jac = ic.linearize(*values)
             noise = folded_noise(ic, slot, values, covs, jac)
+            if ic.name in self._gated:
+                if cov_pred is None:
+                    cov_pred = est.predicted_cov(controls)
+                if not gate.admit(ic, res[0], jac[slot][0], cov_pred, noise, self._gated[ic.name]):
+                    continue
             bound.append(BoundFactor(ic, slot, tuple(values), noise, (res, jac[slot])))
             used.append((ic, slot))
         est.update(controls, bound, predicted=mean_pred)
         return _Record(prior, tuple(used))
+
+    def _warn(self, gate: _GateLog) -> None:
+        for name, text in gate.notes.items():
+            if name not in self._warned or text.startswith("accepted"):
+                self._warned.add(name)
+                ic = self.structure.interconnections[name]
+                sensors = [n for n in ic.inputs if n in self.sensors]
+                warnings.warn(f"interconnection '{name}' (sensor {', '.join(sensors)}) at step {self.step_count}: "
+                              f"{text}; rejections are counted in graph.rejections, reported in "
+                              "StepResult.rejected and logged at /diagnostics (this warning is given once)",
+                              stacklevel=4)
 
     def _inputs(self, ic: Interconnection, z: dict, u: dict):
         values, covs = [], []
@@ -292,3 +351,49 @@ class _Record:
 
     prior: Belief
     used: tuple[tuple[Interconnection, int], ...]
+
+
+class _GateLog:
+    """One step's innovation-gate decisions (committed to the graph only if the step succeeds)."""
+
+    def __init__(self, in_row: dict[str, int]):
+        self.in_row = in_row
+        self.rejected: list[str] = []
+        self.notes: dict[str, str] = {}
+
+    def admit(self, ic: Interconnection, r: torch.Tensor, H: torch.Tensor, cov_pred: torch.Tensor,
+              noise: torch.Tensor, probability: float) -> bool:
+        """Whether the reading passes the gate (or is accepted to re-acquire after :data:`REACQUIRE` rejections).
+
+        A non-finite residual or Jacobian is not an outlier but a broken factor: it is admitted, and
+        the estimator's update raises the error that names it.
+        """
+        if not (bool(torch.isfinite(r).all()) and bool(torch.isfinite(H).all())):
+            return True
+        S = H @ cov_pred @ H.T + noise
+        try:
+            nis = float(r @ torch.linalg.solve(S, r))
+        except RuntimeError:  # a singular innovation covariance: nothing to gate against
+            return True
+        limit = chi2_quantile(probability, ic.dim)
+        if math.isfinite(nis) and nis <= limit:
+            self.in_row[ic.name] = 0
+            return True
+        if self.in_row[ic.name] >= REACQUIRE:
+            self.notes[ic.name] = (f"accepted a reading after {self.in_row[ic.name]} rejected in a row (normalised "
+                                   f"innovation {nis:.3g}), to re-acquire")
+            self.in_row[ic.name] = 0
+            return True
+        self.in_row[ic.name] += 1
+        self.rejected.append(ic.name)
+        self.notes.setdefault(ic.name, f"rejected a reading: normalised innovation {nis:.3g} > "
+                                       f"χ²({ic.dim}) {probability} quantile {limit:.3g}")
+        return False
+
+
+@functools.cache
+def chi2_quantile(probability: float, dof: int) -> float:
+    """The ``probability`` quantile of ``χ²(dof)``."""
+    from scipy.stats import chi2
+
+    return float(chi2.ppf(probability, dof))

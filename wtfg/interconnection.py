@@ -48,6 +48,11 @@ def autograd_jacobians(
     )
 
 
+GATE = 0.999
+"""Default probability of an interconnection's innovation gate: a reading whose normalised innovation
+lies beyond this quantile of ``χ²(m)`` is rejected."""
+
+
 class Interconnection(abc.ABC):
     """An active interconnection (AI) between estimators, sensors and actions.
 
@@ -64,6 +69,9 @@ class Interconnection(abc.ABC):
             An AI that feeds only a new estimator leaves the existing ones untouched (the
             graph's structural compositionality).
         robust: Huber threshold (in standard deviations) for the GTSAM factor, or ``None``.
+        gate: probability of the χ² innovation gate on the updates of this AI that read a sensor
+            (a reading; see :meth:`wtfg.AiconGraph.step`), default :data:`GATE`; ``None``: no gate
+            (robust losses stay available through ``robust``).
     """
 
     def __init__(
@@ -75,16 +83,24 @@ class Interconnection(abc.ABC):
         noise=None,
         updates: Sequence[str] | None = None,
         robust: float | None = None,
+        gate: float | None = GATE,
     ):
         if not inputs:
             raise ValueError(f"interconnection '{name}' connects no quantities: give it inputs")
         if len(set(inputs)) != len(inputs):
             raise ValueError(f"interconnection '{name}' lists an input twice: {list(inputs)}")
+        if isinstance(dim, bool) or int(dim) != dim or int(dim) < 1:
+            raise ValueError(f"interconnection '{name}': dim must be a positive integer (the residual's size), "
+                             f"got {dim!r}")
         self.name = name
         self.inputs = tuple(inputs)
         self.dim = int(dim)
         self.updates = None if updates is None else tuple(updates)
         self.robust = robust
+        if gate is not None and not (isinstance(gate, (int, float)) and 0.5 <= float(gate) < 1.0):
+            raise ValueError(f"interconnection '{name}': gate is the χ² gate's probability, in [0.5, 1) (e.g. 0.999), "
+                             f"or None for no gate; got {gate!r}")
+        self.gate = None if gate is None else float(gate)
         self._noise = _covariance(noise, self.dim, f"interconnection '{name}' noise")
 
     @abc.abstractmethod

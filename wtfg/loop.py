@@ -37,7 +37,12 @@ class Rollout:
 
 
 def log_step(writer, frame: Frame, result: StepResult) -> None:
-    """Write one step (frame, beliefs, goal costs, path gradients) to a run log and flush it."""
+    """Write one step (frame, beliefs, goal costs, path gradients) to a run log and flush it.
+
+    Steps with a rejected reading or a smoother's relinearisation also get a ``/diagnostics``
+    message (``rejected``: the interconnections whose reading failed its gate; ``relinearized``:
+    the estimators that re-solved their window).
+    """
     writer.write_frame(frame)
     s = frame.step
     for n, b in result.beliefs.items():
@@ -54,6 +59,8 @@ def log_step(writer, frame: Frame, result: StepResult) -> None:
                     for p, g, ok in zip(ap.paths, ap.gradients, ap.available)
                 ]},
             )
+    if result.rejected or result.relinearized:
+        writer.write("/diagnostics", s, {"rejected": list(result.rejected), "relinearized": list(result.relinearized)})
     writer.end_step()
 
 

@@ -94,7 +94,7 @@ def add_occupancy_mapping(graph: Graph, *, position: str, action: str, dt: float
         return expected_map_entropy(torch.cat([o.mean for o in occ]), c.mean, centres, rho)
 
     graph.add(
-        Sensor(seen, n, 0.0),
+        Sensor(seen, n, exact=True),
         Sensor(values, n, value_std**2),
         RecursiveEstimator(cell, 2, ([size / 2] * 2, [float(size) ** 2] * 2), Velocity(action, dt, gain=1.0 / s),
                            process_noise=(0.01 / s) ** 2),

@@ -80,6 +80,8 @@ class GraphConfig:
     door_offset: float = option(0.05, "the door target lies this far past the gap into the right room [m]")
     seen_std: float = option(0.1, "a plate's goals turn available once its drone-side std is below this [m]")
     lidar_std: float = option(0.05, "std of a LiDAR fix of a plate [m]")
+    ground_process_std: float = option(0.02, "std of a ground robot's position process noise per step [m] "
+                                       "(a blocked robot moves less than commanded; tuned on the position fixes' NIS)")
     clearance: float = option(0.35, "keep-clear distance from an obstacle's centre [m]")
 
 

@@ -132,7 +132,8 @@ def build_pressure_plate_graph(env: PressurePlateConfig | None = None, config: G
     for i in range(env.robots):
         robot, action = f"robot_{i}", f"robot_{i}_velocity"
         builders.add_localisation(g, robot, action=action, sensor=f"robot_{i}_position", dt=env.dt,
-                                  speed=env.ground_speed, sensor_std=max(env.ground_noise, 1e-3), start_std=2.0)
+                                  speed=env.ground_speed, sensor_std=max(env.ground_noise, 1e-3), start_std=2.0,
+                                  process_std=config.ground_process_std)
         rel = builders.add_abs2rel_framing(g, TARGETS, robot=robot, action=action, dt=env.dt, prefix=robot)
         builders.add_lidar_fixes(g, {p: rel[p] for p in TARGETS[:2]}, std=config.lidar_std, prefix=f"{robot}_lidar")
         mine = []
