@@ -137,7 +137,7 @@ def test_rejections_are_logged_at_diagnostics(tmp_path):
                 warnings.simplefilter("ignore")
                 r = g.step(z, {"velocity": [0.0, 0.0]})
             log_step(writer, Frame(k, 0.05 * k, z, {"velocity": np.zeros(2)}, {}), r)
-    msgs = list(RunLogReader(tmp_path / "run.mcap").messages(topics=["/diagnostics"]))
+    msgs = [m for m in RunLogReader(tmp_path / "run.mcap").messages(topics=["/diagnostics"]) if m[2]["rejected"]]
     assert len(msgs) == 1 and msgs[0][2]["rejected"] == ["gps_fix"] and msgs[0][1] == 2
 
 

@@ -19,7 +19,7 @@ from test_factors import IC_CASES, _inputs
 from wtfg.factors import DirectMeasurement, Displacement, PlanarOdometry, RangeBearing2D, Velocity
 
 from wtfg import Action, Goal, Graph, RecursiveEstimator, Sensor
-from wtfg.gradcheck import check_paths, replay
+from wtfg.gradcheck import check_paths, recorded_steps, replay
 from wtfg.interconnection import Interconnection
 
 NONLINEAR, LINEAR = 1e-4, 1e-8
@@ -116,7 +116,8 @@ class _Difference(Interconnection):
 
 def _factor_graph(case, lag=None):
     """The factor's first input: estimator ``x0`` moved by action ``u``; its second estimator ``x1``, moved by
-    ``w`` and measured directly; the rest sensors. ``lag``: the estimators' (default: filters)."""
+    ``w`` and measured directly; the rest sensors. ``lag``: the estimators' (default: filters, whose update is
+    exactly the twin's; the smoother's relinearisations are tested below)."""
     ic = copy.copy(case.make())
     values = _inputs(case, 0)
     dims = [v.shape[1] for v in values]
@@ -180,10 +181,37 @@ def test_every_process_model_s_paths_are_the_derivative_of_the_estimate(process)
     else:
         model, n, c, prior = Velocity("u", 0.1, gain=[[1.0, 0.5], [0.0, -1.0], [2.0, 0.0]]), 3, 2, [0.0, 0.0, 0.0]
     g = Graph().add(Action("u", c), Sensor("z", 2, noise=0.05**2),
-                    RecursiveEstimator("x", n, prior=(prior, [0.1**2] * n), process=model, process_noise=1e-4),
+                    RecursiveEstimator("x", n, prior=(prior, [0.1**2] * n), process=model, process_noise=1e-4,
+                                       lag=None),
                     DirectMeasurement("m", "x", "z", indices=(0, 1)), Goal("g", ("x",), _cost)).build()
     rng = np.random.default_rng(2)
     z = [{"z": rng.normal(scale=0.3, size=2)} for _ in range(3)]
     u = [{"u": rng.uniform(0.1, 0.5, size=c)} for _ in range(3)]
     linear = process != "PlanarOdometry"
     _assert_rows(check_paths(g, z, u, eps=1e-3 if linear else 1e-6), LINEAR if linear else NONLINEAR)
+
+
+# --- the three task graphs, on recorded closed-loop steps -----------------------------------------------------
+
+TASK_GRAPHS = {"search": ("pymunk", 10), "pressure-plate": ("pymunk", 10), "handover": ("robosuite", 5)}
+
+
+@pytest.mark.parametrize("name", list(TASK_GRAPHS))
+def test_task_graph_paths_are_the_derivative_of_the_estimate(name):
+    pytest.importorskip(TASK_GRAPHS[name][0])
+    from wtfg.episodes import play
+    from wtfg.task import get_task
+
+    task = get_task(name)
+    eps = task.episodes(task.smoke_configs())
+    try:
+        rollout = play(eps, "aicon", 3).rollout
+        z, u = recorded_steps(rollout)
+        k = TASK_GRAPHS[name][1]
+        # eps 1e-4: the map-entropy goals are large and their gradients tiny, so smaller steps drown in round-off;
+        # gradients below 1e-7 (the handover's grasp goals into the other arm, ~1e-9) are compared absolutely
+        rows = check_paths(eps.graph(3), z[:k], u[:k], eps=1e-4, atol=1e-7)
+    finally:
+        eps.close()
+    assert len({r.action for r in rows}) >= 2
+    _assert_rows(rows, NONLINEAR)

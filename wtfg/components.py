@@ -187,15 +187,15 @@ class RecursiveEstimator:
         prior: initial belief (a :class:`Belief`, or ``(mean, cov)``).
         process: the motion model (default :class:`Static`).
         process_noise: ``(n, n)`` covariance per step (or variances, or a scalar variance).
-        lag: ``None`` (the default): a filter — each update starts GTSAM from the estimator's
-            last marginal (a prior factor on the previous state), adds the process and
-            measurement factors and takes one Gauss–Newton step at the predicted mean, which is
-            exactly the update the torch twin differentiates (:mod:`wtfg.surrogate`), so the
-            gradient paths are the exact derivative of the estimate. An int: a fixed-lag
-            smoother over that many steps, whose iSAM2 relinearises an earlier state that moved
-            by more than 0.1 and re-solves the window (better estimates on strongly nonlinear
-            data, e.g. range-only localisation); the paths of a step in which it did
-            (``StepResult.relinearized``) differentiate the filter step, not the re-solve.
+        lag: a fixed-lag smoother over this many steps (default 5): iSAM2 relinearises an
+            earlier state whose estimate moved by more than 0.1 and re-solves the window, as an
+            iterated filter would (needed where one linearisation is poor, e.g. a range–bearing
+            sighting of a target with a broad prior). The gradient paths are the exact derivative
+            of the estimate in every step without such a relinearisation; in a step with one
+            (``StepResult.relinearized``) they differentiate the filter step, not the re-solve
+            (measured in ``benchmarks/bench_gradients.py``). ``None``: a filter — each update
+            starts GTSAM from the last marginal and takes one Gauss–Newton step at the predicted
+            mean, exactly the update the torch twin differentiates (:mod:`wtfg.surrogate`).
         reanchor_every: a smoother restarts from the marginal of its latest state every this
             many steps, so memory and per-step work stay bounded on any run length (at least
             ``lag``; unused by a filter).
@@ -206,7 +206,7 @@ class RecursiveEstimator:
     prior: object
     process: ProcessModel = field(default_factory=Static)
     process_noise: object = 1e-6
-    lag: int | None = None
+    lag: int | None = 5
     reanchor_every: int = 200
     Q: torch.Tensor = field(init=False, repr=False, compare=False)
 
@@ -231,4 +231,4 @@ class RecursiveEstimator:
         object.__setattr__(self, "Q", Q)
         if self.lag is not None and (self.lag < 1 or self.reanchor_every < self.lag):
             raise ValueError(f"estimator '{self.name}': a smoother needs lag >= 1 steps and reanchor_every >= lag "
-                             f"(got lag={self.lag}, reanchor_every={self.reanchor_every}); lag=None is a filter")
+                             f"(got lag={self.lag}, reanchor_every={self.reanchor_every}); lag=None makes it a filter")

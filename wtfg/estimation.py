@@ -92,7 +92,7 @@ class GtsamEstimator:
     """The running state of one :class:`RecursiveEstimator`: a GTSAM fixed-lag smoother.
 
     Args:
-        spec: the estimator description (``lag=None``: a filter; an int: a fixed-lag smoother).
+        spec: the estimator description (``lag``: a fixed-lag smoother of that many steps; ``None``: a filter).
 
     After each :meth:`update`, :attr:`relinearized` is the number of earlier states the smoother
     relinearised in it (always 0 for a filter, whose update is exactly the twin's).

@@ -27,7 +27,8 @@ class GradientCheck:
     paths: np.ndarray
     finite_difference: np.ndarray
     error: float
-    """``‖paths − fd‖ / max(‖paths‖, ‖fd‖)``; 0 where both are below ``atol``."""
+    """``‖paths − fd‖ / max(‖paths‖, ‖fd‖, atol)``: relative, and absolute for gradients below ``atol``
+    (whose finite differences are mostly round-off)."""
 
 
 def replay(graph, measurements: Sequence[Mapping], actions: Sequence[Mapping], *, gradients: bool = False,
@@ -68,7 +69,7 @@ def finite_differences(graph, measurements, actions, *, eps: float = 1e-5) -> di
     return out
 
 
-def check_paths(graph, measurements, actions, *, eps: float = 1e-5, atol: float = 1e-12) -> list[GradientCheck]:
+def check_paths(graph, measurements, actions, *, eps: float = 1e-5, atol: float = 1e-8) -> list[GradientCheck]:
     """Every connected (goal, action) of ``graph``: path-gradient sum vs finite differences (module docstring)."""
     result = replay(graph, measurements, actions, gradients=True)
     if result.paths is None:
@@ -81,8 +82,8 @@ def check_paths(graph, measurements, actions, *, eps: float = 1e-5, atol: float 
             continue
         a = result.paths.goal_total(goal, action).numpy()
         f = fd[(goal, action)]
-        scale = max(float(np.linalg.norm(a)), float(np.linalg.norm(f)))
-        err = 0.0 if scale < atol else float(np.linalg.norm(a - f)) / scale
+        scale = max(float(np.linalg.norm(a)), float(np.linalg.norm(f)), atol)
+        err = float(np.linalg.norm(a - f)) / scale
         rows.append(GradientCheck(goal, action, a, f, err))
     return rows
 

@@ -23,9 +23,10 @@ paths chain together. On a linear-Gaussian graph this is the Kalman filter.
 update, relinearises an earlier state whose estimate moved by more than its threshold (0.1);
 that re-solves the window jointly. The twin differentiates the filter step from the previous
 reported belief, which is what the smoother computes whenever no earlier state is relinearised
-(always for linear factors and for ``lag = 1``); after a relinearisation the paths are the
-derivative of the filter step and differ from the smoother's by that re-solve (small where the
-estimates have settled; measured in ``benchmarks/bench_gradients.py``).
+(always for a filter, ``lag=None``, and for linear factors, where relinearising changes
+nothing); after a relinearisation the paths are the derivative of the filter step and differ
+from the smoother's by that re-solve (below 1e-6 relative on the task graphs, larger while an
+estimate is still moving far; measured in ``benchmarks/bench_gradients.py``).
 """
 
 from __future__ import annotations

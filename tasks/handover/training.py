@@ -36,11 +36,11 @@ The shipped selector (``models/ld.pt``, its record ``models/ld.json``) is
 results/README.md ("Training notes").
 
 ``rl`` is sb3-contrib ``MaskablePPO`` on the joint two-arm selector (:mod:`.rl`, table
-``tab:handover_rl_settings``) at a budget this machine affords; the shipped ``models/rl.pt`` starts from the LD selector (see
-:mod:`.rl`). The end-to-end baselines (``mlp``, ``rnn``, ``mamba``, ``transformer``) are direct-action
-PPO on :class:`~.direct.HandoverDirectEnv` (the env's observation flattened, its action, the RL
-reward) with the RL's settings and 30 iterations (60 000 steps); the paper's 5·10⁶ steps would
-take about two days here.
+``tab:handover_rl_settings``) at a budget this machine affords; the shipped ``models/rl.pt``
+starts from the LD selector (see :mod:`.rl`). The end-to-end baselines (``mlp``, ``rnn``,
+``mamba``, ``transformer``) are direct-action PPO on :class:`~.direct.HandoverDirectEnv` (the
+env's observation flattened, its action, the RL reward) with the RL's settings and 30
+iterations (60 000 steps); the paper's 5·10⁶ steps would take about two days here.
 """
 
 from __future__ import annotations
