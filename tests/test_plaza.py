@@ -69,7 +69,7 @@ def test_localisation_recovers_from_a_wrong_start_heading_and_stays_near_batch(p
     assert s["frames"] == 1 + len(ds.odometry) + len(ds.ranges)
 
 
-def test_range_outliers_do_not_break_the_estimate_with_the_huber_model(plaza1):
+def test_range_outliers_do_not_break_the_estimate_with_the_huber_model_or_the_gate(plaza1):
     ds = plaza1.prefix(150)
     rng = np.random.default_rng(0)
     ranges = ds.ranges.copy()
@@ -79,10 +79,13 @@ def test_range_outliers_do_not_break_the_estimate_with_the_huber_model(plaza1):
     run = RunConfig(batch=False, log=False)
     clean = run_plaza(ds, "localisation", bias=True, run=run)["rmse"]["recursive"]
     robust = run_plaza(dirty, "localisation", bias=True, run=run)["rmse"]["recursive"]
-    plain = run_plaza(dirty, "localisation", bias=True, run=run,
+    gated = run_plaza(dirty, "localisation", bias=True, run=run,
                       config=PlazaConfig(huber=None))["rmse"]["recursive"]
+    plain = run_plaza(dirty, "localisation", bias=True, run=run,
+                      config=PlazaConfig(huber=None, gate=0.0))["rmse"]["recursive"]
     assert robust < 1.5 * clean + 0.3, (clean, robust)
-    assert plain > 1.5 * robust, (robust, plain)  # the Huber model is what saves it
+    assert gated < 1.5 * clean + 0.3, (clean, gated)  # the innovation gate alone also rejects them
+    assert plain > 1.5 * robust, (robust, plain)  # without Huber and gate they break it
 
 
 def test_slam_and_bias_run_and_write_their_outputs(plaza1, tmp_path):

@@ -35,6 +35,7 @@ class PlazaConfig:
 
     range_std: float = option(3.0, "range noise [m] (covers the beacon-to-beacon spread of the bias)")
     huber: float = option(2.0, "Huber threshold of the range factors [standard deviations]")
+    gate: float = option(0.999, "χ² innovation gate of the range factors (0: no gate)")
     distance_scale: float = option(0.05, "odometry: relative error of the travelled distance")
     turn_scale: float = option(0.05, "odometry: relative error of the heading change")
     drift: float = option(0.01, "odometry: heading error per metre driven [rad/m]")
@@ -142,5 +143,5 @@ def build_graph(dataset: PlazaDataset, kind: str = "localisation", *, bias: bool
                                      process_noise=1e-10, lag=config.lag))
             where = {"beacon": f"beacon_{b}"}
         g.add(BeaconRange(f"ranging_{b}", "robot", sensor, bias="bias" if bias else None, robust=config.huber,
-                          **where))
+                          gate=config.gate or None, **where))
     return g
