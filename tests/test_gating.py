@@ -215,3 +215,17 @@ def test_a_1e6_outlier_in_any_sensor_of_the_search_graph_is_rejected():
         checked += 1
     assert checked >= 3, readers  # the drone's and the ground robot's position fixes, the map readings
     eps.close()
+
+
+def test_a_goal_on_a_covariance_no_action_moves_has_zero_paths_when_its_reading_is_rejected():
+    """With the reading gated out, the estimator's twin is the bare prediction, whose covariance no action moves."""
+    g = Graph().add(Action("v", 2), Sensor("z", 2, 0.01),
+                    RecursiveEstimator("x", 2, ([0.0, 0.0], [0.01, 0.01]), Velocity("v", 0.1), process_noise=1e-4),
+                    DirectMeasurement("fix", "x", "z", 2),
+                    Goal("know", ("x",), lambda b: torch.trace(b.cov))).build()
+    g.step({"z": [0.0, 0.0]}, {"v": [0.1, 0.0]})
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        r = g.step({"z": [50.0, 50.0]}, {"v": [0.1, 0.0]})
+    assert r.rejected == ("fix",)
+    assert torch.equal(r.paths.goal_total("know", "v"), torch.zeros(2, dtype=torch.float64))

@@ -216,7 +216,7 @@ def compute_paths(
         for g in s.goals:
             for a, leaf in shared_u.items():
                 grad = None
-                if g in goal_inputs:
+                if g in goal_inputs and goal_inputs[g][0].requires_grad:
                     (grad,) = torch.autograd.grad(goal_inputs[g][0], leaf, retain_graph=True, allow_unused=True)
                 totals[(g, a)] = torch.zeros_like(leaf) if grad is None else grad
         return totals
@@ -247,6 +247,8 @@ def compute_paths(
                 i += 1
 
     for g, (cost, store, alive) in goal_inputs.items():
+        if not cost.requires_grad:  # its live inputs do not reach this goal's value (e.g. a covariance no action moves)
+            continue
         if len(alive) == 1 and not store:
             descend(alive[0], [cost], [None], (g, alive[0]))
             continue
