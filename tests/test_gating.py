@@ -16,7 +16,8 @@ from wtfg.interconnection import FunctionInterconnection
 TARGET = np.array([1.2 * np.cos(0.3), 1.2 * np.sin(0.3)])
 
 
-def _tour(gate=0.999):
+def _tour(gate=0.999, *goals):
+    """The README tour graph with ``gate`` on both readings (and any extra ``goals``)."""
     return Graph().add(
         Action("velocity", 2, low=-1.0, high=1.0),
         Sensor("gps", 2, noise=0.05**2),
@@ -27,6 +28,7 @@ def _tour(gate=0.999):
         DirectMeasurement("gps_fix", "robot", "gps", 2, gate=gate),
         RangeBearing2D("seen", "target", "robot", "sighting", updates=("target",), gate=gate),
         Goal("reach", ("robot", "target"), lambda r, t: 0.5 * ((t.mean - r.mean) ** 2).sum()),
+        *goals,
     ).build()
 
 

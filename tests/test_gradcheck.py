@@ -16,11 +16,12 @@ import numpy as np
 import pytest
 import torch
 from test_factors import IC_CASES, _inputs
-from wtfg.factors import DirectMeasurement, Displacement, PlanarOdometry, RangeBearing2D, Velocity
+from test_gating import _tour
+from wtfg.factors import DirectMeasurement, Displacement, PlanarOdometry, Velocity
 
 from wtfg import Action, Goal, Graph, RecursiveEstimator, Sensor
 from wtfg.gradcheck import check_paths, recorded_steps, replay
-from wtfg.interconnection import Interconnection
+from wtfg.interconnection import GATE, Interconnection
 
 NONLINEAR, LINEAR = 1e-4, 1e-8
 
@@ -31,18 +32,8 @@ def _cost(*beliefs):
 
 
 def _tour_graph():
-    return Graph().add(
-        Action("velocity", 2, low=-1.0, high=1.0),
-        Sensor("gps", 2, noise=0.05**2),
-        Sensor("sighting", 2, noise=[0.05**2, 0.05**2]),
-        RecursiveEstimator("robot", 2, prior=([0, 0], [0.01, 0.01]), process=Velocity("velocity", dt=0.05),
-                           process_noise=4e-4),
-        RecursiveEstimator("target", 2, prior=([0.5, 0], [4.0, 4.0]), process_noise=1e-8),
-        DirectMeasurement("gps_fix", "robot", "gps", 2),
-        RangeBearing2D("seen", "target", "robot", "sighting", updates=("target",)),
-        Goal("reach", ("robot", "target"), lambda r, t: 0.5 * ((t.mean - r.mean) ** 2).sum()),
-        Goal("know", ("target",), lambda t: torch.trace(t.cov)),
-    ).build()
+    """The README tour graph, with a second goal on the target's covariance."""
+    return _tour(GATE, Goal("know", ("target",), lambda t: torch.trace(t.cov)))
 
 
 def _tour_steps(n: int):

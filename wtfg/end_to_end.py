@@ -298,20 +298,9 @@ def train_direct(factory, dims, kind: str, config, iterations: int, out, *, seed
 
     _check_kind(kind)
     fpb = int(config.frames_per_batch)
-    if n_envs < 1 or fpb % n_envs or fpb // n_envs < 2:
-        raise ValueError(f"frames_per_batch {fpb} must be a multiple of the {n_envs} vector envs, at least 2 "
-                         f"steps each")
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    ckpt = out / "checkpoint.pt"
     settings = {"kind": kind, "n_envs": n_envs, "frames_per_batch": fpb, "seed": seed}
-    state = sb3.read_state(ckpt, "wtfg end-to-end") if ckpt.exists() else None
-    if state is not None:
-        if state.get("format") != FORMAT:
-            raise ValueError(f"{ckpt} was written by the earlier in-house end-to-end trainer; delete {out} "
-                             "(or pass another --out) to train with Stable-Baselines3")
-        sb3.check_resume(state, settings, ckpt)
-    started = state["started"] if state else [0] * n_envs
+    out, state, started = sb3.begin(out, fpb, n_envs, fmt=FORMAT, settings=settings, what="wtfg end-to-end",
+                                    earlier="end-to-end", trainer="Stable-Baselines3")
     venv = vector_env(factory, dims, seed=seed, n_envs=n_envs, episodes=started)
     norm = VecNormalize(venv, norm_obs=True, norm_reward=True, clip_obs=CLIP_OBS, gamma=config.gamma)
     env = norm if kind == "rnn" else VecFrameStack(norm, WINDOW)

@@ -118,11 +118,29 @@ def read_state(path: Path, what: str = "wtfg Stable-Baselines3") -> dict:
                          "delete it to start over or pass another file") from None
 
 
-def check_resume(state: dict, mine: dict, path: Path) -> None:
-    """Refuse to resume the run in checkpoint ``state`` unless its settings are ``mine``."""
-    theirs = {k: state.get(k) for k in mine}
-    if theirs != mine:
-        raise ValueError(f"{path} resumes a run of {theirs}, not {mine}: pass another --out")
+def begin(out, frames_per_batch: int, n_envs: int, *, fmt: str, settings: dict, what: str,
+          earlier: str, trainer: str) -> tuple[Path, dict | None, list[int]]:
+    """Check a run's batch against its envs and find the checkpoint to resume in ``out``.
+
+    Returns ``(out, state, started)``: the created folder, the checkpoint (``None`` for a fresh run)
+    and every env's episodes begun so far. A checkpoint of another ``fmt`` (the ``earlier`` trainer's)
+    or of other ``settings`` is refused with the fix.
+    """
+    if n_envs < 1 or frames_per_batch % n_envs or frames_per_batch // n_envs < 2:
+        raise ValueError(f"frames_per_batch {frames_per_batch} must be a multiple of the {n_envs} vector envs, "
+                         "at least 2 steps each")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    ckpt = out / "checkpoint.pt"
+    state = read_state(ckpt, what) if ckpt.exists() else None
+    if state is not None:
+        if state.get("format") != fmt:
+            raise ValueError(f"{ckpt} was written by the earlier in-house {earlier} trainer; delete {out} "
+                             f"(or pass another --out) to train with {trainer}")
+        theirs = {k: state.get(k) for k in settings}
+        if theirs != settings:
+            raise ValueError(f"{ckpt} resumes a run of {theirs}, not {settings}: pass another --out")
+    return out, state, (state["started"] if state else [0] * n_envs)
 
 
 def learn(model, frames_per_batch: int, iterations: int, out: Path, *, seed: int, state: dict | None,

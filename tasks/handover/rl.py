@@ -534,20 +534,10 @@ def train_rl(out, seed: int = 0, progress: bool = False, *, iterations: int | No
 
     n_envs = int(envs or RL_ENVS)
     fpb = int(config.frames_per_batch)
-    if n_envs < 1 or fpb % n_envs or fpb // n_envs < 2:
-        raise ValueError(f"frames_per_batch {fpb} must be a multiple of the {n_envs} envs, at least 2 steps each")
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    ckpt = out / "checkpoint.pt"
     settings = {"n_envs": n_envs, "frames_per_batch": fpb, "seed": seed, "steepest_prior": steepest_prior,
                 "init": None if init is None else str(init)}
-    state = sb3.read_state(ckpt, "wtfg handover rl") if ckpt.exists() else None
-    if state is not None:
-        if state.get("format") != FORMAT:
-            raise ValueError(f"{ckpt} was written by the earlier in-house JointPPO trainer; delete {out} "
-                             "(or pass another --out) to train with MaskablePPO")
-        sb3.check_resume(state, settings, ckpt)
-    started = state["started"] if state else [0] * n_envs
+    out, state, started = sb3.begin(out, fpb, n_envs, fmt=FORMAT, settings=settings, what="wtfg handover rl",
+                                    earlier="JointPPO", trainer="MaskablePPO")
     make = functools.partial(SelectorEnv, env_config, None, config.gamma)
     env = sb3.vector_env(make, seed=seed, n_envs=n_envs, episodes=started)
     record = {}
