@@ -156,3 +156,43 @@ def test_help_and_the_demo_import_no_simulator(argv, tmp_path):
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
     assert "warn" not in done.stderr.lower(), done.stderr[-2000:]  # no task was left out for want of a simulator
+
+
+def test_lazy_hooks_import_their_module_only_when_used():
+    """A task's heavy hooks are `lazy` references: the declaration imports nothing, using one imports it."""
+    code = ("import sys; from wtfg.task import get_task; t = get_task('search'); "
+            "assert 'wtfg.tasks.search.training' not in sys.modules; "
+            "from wtfg.learning import TaskTraining; assert isinstance(t.training.load(), TaskTraining); "
+            "assert 'wtfg.tasks.search.training' in sys.modules")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+
+
+def test_a_bad_lazy_reference_or_training_hook_is_refused_clearly():
+    from wtfg.task import lazy
+    from wtfg.tasks.demo.task import EvalDemoConfig
+
+    with pytest.raises(ValueError, match="'module:attribute'"):
+        lazy("wtfg.tasks.demo.training")
+    with pytest.raises(AttributeError, match="has no attribute 'NOPE'"):
+        lazy("wtfg.tasks.demo.training:NOPE").load()
+    with pytest.raises(TypeError, match="lazy reference to its TaskTraining"):
+        Task(name="t", summary="s", configs={"demo": EvalDemoConfig}, training=lambda: None)
+
+
+def test_a_sweep_option_sets_its_config_field_with_the_fields_type():
+    from wtfg.task import Sweep
+    from wtfg.tasks.demo.task import EvalDemoConfig
+
+    task = Task(name="t", summary="s", configs={"demo": EvalDemoConfig},
+                sweeps=(Sweep("period", (1, 2), option="demo.sighting_every"),
+                        Sweep("noise", (1, 2), option="demo.range_std")))
+    configs = task.configs_for("period", 2.0)
+    assert configs["demo"].sighting_every == 2 and type(configs["demo"].sighting_every) is int
+    assert type(task.configs_for("noise", 1)["demo"].range_std) is float
+    assert task.configs_for("period", 8)["demo"].steps == EvalDemoConfig().steps  # the rest untouched
+    with pytest.raises(ValueError, match="not 'group.field'"):
+        Task(name="t", summary="s", configs={"demo": EvalDemoConfig}, sweeps=(Sweep("x", (1,), option="demo.nope"),))
+    with pytest.raises(ValueError, match="names no option"):
+        Task(name="t", summary="s", configs={"demo": EvalDemoConfig}, sweeps=(Sweep("x", (1,)),))
+    assert get_task("handover").configs_for("ood", "wrench")["env"].condition == "wrench"

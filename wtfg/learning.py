@@ -86,7 +86,7 @@ def task_training(name) -> TaskTraining:
     task = get_task(name)
     if task.training is None:
         raise ValueError(f"task {task.name!r} cannot be trained; trainable tasks: {', '.join(tasks_with('training'))}")
-    return task.training()
+    return task.training.load()
 
 
 def train_task(task: TaskTraining | str, method: str, *, seed: int = 0, out, iterations: int | None = None,

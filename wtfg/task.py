@@ -13,10 +13,10 @@ entry-point group ``wtfg.tasks`` of its package::
 Nothing in wtfg's core names a task.
 
 The declaration must import no simulator: the command line reads it to build its options
-(``wtfg --help`` stays fast and works without the task's extras). Its heavy parts are therefore
-functions that import what they need when called — :attr:`Task.episodes`, :attr:`Task.training`,
-:attr:`Task.evidence`, :attr:`Task.estimate` — while its config dataclasses live in light
-modules.
+(``wtfg --help`` stays fast and works without the task's extras). Its heavy parts —
+:attr:`Task.episodes`, :attr:`Task.training`, :attr:`Task.evidence`, :attr:`Task.replay_graph` —
+are therefore :func:`lazy` references (``"module:attribute"``) imported when first used, while
+its config dataclasses live in light modules.
 
 One episode of a task is the control loop of :func:`wtfg.loop.run` — driver → graph → policy →
 driver — with the hooks of :class:`Episodes` supplying the driver, the graph, the policy (one
@@ -38,14 +38,54 @@ IN_DISTRIBUTION = "in_distribution"
 
 
 @dataclass(frozen=True)
+class Lazy:
+    """A reference ``"module:attribute"`` imported when first used (:func:`lazy`).
+
+    Calling it calls the attribute (a function or class); :meth:`load` returns the attribute itself.
+    """
+
+    ref: str
+
+    def __post_init__(self):
+        module, _, attribute = self.ref.partition(":")
+        if not module or not attribute:
+            raise ValueError(f"a lazy reference is 'module:attribute', got {self.ref!r}")
+
+    def load(self):
+        """The referenced attribute (its module imported now, if it was not yet)."""
+        from importlib import import_module
+
+        module, _, attribute = self.ref.partition(":")
+        try:
+            return getattr(import_module(module), attribute)
+        except AttributeError:
+            raise AttributeError(f"lazy reference {self.ref!r}: module {module} has no attribute "
+                                 f"{attribute!r}") from None
+
+    def __call__(self, *args, **kwargs):
+        return self.load()(*args, **kwargs)
+
+
+def lazy(ref: str) -> Lazy:
+    """``"module:attribute"``, imported when first called or loaded (a task's heavy hooks)."""
+    return Lazy(ref)
+
+
+@dataclass(frozen=True)
 class Sweep:
-    """A condition varied one value at a time; ``training`` is the range seen in training (shaded in plots)."""
+    """A condition varied one value at a time; ``training`` is the range seen in training (shaded in plots).
+
+    ``option``: ``"group.field"``, the config field each value sets (converted to the field
+    default's type), e.g. ``"env.targets"``; a task whose sweeps need more sets
+    :attr:`Task.condition` instead.
+    """
 
     condition: str
     values: tuple
     kind: str = "generalisation"  # or "ood"
     training: tuple | None = None
     label: str = ""
+    option: str = ""
 
 
 @dataclass(frozen=True)
@@ -99,16 +139,19 @@ class Task:
         description: a paragraph (``wtfg run NAME --help``).
         configs: option group → config dataclass (each field becomes a ``--option``, with its
             ``wtfg.config.option`` help); :meth:`Episodes.__init__` receives one instance of each.
-        episodes: ``(configs) → Episodes``; ``None`` for a task that only estimates (Plaza).
+        episodes: ``(configs) → Episodes`` (e.g. ``lazy("my_package.episodes:MyEpisodes")``); ``None``
+            for a task that only estimates (Plaza).
         policies: the policy names :meth:`Episodes.policy` builds (the first is the default).
         learned: the policies among ``policies`` that load a trained model (``--checkpoint``).
         metric: the main metric among :meth:`Episodes.metrics`' keys.
         sweeps: the evaluation's generalisation and out-of-distribution conditions.
-        condition: ``(configs, condition, value) → configs`` for a sweep's value.
+        condition: ``(configs, condition, value) → configs`` for a sweep's value; needed only by
+            sweeps that declare no :attr:`Sweep.option`.
         quick: ``wtfg eval --quick``'s grid (``seeds``, ``episodes``, ``values`` per sweep).
         end_to_end: the end-to-end baselines this task trains and evaluates (flat env in
             :meth:`Episodes.direct_env`).
-        training: ``() → wtfg.learning.TaskTraining`` (``wtfg train``), or ``None``.
+        training: a :func:`lazy` reference to the task's ``wtfg.learning.TaskTraining``
+            (``wtfg train``), or ``None``.
         demos: what ``wtfg demos`` records, or ``None``.
         evidence: ``(data folder, max_rows) →`` the evidence module's ``PolicyDataset``
             (``wtfg evidence``), or ``None``.
@@ -135,7 +178,7 @@ class Task:
     condition: Callable | None = None
     quick: Mapping[str, int] = field(default_factory=lambda: {"seeds": 2, "episodes": 2, "values": 2})
     end_to_end: tuple[str, ...] = ()
-    training: Callable | None = None
+    training: Lazy | None = None
     demos: Demonstrations | None = None
     evidence: Callable | None = None
     estimate: Estimation | None = None
@@ -154,6 +197,15 @@ class Task:
             raise ValueError(f"task {self.name!r}: learned policies {unknown} are not among its policies")
         if self.demos is not None and self.demos.policy not in self.policies:
             raise ValueError(f"task {self.name!r}: its demonstrator {self.demos.policy!r} is not one of its policies")
+        if self.training is not None and not isinstance(self.training, Lazy):
+            raise TypeError(f"task {self.name!r}: training must be a lazy reference to its TaskTraining, e.g. "
+                            f"lazy('my_package.training:TRAINING'), got {type(self.training).__name__}")
+        for sweep in self.sweeps:
+            if sweep.option:
+                self._option_field(sweep)
+            elif self.condition is None:
+                raise ValueError(f"task {self.name!r}: sweep {sweep.condition!r} names no option ('group.field') "
+                                 "and the task has no condition hook to apply its values")
         for group, values in self.smoke.items():
             if group not in self.configs:
                 raise ValueError(f"task {self.name!r}: smoke group {group!r} is not one of its configs")
@@ -175,9 +227,22 @@ class Task:
         configs = dict(configs or self.default_configs())
         if condition == IN_DISTRIBUTION:
             return configs
-        if self.condition is None or condition not in {s.condition for s in self.sweeps}:
+        sweep = {s.condition: s for s in self.sweeps}.get(condition)
+        if sweep is None:
             raise ValueError(f"task {self.name!r} has no sweep {condition!r}")
-        return dict(self.condition(configs, condition, value))
+        if not sweep.option:
+            return dict(self.condition(configs, condition, value))
+        group, name = self._option_field(sweep)
+        config = configs[group]
+        kind = type(getattr(config, name))
+        return {**configs, group: dataclasses.replace(config, **{name: kind(value)})}
+
+    def _option_field(self, sweep: Sweep) -> tuple[str, str]:
+        group, _, name = sweep.option.partition(".")
+        if group not in self.configs or name not in {f.name for f in dataclasses.fields(self.configs[group])}:
+            raise ValueError(f"task {self.name!r}: sweep {sweep.condition!r} sets {sweep.option!r}, which is not "
+                             f"'group.field' of its configs ({', '.join(self.configs)})")
+        return group, name
 
     def shipped_model(self, method: str) -> Path:
         """Where the shipped ``method`` model lies (it may not exist)."""

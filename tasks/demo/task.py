@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 from wtfg.tasks.demo.point_robot import DemoConfig
 
-from wtfg.task import Episodes, Sweep, Task
+from wtfg.task import Episodes, Sweep, Task, lazy
 
 GAINS = {"aicon": 60.0, "aicon-slow": 20.0}
 STEPS = 200
@@ -115,27 +115,6 @@ def _add_demo_command(sub) -> None:
     demo.set_defaults(func=_demo_command)
 
 
-def _condition(configs, condition, value):
-    demo = configs["demo"]
-    if condition == "sighting_every":
-        demo = dataclasses.replace(demo, sighting_every=int(value))
-    elif condition == "range_std":
-        demo = dataclasses.replace(demo, range_std=float(value))
-    return {**configs, "demo": demo}
-
-
-def _training():
-    from wtfg.tasks.demo.training import TRAINING
-
-    return TRAINING
-
-
-def _replay_graph(metadata):
-    from wtfg.tasks.demo.point_robot import graph_from_metadata
-
-    return graph_from_metadata(metadata)
-
-
 @dataclasses.dataclass(frozen=True)
 class EvalDemoConfig(DemoConfig):
     """The demo world as its evaluation plays it: 200 steps, ended when the target is reached."""
@@ -155,13 +134,12 @@ TASK = Task(
     policies=tuple(GAINS),
     metric="efficiency",
     sweeps=(Sweep("sighting_every", (1, 2, 4, 8, 16), "generalisation", training=(4, 4),
-                  label="range-bearing sensor period [steps]"),
-            Sweep("range_std", (0.02, 0.1, 0.3), "ood", label="range noise [m]")),
-    condition=_condition,
+                  label="range-bearing sensor period [steps]", option="demo.sighting_every"),
+            Sweep("range_std", (0.02, 0.1, 0.3), "ood", label="range noise [m]", option="demo.range_std")),
     quick={"seeds": 2, "episodes": 2, "values": 2},
-    training=_training,
+    training=lazy("wtfg.tasks.demo.training:TRAINING"),
     models=Path(__file__).parent / "models",
-    replay_graph=_replay_graph,
+    replay_graph=lazy("wtfg.tasks.demo.point_robot:graph_from_metadata"),
     commands=_add_demo_command,
     smoke={"demo": {"steps": 40}},
 )

@@ -14,13 +14,12 @@ over the seven candidates (:data:`~wtfg.tasks.handover.episodes.DEMO_FIELDS`).
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 
 from wtfg.tasks.handover.conditions import CONDITIONS
 from wtfg.tasks.handover.config import EnvConfig
 
-from wtfg.task import IN_DISTRIBUTION, Demonstrations, Sweep, Task
+from wtfg.task import IN_DISTRIBUTION, Demonstrations, Sweep, Task, lazy
 
 POLICIES = ("aicon", "expert", "ld", "rl")
 END_TO_END = ("mlp", "rnn", "mamba", "transformer")
@@ -42,33 +41,6 @@ DEMO_FIELDS = {
     "residual": "(N,) the NNLS residual of the unit command direction",
 }
 """What ``wtfg demos handover`` stores: one row per (episode, step, arm) where the expert moved the arm."""
-
-
-def _episodes(configs):
-    from wtfg.tasks.handover.episodes import HandoverEpisodes
-
-    return HandoverEpisodes(configs)
-
-
-def _condition(configs, condition, value):
-    env = configs["env"]
-    if condition == "obstacles":
-        env = dataclasses.replace(env, obstacles=int(value))
-    elif condition == "ood":
-        env = dataclasses.replace(env, condition=str(value))
-    return {**configs, "env": env}
-
-
-def _training():
-    from wtfg.tasks.handover.training import TRAINING
-
-    return TRAINING
-
-
-def _evidence(data, max_rows=None):
-    from wtfg.tasks.handover.evidence import handover_dataset
-
-    return handover_dataset(data, max_rows)
 
 
 def _replay_graph(metadata):
@@ -97,21 +69,21 @@ TASK = Task(
     "graph; writes summary.json, one MCAP log per episode and the path plots of the first three episodes "
     "(and snapshots with --render-offscreen).",
     configs={"env": EnvConfig},
-    episodes=_episodes,
+    episodes=lazy("wtfg.tasks.handover.episodes:HandoverEpisodes"),
     policies=POLICIES,
     learned=("ld", "rl"),
     metric="success",
-    sweeps=(Sweep("obstacles", (1, 2, 3, 4), "generalisation", training=(1, 1), label="number of box obstacles"),
+    sweeps=(Sweep("obstacles", (1, 2, 3, 4), "generalisation", training=(1, 1), label="number of box obstacles",
+                  option="env.obstacles"),
             Sweep("ood", tuple(c for c in CONDITIONS if c != IN_DISTRIBUTION), "ood",
-                  label="out-of-distribution condition")),
-    condition=_condition,
+                  label="out-of-distribution condition", option="env.condition")),
     quick={"seeds": 2, "episodes": 1, "values": 2},
     end_to_end=END_TO_END,
-    training=_training,
+    training=lazy("wtfg.tasks.handover.training:TRAINING"),
     demos=Demonstrations(policy="expert", fields=DEMO_FIELDS, episodes=10,
                          expert="the scripted expert on the true state, with NNLS soft labels over the seven "
                          "candidates"),
-    evidence=_evidence,
+    evidence=lazy("wtfg.tasks.handover.evidence:handover_dataset"),
     models=Path(__file__).parent / "models",
     replay_graph=_replay_graph,
     smoke={"env": {"horizon": 25}},

@@ -14,9 +14,10 @@ from dataclasses import dataclass, field
 from functools import lru_cache
 
 import numpy as np
+from wtfg.tasks.planar.episodes import PlanarEpisodes
 from wtfg.tasks.pressure_plate.config import GraphConfig, PolicyConfig, PressurePlateConfig
 
-from wtfg.task import Episodes
+from wtfg.task import lazy
 
 KNN_SEED = 10**6
 """The KNN baseline's expert episodes play seeds ``KNN_SEED + k`` (never an evaluation's or a run's)."""
@@ -38,45 +39,18 @@ class EpisodeTrace:
     choices: list[list] = field(default_factory=list)
 
 
-class PressurePlateEpisodes(Episodes):
-    """Pressure-plate episodes under ``configs`` (groups ``env``, ``graph``, ``policy``)."""
+class PressurePlateEpisodes(PlanarEpisodes):
+    """Pressure-plate episodes under ``configs`` (groups ``env``: :class:`PressurePlateConfig`, ``graph``,
+    ``policy``)."""
+
+    build_graph = lazy("wtfg.tasks.pressure_plate.graph:build_pressure_plate_graph")
+    driver_class = lazy("wtfg.tasks.pressure_plate.driver:PressurePlateDriver")
+    env_class = lazy("wtfg.tasks.pressure_plate.env:PressurePlateEnv")
 
     def __init__(self, configs):
         super().__init__(configs)
-        self.env: PressurePlateConfig = self.configs["env"]
-        self.graph_config: GraphConfig = self.configs["graph"]
-        self.policy_config: PolicyConfig = self.configs["policy"]
-        self.env.check()
         self.policy_config.check()
-        self.horizon = self.env.max_steps + 1
-        self.dt = self.env.dt
-        self._built = self._driver = self._knn = None
-
-    @property
-    def built(self):
-        """``(AiconGraph, PressurePlateNames)``, built once."""
-        if self._built is None:
-            from wtfg.tasks.pressure_plate.graph import build_pressure_plate_graph
-
-            g, names = build_pressure_plate_graph(self.env, self.graph_config)
-            self._built = g.build(), names
-        return self._built
-
-    @property
-    def names(self):
-        return self.built[1]
-
-    @property
-    def driver(self):
-        if self._driver is None:
-            from wtfg.tasks.pressure_plate.driver import PressurePlateDriver
-            from wtfg.tasks.pressure_plate.env import PressurePlateEnv
-
-            self._driver = PressurePlateDriver(PressurePlateEnv(self.env), self.names)
-        return self._driver
-
-    def graph(self, seed):
-        return self.built[0]
+        self._knn = None
 
     def knn_classifier(self):
         """The KNN baseline's classifier, fitted once (see the module docstring)."""
@@ -175,10 +149,6 @@ class PressurePlateEpisodes(Episodes):
     def direct_metrics(self, info):
         return {"stage_fraction": info["stage_fraction"], "success": float(info["success"]),
                 "stage": float(info["stage"]), "steps": float(info["steps"]), "return": info["return"]}
-
-    def close(self):
-        if self._driver is not None and hasattr(self._driver.env, "close"):
-            self._driver.env.close()
 
 
 @lru_cache(maxsize=8)

@@ -24,17 +24,17 @@ from ``robots`` per episode, the shared team reward for every robot, the E.3 ora
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 import torch
 from wtfg.tasks.planar.control import clip_norm
+from wtfg.tasks.planar.episodes import Worlds
 from wtfg.tasks.pressure_plate.config import GraphConfig, PolicyConfig, PressurePlateConfig
 from wtfg.tasks.pressure_plate.env import PressurePlateEnv
 from wtfg.tasks.pressure_plate.expert import PressurePlateExpert
 from wtfg.tasks.pressure_plate.policies import PressurePlatePolicy
 
 from wtfg.modulator import Decision, ModulatorInput, PathModulator, robot_ids
+from wtfg.task import lazy
 
 TEAM_FEATURES = ("left_room", "nearest_left", "nearest_right", "left_margin", "right_margin", "pressing",
                  "teammate_pressing", "teammates_left")
@@ -162,16 +162,8 @@ class PressurePlateModulatorEnv:
                  policy: PolicyConfig | None = None):
         self.robots, self.base = tuple(robots), env or PressurePlateConfig()
         self.graph_config, self.policy_config = graph or GraphConfig(), policy or PolicyConfig()
-        self._built: dict[int, tuple] = {}
-
-    def _world(self, n: int):
-        if n not in self._built:
-            from wtfg.tasks.pressure_plate.graph import build_pressure_plate_graph
-
-            config = dataclasses.replace(self.base, robots=n)
-            g, names = build_pressure_plate_graph(config, self.graph_config)
-            self._built[n] = (config, g.build(), names)
-        return self._built[n]
+        self._world = Worlds(lazy("wtfg.tasks.pressure_plate.graph:build_pressure_plate_graph"), self.base,
+                             self.graph_config, "robots")
 
     def reset(self, seed: int) -> ModulatorInput:
         from wtfg.tasks.pressure_plate.driver import PressurePlateDriver

@@ -10,12 +10,11 @@ robots (generalisation; the paper trained on 2-4) and static obstacles never see
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 
 from wtfg.tasks.pressure_plate.config import GraphConfig, PolicyConfig, PressurePlateConfig
 
-from wtfg.task import Demonstrations, Sweep, Task
+from wtfg.task import Demonstrations, Sweep, Task, lazy
 
 POLICIES = ("aicon", "expert", "knn", "rl", "ld")
 END_TO_END = ("mlp", "rnn", "mamba", "transformer")
@@ -35,39 +34,6 @@ DEMO_FIELDS = {
 KNN features (:data:`wtfg.tasks.pressure_plate.knn.FEATURES`) and appendix B's gradient features."""
 
 
-def _episodes(configs):
-    from wtfg.tasks.pressure_plate.episodes import PressurePlateEpisodes
-
-    return PressurePlateEpisodes(configs)
-
-
-def _condition(configs, condition, value):
-    env = configs["env"]
-    if condition == "robots":
-        env = dataclasses.replace(env, robots=int(value))
-    elif condition == "obstacles":
-        env = dataclasses.replace(env, obstacles=int(value))
-    return {**configs, "env": env}
-
-
-def _training():
-    from wtfg.tasks.pressure_plate.training import TRAINING
-
-    return TRAINING
-
-
-def _evidence(data, max_rows=None):
-    from wtfg.tasks.pressure_plate.evidence import pressure_plate_dataset
-
-    return pressure_plate_dataset(data, max_rows)
-
-
-def _replay_graph(metadata):
-    from wtfg.tasks.pressure_plate.episodes import graph_from_metadata
-
-    return graph_from_metadata(metadata)
-
-
 TASK = Task(
     name="pressure-plate",
     summary="pressure-plate puzzle: ground robots hold plates to open a door (paper task 3)",
@@ -78,20 +44,20 @@ TASK = Task(
     "summary.json (per-episode stage fraction, success, stage, length, return), one MCAP log per episode and "
     "episode.png (time-coloured trajectories, the stage machine and the door over time).",
     configs={"env": PressurePlateConfig, "graph": GraphConfig, "policy": PolicyConfig},
-    episodes=_episodes,
+    episodes=lazy("wtfg.tasks.pressure_plate.episodes:PressurePlateEpisodes"),
     policies=POLICIES,
     learned=("rl", "ld"),
     metric="stage_fraction",
-    sweeps=(Sweep("robots", (2, 3, 4, 5, 6), "generalisation", training=(2, 4), label="number of ground robots"),
-            Sweep("obstacles", (0, 2, 4), "ood", label="number of static obstacles")),
-    condition=_condition,
+    sweeps=(Sweep("robots", (2, 3, 4, 5, 6), "generalisation", training=(2, 4), label="number of ground robots",
+                  option="env.robots"),
+            Sweep("obstacles", (0, 2, 4), "ood", label="number of static obstacles", option="env.obstacles")),
     quick={"seeds": 2, "episodes": 1, "values": 2},
     end_to_end=END_TO_END,
-    training=_training,
+    training=lazy("wtfg.tasks.pressure_plate.training:TRAINING"),
     demos=Demonstrations(policy="expert", fields=DEMO_FIELDS, expert="appendix E.3 assignment rules", episodes=10,
                          seed=10**6),
-    evidence=_evidence,
+    evidence=lazy("wtfg.tasks.pressure_plate.evidence:pressure_plate_dataset"),
     models=Path(__file__).parent / "models",
-    replay_graph=_replay_graph,
+    replay_graph=lazy("wtfg.tasks.pressure_plate.episodes:graph_from_metadata"),
     smoke={"env": {"robots": 2, "max_steps": 30}, "policy": {"knn_episodes": 1}},
 )

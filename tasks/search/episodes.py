@@ -12,10 +12,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
-from wtfg.tasks.search.config import GraphConfig, PolicyConfig, SearchConfig
+from wtfg.tasks.planar.episodes import PlanarEpisodes
+from wtfg.tasks.search.config import GraphConfig, SearchConfig
 from wtfg.tasks.search.task import DEMO_FIELDS
 
-from wtfg.task import Episodes
+from wtfg.task import lazy
 
 
 @dataclass
@@ -32,44 +33,12 @@ class EpisodeTrace:
     choices: list[str | None] = field(default_factory=list)
 
 
-class SearchEpisodes(Episodes):
-    """Search episodes under ``configs`` (groups ``env``, ``graph``, ``policy``)."""
+class SearchEpisodes(PlanarEpisodes):
+    """Search episodes under ``configs`` (groups ``env``: :class:`SearchConfig`, ``graph``, ``policy``)."""
 
-    def __init__(self, configs):
-        super().__init__(configs)
-        self.env: SearchConfig = self.configs["env"]
-        self.graph_config: GraphConfig = self.configs["graph"]
-        self.policy_config: PolicyConfig = self.configs["policy"]
-        self.env.check()
-        self.horizon = self.env.max_steps + 1
-        self.dt = self.env.dt
-        self._built = self._driver = None
-
-    @property
-    def built(self):
-        """``(AiconGraph, SearchNames)``, built once."""
-        if self._built is None:
-            from wtfg.tasks.search.graph import build_search_graph
-
-            g, names = build_search_graph(self.env, self.graph_config)
-            self._built = g.build(), names
-        return self._built
-
-    @property
-    def names(self):
-        return self.built[1]
-
-    @property
-    def driver(self):
-        if self._driver is None:
-            from wtfg.tasks.search.driver import SearchDriver
-            from wtfg.tasks.search.env import SearchEnv
-
-            self._driver = SearchDriver(SearchEnv(self.env), self.names)
-        return self._driver
-
-    def graph(self, seed):
-        return self.built[0]
+    build_graph = lazy("wtfg.tasks.search.graph:build_search_graph")
+    driver_class = lazy("wtfg.tasks.search.driver:SearchDriver")
+    env_class = lazy("wtfg.tasks.search.env:SearchEnv")
 
     def policy(self, name, checkpoint=None):
         from wtfg.tasks.search.policies import make_policy
@@ -144,10 +113,6 @@ class SearchEpisodes(Episodes):
         return {"efficiency": info["efficiency"], "all_found": float(info["found"] == info["targets"]),
                 "found_fraction": info["found"] / info["targets"], "steps": float(info["steps"]),
                 "return": info["return"]}
-
-    def close(self):
-        if self._driver is not None and hasattr(self._driver.env, "close"):
-            self._driver.env.close()
 
 
 def graph_from_metadata(metadata):

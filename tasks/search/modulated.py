@@ -28,6 +28,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 from wtfg.tasks.planar.control import clip_norm
+from wtfg.tasks.planar.episodes import Worlds
 from wtfg.tasks.search.env import SearchConfig, SearchEnv
 from wtfg.tasks.search.graph import GraphConfig, build_search_graph
 from wtfg.tasks.search.policies import PolicyConfig, SearchPolicy, TspExpert
@@ -115,16 +116,7 @@ class SearchModulatorEnv:
                  policy: PolicyConfig | None = None):
         self.targets, self.base = tuple(targets), env or SearchConfig()
         self.graph_config, self.policy_config = graph or GraphConfig(), policy or PolicyConfig()
-        self._built: dict[int, tuple] = {}
-
-    def _world(self, m: int):
-        if m not in self._built:
-            import dataclasses
-
-            config = dataclasses.replace(self.base, targets=m)
-            g, names = build_search_graph(config, self.graph_config)
-            self._built[m] = (config, g.build(), names)
-        return self._built[m]
+        self._world = Worlds(build_search_graph, self.base, self.graph_config, "targets")
 
     def reset(self, seed: int) -> ModulatorInput:
         from wtfg.tasks.search.driver import SearchDriver

@@ -10,12 +10,11 @@ distribution). ``wtfg estimate search`` checks the estimators' consistency on re
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 
 from wtfg.tasks.search.config import GraphConfig, PolicyConfig, SearchConfig
 
-from wtfg.task import Demonstrations, Estimation, Sweep, Task
+from wtfg.task import Demonstrations, Estimation, Sweep, Task, lazy
 
 POLICIES = ("aicon", "max-grad", "tsp-planner", "tsp-optimum", "seen-oracle", "rl", "ld")
 END_TO_END = ("mlp", "rnn", "mamba", "transformer")
@@ -33,39 +32,6 @@ DEMO_FIELDS = {
     "sensor_noise": "the quadrotor's sensor noise std",
 }
 """What ``wtfg demos search`` records per step: the TSP expert's labels with the selector's features."""
-
-
-def _episodes(configs):
-    from wtfg.tasks.search.episodes import SearchEpisodes
-
-    return SearchEpisodes(configs)
-
-
-def _condition(configs, condition, value):
-    env = configs["env"]
-    if condition == "targets":
-        env = dataclasses.replace(env, targets=int(value))
-    elif condition == "obstacles":
-        env = dataclasses.replace(env, obstacles=int(value))
-    return {**configs, "env": env}
-
-
-def _training():
-    from wtfg.tasks.search.training import TRAINING
-
-    return TRAINING
-
-
-def _evidence(data, max_rows=None):
-    from wtfg.tasks.search.evidence import search_dataset
-
-    return search_dataset(data, max_rows)
-
-
-def _replay_graph(metadata):
-    from wtfg.tasks.search.episodes import graph_from_metadata
-
-    return graph_from_metadata(metadata)
 
 
 def _estimate_arguments(p) -> None:
@@ -111,19 +77,19 @@ TASK = Task(
     "privileged (tsp-optimum, seen-oracle) and the shipped task factors (rl, ld). Writes summary.json, one MCAP "
     "log per episode and episode.png (time-coloured trajectories over the drone's map).",
     configs={"env": SearchConfig, "graph": GraphConfig, "policy": PolicyConfig},
-    episodes=_episodes,
+    episodes=lazy("wtfg.tasks.search.episodes:SearchEpisodes"),
     policies=POLICIES,
     learned=("rl", "ld"),
     metric="efficiency",
-    sweeps=(Sweep("targets", (2, 4, 6, 8, 10), "generalisation", training=(2, 5), label="number of targets"),
-            Sweep("obstacles", (0, 2, 4, 6), "ood", label="number of static obstacles")),
-    condition=_condition,
+    sweeps=(Sweep("targets", (2, 4, 6, 8, 10), "generalisation", training=(2, 5), label="number of targets",
+                  option="env.targets"),
+            Sweep("obstacles", (0, 2, 4, 6), "ood", label="number of static obstacles", option="env.obstacles")),
     quick={"seeds": 2, "episodes": 1, "values": 2},
     end_to_end=END_TO_END,
-    training=_training,
+    training=lazy("wtfg.tasks.search.training:TRAINING"),
     demos=Demonstrations(policy="tsp-planner", fields=DEMO_FIELDS,
                          expert="brute-force TSP over the discovered targets", episodes=10),
-    evidence=_evidence,
+    evidence=lazy("wtfg.tasks.search.evidence:search_dataset"),
     estimate=Estimation(
         run=_estimate, add_arguments=_estimate_arguments, report=_estimate_report, out="runs/search_consistency",
         help="the search graph's position estimators on recorded `wtfg run search` runs: NEES, NIS",
@@ -132,6 +98,6 @@ TASK = Task(
         "their chi-square bounds. 'assumed' is the noise the graph assumes: matched (the scaled one) or a fixed "
         "scale (1: the graph keeps its nominal noise). Writes consistency.json, .csv and .png to --out."),
     models=Path(__file__).parent / "models",
-    replay_graph=_replay_graph,
+    replay_graph=lazy("wtfg.tasks.search.episodes:graph_from_metadata"),
     smoke={"env": {"targets": 2, "max_steps": 40}},
 )
