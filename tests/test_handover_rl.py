@@ -145,6 +145,24 @@ def test_maskable_ppo_learns_the_rewarded_choice_and_never_takes_a_masked_one():
     assert int(greedy_choices(model.policy, x, m)[0, 0]) == env.good
 
 
+def test_selector_ppo_fits_the_critic_at_its_own_learning_rate():
+    """SB3 gives every parameter one rate; SelectorPPO keeps the table's critic rate beside the actor's."""
+    from wtfg.tasks.handover.rl import SelectorNet, SelectorPPO
+
+    env = _ToyEnv()
+    model = SelectorPPO(SelectorNet, env, learning_rate=1e-4, n_steps=32, batch_size=32, n_epochs=1,
+                        policy_kwargs={"steepest_prior": 5.0, "critic_lr_scale": 3.0}, seed=0, device="cpu")
+    actor_group, critic_group = model.policy.optimizer.param_groups
+    actor = {id(p) for p in model.policy.actor_parameters()}
+    assert {id(p) for p in actor_group["params"]} == actor and model.policy.log_beta is not None
+    assert {id(p) for p in critic_group["params"]} == {id(p) for p in model.policy.parameters()} - actor
+    assert {id(p) for p in model.policy.value_net.parameters()} <= {id(p) for p in critic_group["params"]}
+    model.learn(64)  # SB3 resets the rates at each update
+    assert actor_group["lr"] == pytest.approx(1e-4) and critic_group["lr"] == pytest.approx(3e-4)
+    with pytest.raises(ValueError, match="critic_lr_scale"):
+        SelectorPPO(SelectorNet, env, policy_kwargs={"critic_lr_scale": 0.0}, device="cpu")
+
+
 HANDOVER_HORIZON = 12
 
 

@@ -15,7 +15,8 @@ evaluated choice on the valid candidates):
 * **the networks** (:class:`SelectorNet`, a ``MaskableActorCriticPolicy``): separate width-64 tanh
   MLPs (two layers) for the actor, whose logits give one categorical per arm (the joint action's
   log-probability is the sum of the two arms'), and for the critic (one value of the joint state);
-  one Adam at the table's actor learning rate.
+  one Adam whose critic group learns at the table's critic rate (:class:`SelectorPPO`: SB3 itself
+  sets one rate for every parameter).
 
 **Reward** (:func:`step_reward`, the paper lists its components but not their form; the form here
 is ours). A potential ``Φ(s)`` on the true state, rewarded as ``γ Φ(s') − Φ(s)``
@@ -61,6 +62,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import torch
+from sb3_contrib import MaskablePPO
 from sb3_contrib.common.maskable.policies import MaskableActorCriticPolicy
 from stable_baselines3.common.torch_layers import MlpExtractor
 from torch import nn
@@ -293,10 +295,12 @@ class SelectorNet(MaskableActorCriticPolicy):
     deviating from it pays. ``None``: the paper's plain selector.
     """
 
-    def __init__(self, *args, steepest_prior: float | None = STEEPEST_PRIOR, **kwargs):
+    def __init__(self, *args, steepest_prior: float | None = STEEPEST_PRIOR, critic_lr_scale: float = 1.0, **kwargs):
         if steepest_prior is not None and not steepest_prior > 0:
             raise ValueError(f"steepest_prior must be positive (None: no prior), got {steepest_prior}")
-        self.steepest_prior = steepest_prior
+        if not critic_lr_scale > 0:
+            raise ValueError(f"critic_lr_scale (critic / actor learning rate) must be positive, got {critic_lr_scale}")
+        self.steepest_prior, self.critic_lr_scale = steepest_prior, float(critic_lr_scale)
         kwargs.setdefault("net_arch", {"pi": [64, 64], "vf": [64, 64]})
         kwargs.setdefault("activation_fn", nn.Tanh)
         super().__init__(*args, **kwargs)
@@ -309,9 +313,16 @@ class SelectorNet(MaskableActorCriticPolicy):
         prior = self.steepest_prior
         self.log_beta = None if prior is None else nn.Parameter(torch.tensor(math.log(prior)))
         super()._build(lr_schedule)
+        actor = {id(p) for p in self.actor_parameters()}
+        groups = [{"params": self.actor_parameters(), "lr_scale": 1.0},
+                  {"params": [p for p in self.parameters() if id(p) not in actor], "lr_scale": self.critic_lr_scale}]
+        for g in groups:
+            g["lr"] = lr_schedule(1) * g["lr_scale"]
+        self.optimizer = self.optimizer_class(groups, **self.optimizer_kwargs)
 
     def _get_constructor_parameters(self) -> dict:
-        return {**super()._get_constructor_parameters(), "steepest_prior": self.steepest_prior}
+        return {**super()._get_constructor_parameters(), "steepest_prior": self.steepest_prior,
+                "critic_lr_scale": self.critic_lr_scale}
 
     def _get_action_dist_from_latent(self, latent_pi):
         h, real = latent_pi[..., :-len(NORMS)], latent_pi[..., -len(NORMS):]
@@ -326,6 +337,20 @@ class SelectorNet(MaskableActorCriticPolicy):
         """The actor's parameters (held during a critic warm-up)."""
         out = list(self.mlp_extractor.policy_net.parameters()) + list(self.action_net.parameters())
         return out + ([self.log_beta] if self.log_beta is not None else [])
+
+
+class SelectorPPO(MaskablePPO):
+    """sb3-contrib ``MaskablePPO`` whose optimiser groups keep their ``lr_scale`` (:class:`SelectorNet`'s critic).
+
+    SB3 sets one learning rate on every parameter group at each update; here each group gets that
+    rate times its scale, so the critic learns at the table's critic rate.
+    """
+
+    def _update_learning_rate(self, optimizers) -> None:
+        super()._update_learning_rate(optimizers)
+        for optimizer in optimizers if isinstance(optimizers, list) else [optimizers]:
+            for group in optimizer.param_groups:
+                group["lr"] *= group.get("lr_scale", 1.0)
 
 
 def joint_selector(steepest_prior: float | None = STEEPEST_PRIOR):
@@ -527,8 +552,6 @@ def train_rl(out, seed: int = 0, progress: bool = False, *, iterations: int | No
     recorded in ``out/distill.json``) instead of fresh weights. During the first
     ``config.critic_warmup`` iterations only the critic learns. Returns the training record.
     """
-    from sb3_contrib import MaskablePPO
-
     from wtfg import sb3
     from wtfg.checkpoint import save_checkpoint
 
@@ -543,16 +566,18 @@ def train_rl(out, seed: int = 0, progress: bool = False, *, iterations: int | No
     record = {}
     try:
         if state is not None:
-            model = sb3.load_model(MaskablePPO, state, env)
+            model = sb3.load_model(SelectorPPO, state, env)
             if init is not None:
                 record = json.loads((out / "distill.json").read_text())
         else:
             torch.manual_seed(seed)
-            model = MaskablePPO(SelectorNet, env, learning_rate=config.lr_policy, n_steps=fpb // n_envs,
+            model = SelectorPPO(SelectorNet, env, learning_rate=config.lr_policy, n_steps=fpb // n_envs,
                                 batch_size=min(int(config.minibatch), fpb), n_epochs=config.epochs,
                                 gamma=config.gamma, gae_lambda=config.lam, clip_range=config.clip,
                                 ent_coef=config.entropy_coef, vf_coef=config.critic_coef,
-                                max_grad_norm=config.max_grad_norm, policy_kwargs={"steepest_prior": steepest_prior},
+                                max_grad_norm=config.max_grad_norm,
+                                policy_kwargs={"steepest_prior": steepest_prior,
+                                               "critic_lr_scale": config.lr_critic / config.lr_policy},
                                 seed=seed, device="cpu", verbose=0)
             if init is not None:
                 if progress:
