@@ -35,8 +35,16 @@ def load_demos(data: str | Path, task: str, fields: tuple[str, ...]) -> tuple[Pa
     path = Path(data) / "demos.npz"
     if not path.is_file():
         raise FileNotFoundError(f"no {path}: record demonstrations first with `wtfg demos {task} --out {data}`")
-    with np.load(path) as z:
-        arrays = {k: z[k] for k in z.files}
+    import zipfile
+
+    try:
+        with np.load(path) as z:
+            arrays = {k: z[k] for k in z.files}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:  # empty, truncated or not an .npz
+        raise ValueError(f"{path} is not a readable demonstration file ({type(err).__name__}: {err or 'empty'}); "
+                         f"record it again with `wtfg demos {task} --out {data}`") from None
+    if not isinstance(arrays, dict) or not arrays:
+        raise ValueError(f"{path} holds no arrays; record it again with `wtfg demos {task} --out {data}`")
     missing = [k for k in fields if k not in arrays]
     if missing:
         raise ValueError(f"{path} lacks {missing}: not a `wtfg demos {task}` recording (or an older one); "

@@ -28,14 +28,14 @@ def test_demo_reaches_the_target_and_replay_reproduces_it(tmp_path, capsys):
     assert "identical within tolerance" in out and "120 steps" in out
 
 
-def test_replay_of_a_log_without_task_metadata_fails_clearly(tmp_path):
+def test_replay_of_a_log_without_task_metadata_fails_clearly(tmp_path, capsys):
     from wtfg.runlog import RunLogWriter
 
     path = tmp_path / "bare.mcap"
     with RunLogWriter(path) as w:
         w.write("/sensors/x", 0, {"value": [1.0]})
-    with pytest.raises(ValueError, match="does not say which task recorded it"):
-        main(["replay", str(path), "--quiet"])
+    assert main(["replay", str(path), "--quiet"]) == 2
+    assert "does not say which task recorded it" in capsys.readouterr().err
 
 
 def test_demo_log_is_readable_after_the_run_is_killed(tmp_path):
@@ -50,7 +50,7 @@ def test_demo_log_is_readable_after_the_run_is_killed(tmp_path):
         [sys.executable, "-m", "wtfg.cli", "demo", "--steps", "100000", "--out", str(tmp_path), "--quiet"],
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
     )
-    log = tmp_path / "demo.mcap"
+    log = tmp_path / "demo.mcap.part"  # the name of a log still being written
     deadline = time.time() + 60
     while time.time() < deadline and (not log.exists() or log.stat().st_size < 20_000):
         time.sleep(0.2)

@@ -187,7 +187,7 @@ def test_resume_continues_the_iteration_count_and_the_weights(tmp_path):
     assert not torch.equal(first["normalization"]["mean"], last["normalization"]["mean"])
     again = train_task(POINT, "transformer", out=out, iterations=3, frames_per_batch=40, envs=1)
     assert again["iterations"] == 3 and len(_rows(out / "curve.csv")) == 3  # done: nothing more to train
-    with pytest.raises(ValueError, match="resumes a run of"):
+    with pytest.raises(ValueError, match="holds another run .*envs 1 there, 2 here"):
         train_task(POINT, "transformer", out=out, iterations=4, frames_per_batch=40, envs=2)
 
 

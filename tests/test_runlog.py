@@ -134,14 +134,42 @@ def test_log_of_a_killed_run_keeps_every_ended_step(tmp_path: Path) -> None:
     proc = subprocess.run([sys.executable, "-c", KILLED_WRITER, str(path), str(steps), runlog.__file__],
                           capture_output=True, timeout=60)
     assert proc.returncode == -9, proc.stderr.decode()
+    assert not path.exists()  # an unfinished log never bears the finished name
+    partial = Path(str(path) + ".part")
     with pytest.warns(UserWarning, match="not closed"):
-        reader = RunLogReader(path)
+        reader = RunLogReader(partial)
     assert not reader.complete
     assert reader.metadata == {"run": "killed"}
     assert reader.topics() == ["/beliefs/pose", "/sensors/gps"]
     gps = [(step, m["value"]) for _, step, m in reader.messages(topics=["/sensors/gps"])]
     assert gps == [(k, [float(k)] * 2) for k in range(steps)]
     assert [s for _, s, _ in reader.messages(prefix="/beliefs/")] == list(range(steps))
+
+
+def test_the_stock_mcap_reader_opens_a_recovered_log_with_every_ended_step(tmp_path: Path) -> None:
+    from mcap.reader import make_reader
+
+    path, steps = tmp_path / "killed.mcap", 25
+    proc = subprocess.run([sys.executable, "-c", KILLED_WRITER, str(path), str(steps), runlog.__file__],
+                          capture_output=True, timeout=60)
+    assert proc.returncode == -9, proc.stderr.decode()
+    partial = str(path) + ".part"
+    from mcap.exceptions import McapError
+
+    with open(partial, "rb") as f, pytest.raises(McapError):  # what the issue found: the stock reader gives up
+        list(make_reader(f).iter_messages())
+    out, kept = runlog.recover(partial)
+    assert out == str(path) and kept == 2 * steps
+    with open(out, "rb") as f:
+        reader = make_reader(f)
+        got = [(c.topic, json.loads(m.data)["step"]) for _, c, m in reader.iter_messages(topics=["/sensors/gps"])]
+        assert reader.get_summary().statistics.message_count == 2 * steps
+    assert got == [("/sensors/gps", k) for k in range(steps)]
+    again = RunLogReader(out)  # finished: no warning, the same messages, metadata and schemas
+    assert again.complete and again.metadata == {"run": "killed"}
+    assert again.schema("/sensors/gps") == RunLogReader(out).schema("/sensors/gps")
+    with pytest.raises(ValueError, match="pass an output other than"):
+        runlog.recover(out, out)
 
 
 def test_truncated_log_yields_a_prefix_and_stops_cleanly(tmp_path: Path) -> None:

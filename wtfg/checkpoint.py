@@ -22,12 +22,15 @@ def save_checkpoint(path: str | os.PathLike, state: dict) -> Path:
 
 
 def load_checkpoint(path: str | os.PathLike) -> dict:
-    """Read a checkpoint written by :func:`save_checkpoint`, with a clear error for a bad file."""
+    """Read a checkpoint written by :func:`save_checkpoint` (``weights_only``: tensors and plain values), with a
+    clear error for a bad file."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no checkpoint at {path}")
-    try:
-        return torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as err:  # torch raises several kinds for a damaged file
-        raise ValueError(f"{path}: not a readable wtfg checkpoint ({type(err).__name__}: {err}); "
-                         "delete it to start over or pass another --checkpoint") from None
+    try:  # plain data only: loading a file someone hands you must not run code
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # torch raises several kinds for a damaged or non-data file
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise ValueError(f"{path}: not a readable wtfg checkpoint of plain data ({type(err).__name__}: {first}); "
+                         "pass a model.pt written by `wtfg train`, or delete a damaged checkpoint.pt to start the "
+                         "run over") from None

@@ -11,7 +11,6 @@ episode, the task's figures, and for demonstrations ``demos.npz`` (one row per s
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import time
 from collections.abc import Mapping
@@ -21,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from wtfg.outdir import write_json
 from wtfg.task import Episodes, Task, get_task
 
 
@@ -150,7 +150,11 @@ def run_episodes(task: Task | str, policy: str, configs: Mapping | None = None, 
             if plot:
                 outputs.update(eps.plot(played, out))
             summary["outputs"] = outputs
-            write_json(out / "summary.json", summary)
+            write_json(out / "summary.json", summary, default=_jsonable)
+            ours = set(logs)
+            for stale in out.glob("episode_*_seed_*.mcap*"):  # an earlier run's logs would pass for this one's
+                if str(stale) not in ours:
+                    stale.unlink()
     return summary
 
 
@@ -202,16 +206,8 @@ def record_demos(task: Task | str, configs: Mapping | None = None, out: Path | N
                     "rows": int(next(iter(lengths.values()), 0)), "episodes": episodes, "seed": seed,
                     task.metric: float(np.mean(successes)), **eps.demo_summary(arrays),
                     "options": _options(eps, {})}
-            write_json(out / "demos.json", meta)
+            write_json(out / "demos.json", meta, default=_jsonable)
     return arrays
-
-
-def write_json(path: Path, value) -> None:
-    """``value`` as indented JSON at ``path``, written atomically (temp file + rename)."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(value, indent=2, default=_jsonable))
-    tmp.replace(path)
 
 
 def _jsonable(v):

@@ -31,6 +31,7 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from wtfg.outdir import write_json
 from wtfg.task import IN_DISTRIBUTION, Sweep, Task, get_task
 
 __all__ = ["IN_DISTRIBUTION", "KEY", "EpisodeSpec", "Sweep", "evaluate", "plan", "read_rows", "run_spec",
@@ -189,7 +190,7 @@ def evaluate(task: Task | str, methods=None, *, seeds: int = 5, episodes: int = 
         raise ValueError(f"{log} holds episodes played on other environment seeds (recorded "
                          f"{meta.get('env_seeds', 'none: an older wtfg')}, now {seeding}); resuming would mix "
                          "them. Evaluate into a new --out, or delete that folder's episodes.csv")
-    meta_path.write_text(json.dumps({**meta, "task": task.name, "env_seeds": seeding}, indent=2, default=list))
+    write_json(meta_path, {**meta, "task": task.name, "env_seeds": seeding}, default=list)
     done = {tuple(r[k] for k in KEY): r for r in played}
     specs = plan(task, methods, seeds, episodes, sweeps=sweeps, values=values, sweep_methods=sweep_methods,
                  sweep_episodes=sweep_episodes, only_sweeps=only_sweeps, grid=grid)
@@ -205,22 +206,24 @@ def evaluate(task: Task | str, methods=None, *, seeds: int = 5, episodes: int = 
             bar.update()
     bar.close()
     wanted = {tuple(map(str, s.key())) for s in specs}
-    rows = sorted((r for r in read_rows(log) if tuple(r[k] for k in KEY) in wanted), key=_sort_key)
+    unique = {}  # one row per episode key (the first written), whatever the log holds
+    for r in read_rows(log):
+        unique.setdefault(tuple(r[k] for k in KEY), r)
+    rows = sorted((r for key, r in unique.items() if key in wanted), key=_sort_key)
     write_table(out / "results.csv", rows)
     summary = summarize(rows)
     write_table(out / "summary.csv", summary)
-    (out / "summary.json").write_text(json.dumps({"task": task.name, "metric": task.metric, "methods": methods,
-                                                  "seeds": seeds, "episodes": episodes, "rows": summary},
-                                                 indent=2))
+    write_json(out / "summary.json", {"task": task.name, "metric": task.metric, "methods": methods, "seeds": seeds,
+                                      "episodes": episodes, "rows": summary})
     timing = {"episodes_run": len(todo), "wall_s": round(time.perf_counter() - t0, 3), "backend": backend,
               "workers": workers, "seconds_per_episode": round((time.perf_counter() - t0) / len(todo), 3) if todo
               else None}
     if not todo and "last_run" in meta:  # nothing ran: keep the timing of the run that did the work
         timing = meta["last_run"]
-    meta_path.write_text(json.dumps(
-        {"task": task.name, "metric": task.metric, "env_seeds": seeding, "sweeps": [asdict(s) for s in task.sweeps],
-         "configs": None if configs is None else {g: asdict(c) for g, c in configs.items()},
-         "last_run": timing}, indent=2, default=list))
+    write_json(meta_path, {"task": task.name, "metric": task.metric, "env_seeds": seeding,
+                           "sweeps": [asdict(s) for s in task.sweeps],
+                           "configs": None if configs is None else {g: asdict(c) for g, c in configs.items()},
+                           "last_run": timing}, default=list)
     return rows
 
 

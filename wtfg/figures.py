@@ -23,6 +23,7 @@ from pathlib import Path
 from matplotlib.figure import Figure
 
 from wtfg.evaluation import IN_DISTRIBUTION
+from wtfg.outdir import prepare
 
 
 def _read(path: Path) -> list[dict]:
@@ -151,11 +152,11 @@ def draw_figures(root: str | Path, out: str | Path | None = None) -> dict:
     if not root.is_dir():
         raise FileNotFoundError(f"no folder {root}: give the --out folder of `wtfg eval` (or `wtfg train`)")
     out = Path(out) if out else root / "figures"
-    out.mkdir(parents=True, exist_ok=True)
     evaluations = find_evaluations(root)
     curves = sorted(p for p in root.rglob("curve.csv") if out not in p.parents)
     if not evaluations and not curves:
         raise ValueError(f"{root}: found neither evaluation tables (summary.csv + evaluation.json) nor curve.csv")
+    prepare(out)
     figures, page = [], ["# Results", ""]
     for meta, rows in evaluations:
         figures += panel_performance(meta, rows, out)

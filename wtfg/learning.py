@@ -36,6 +36,7 @@ import torch
 
 from wtfg.checkpoint import save_checkpoint
 from wtfg.end_to_end import DIRECT_ENVS, KINDS, WINDOW
+from wtfg.outdir import write_json
 from wtfg.ppo import PPO, PPOConfig
 from wtfg.supervised import ExpertBonus
 from wtfg.training import read_curve, train
@@ -91,8 +92,15 @@ def task_training(name) -> TaskTraining:
 
 def train_task(task: TaskTraining | str, method: str, *, seed: int = 0, out, iterations: int | None = None,
                frames_per_batch: int | None = None, progress: bool = False, init=None,
-               critic_warmup: int | None = None, policy_lr: float | None = None, envs: int | None = None) -> dict:
+               critic_warmup: int | None = None, policy_lr: float | None = None, envs: int | None = None,
+               overwrite: bool = False) -> dict:
     """Train ``method`` on ``task`` into ``out`` (resuming a run found there); returns the training record.
+
+    A run's identity (task, method, seed, PPO settings, ``init``, ``envs``: everything that shapes
+    the model or its data, but not the iteration budget) is kept in ``out/run.json``; a run found in
+    ``out`` is resumed only if it is the same run, and refused otherwise with what differs
+    (``overwrite``: delete it and start over). A larger ``iterations`` extends a run; a smaller one
+    than it already has is refused.
 
     ``init``: a task-factor ``model.pt`` of this task whose weights PPO starts from (``rl``, or
     ``ld`` trained by PPO with the bonus); a resumed run takes its weights from its checkpoint.
@@ -133,6 +141,9 @@ def train_task(task: TaskTraining | str, method: str, *, seed: int = 0, out, ite
         if not policy_lr > 0:
             raise ValueError(f"--policy-lr must be positive, got {policy_lr}")
         config = replace(config, lr_policy=policy_lr)
+    identity = {"task": task.name, "method": method, "seed": seed, "init": None if init is None else str(init),
+                "envs": envs, "ppo": asdict(config)}
+    claim_run(out, identity, overwrite)
     t0 = time.perf_counter()
     curve: list[dict] = []
     if method == "ld" and task.ld is not None:
@@ -180,8 +191,45 @@ def train_task(task: TaskTraining | str, method: str, *, seed: int = 0, out, ite
         record["init"] = str(init)
     if "iterations" in record:
         record["ppo"] = asdict(config)
-    (out / "training.json").write_text(json.dumps(record, indent=2))
+    write_json(out / "training.json", record)
     return record
+
+
+RUN_FILE = "run.json"
+"""A training folder's identity: what :func:`train_task` resumes only when it matches."""
+RUN_OUTPUTS = ("checkpoint.pt", "model.pt", "curve.csv", "curve.png", "training.json", "distill.json")
+"""What a training run writes into its folder (``--overwrite`` deletes them)."""
+
+
+def claim_run(out: Path, identity: dict, overwrite: bool = False) -> None:
+    """Make ``out`` the folder of the run ``identity``: resume it if it is, refuse another run with the fix."""
+    identity = json.loads(json.dumps(identity))  # as it reads back (tuples become lists)
+    path = out / RUN_FILE
+    found = [name for name in RUN_OUTPUTS if (out / name).exists()]
+    if overwrite:
+        for name in (*found, RUN_FILE):
+            (out / name).unlink(missing_ok=True)
+    elif path.exists():
+        theirs = json.loads(path.read_text())
+        differ = _differences(theirs, identity)
+        if differ:
+            raise ValueError(f"{out} holds another run ({'; '.join(differ)}): pass another --out, or --overwrite to "
+                             "delete it and start over")
+    elif found:
+        raise ValueError(f"{out} holds {', '.join(found)} of a run that recorded no {RUN_FILE} (an earlier wtfg), so "
+                         "it cannot be checked: pass another --out, or --overwrite to delete it and start over")
+    write_json(path, identity)
+
+
+def _differences(theirs: dict, ours: dict, prefix: str = "") -> list[str]:
+    out = []
+    for key in sorted(set(theirs) | set(ours)):
+        a, b = theirs.get(key), ours.get(key)
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += _differences(a, b, f"{prefix}{key}.")
+        elif a != b:
+            out.append(f"{prefix}{key} {a!r} there, {b!r} here")
+    return out
 
 
 def run_direct_episode(task: TaskTraining | str, method: str, seed: int, *, checkpoint=None, env=None) -> dict:

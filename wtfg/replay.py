@@ -47,7 +47,11 @@ def graph_of_log(metadata: dict[str, str]) -> Graph:
     task = get_task(name)
     if task.replay_graph is None:
         raise ValueError(f"task {name!r} cannot rebuild the graph of its logs (it declares no replay_graph)")
-    return task.replay_graph(metadata)
+    try:
+        return task.replay_graph(metadata)
+    except KeyError as err:
+        raise ValueError(f"this log's metadata lacks {err}: it was not written by `wtfg run {name}` (or by an older "
+                         "wtfg), so its graph cannot be rebuilt") from None
 
 
 def replay_log(path: str | Path, *, progress: bool = False) -> ReplayReport:

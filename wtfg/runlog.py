@@ -11,11 +11,15 @@ carrying its ``"step"``. Topics follow one convention:
 - ``/paths/{action}``: ``{"step", "paths": [{"goal", "trace", "gradient"}]}``.
 - ``/policy/{name}``: free-form.
 
-A log survives an interrupted run. Messages go into MCAP chunks (indexed,
-zstd-compressed when available) and :meth:`RunLogWriter.end_step` closes the chunk
-in progress and flushes the file, so after a crash or SIGKILL the file holds whole
-chunks up to the last ``end_step``. :class:`RunLogReader` reads such a file by
-streaming, validating chunk CRCs, and stops at the last complete record.
+A log survives an interrupted run. It is written as ``NAME.mcap.part`` and renamed to
+``NAME.mcap`` when closed, so a finished name is always a finished file. Messages go
+into MCAP chunks (indexed, zstd-compressed when available) and
+:meth:`RunLogWriter.end_step` closes the chunk in progress and flushes the file, so
+after a crash or SIGKILL the ``.part`` file holds whole chunks up to the last
+``end_step``. :class:`RunLogReader` reads such a file by streaming, validating chunk
+CRCs, and stops at the last complete record; :func:`recover` (``wtfg recover``)
+rewrites it as a finished MCAP file that any MCAP reader (the stock ``mcap`` one,
+Foxglove) opens.
 """
 
 from __future__ import annotations
@@ -111,7 +115,8 @@ class RunLogWriter:
     """Write a run log, one step at a time.
 
     Args:
-        path: The ``.mcap`` file to create (overwritten if present).
+        path: The ``.mcap`` file to create (replaced if present, when this log is closed);
+            until then the log is written to :attr:`partial`, ``path`` + ``".part"``.
         metadata: Run metadata (string keys and values), stored as the MCAP
             metadata record named ``"wtfg"``.
         dt: Seconds per step: a message at step ``k`` is logged at ``k * dt``.
@@ -135,9 +140,10 @@ class RunLogWriter:
         except ImportError:
             compression = CompressionType.NONE
         self.path = os.fspath(path)
+        self.partial = self.path + ".part"
         self.dt = float(dt)
         self._fsync = fsync
-        self._file = open(self.path, "wb")
+        self._file = open(self.partial, "wb")
         self._writer = Writer(self._file, compression=compression)
         self._writer.start(library="wtfg.runlog")
         self._writer.add_metadata(METADATA_NAME, metadata)
@@ -196,14 +202,17 @@ class RunLogWriter:
             os.fsync(self._file.fileno())
 
     def close(self) -> None:
-        """Finish the file (summary, indexes, footer). Idempotent."""
+        """Finish the file (summary, indexes, footer) and give it its name. Idempotent."""
         if self._closed:
             return
         self._closed = True
         try:
             self._writer.finish()
+            self._file.flush()
+            os.fsync(self._file.fileno())
         finally:
             self._file.close()
+        os.replace(self.partial, self.path)
 
     def __enter__(self) -> RunLogWriter:
         return self
@@ -259,6 +268,10 @@ class RunLogReader:
         self.path = os.fspath(path)
         self._summary = None
         self.complete = False
+        if os.path.isdir(self.path):
+            raise IsADirectoryError(f"{self.path} is a folder: give one of its .mcap run logs")
+        if not os.path.exists(self.path):
+            raise FileNotFoundError(f"no run log at {self.path}")
         with open(self.path, "rb") as f:
             head = f.read(len(MAGIC))
             if head != MAGIC:
@@ -351,8 +364,13 @@ class RunLogReader:
             from mcap.reader import SeekingReader
 
             with open(self.path, "rb") as f:
-                for _, channel, message in SeekingReader(f, validate_crcs=True).iter_messages(topics=sorted(wanted)):
-                    yield self._decode(channel, message)
+                try:
+                    for _, channel, message in SeekingReader(f, validate_crcs=True).iter_messages(
+                            topics=sorted(wanted)):
+                        yield self._decode(channel, message)
+                except _parse_errors() as err:
+                    raise ValueError(f"{self.path} is damaged ({type(err).__name__}: {err}); `wtfg recover "
+                                     f"{self.path} --out NEW.mcap` keeps every message before the damage") from None
             return
         yield from sorted(self._streamed_records(wanted), key=lambda r: r.log_time)
 
@@ -380,3 +398,47 @@ class RunLogReader:
         """``(topic, step, message)`` in log order; see :meth:`records`."""
         for record in self.records(topics, prefix):
             yield record.topic, record.step, record.message
+
+
+def recover(log: str | os.PathLike, out: str | os.PathLike | None = None) -> tuple[str, int]:
+    """Rewrite an interrupted run log as a finished MCAP file; returns ``(its path, messages kept)``.
+
+    Every complete record of ``log`` (up to its last ended step) is kept with its schema, channel,
+    log time and metadata. ``out`` defaults to ``log`` without its ``.part`` suffix (``NAME.recovered.mcap``
+    for a log that has none). A finished log is copied the same way.
+    """
+    from mcap.writer import CompressionType, Writer
+
+    src = os.fspath(log)
+    if not os.path.isfile(src):
+        raise FileNotFoundError(f"no run log at {src}")
+    if out is None:
+        out = src[: -len(".part")] if src.endswith(".part") else (src[: -len(".mcap")] if src.endswith(".mcap")
+                                                                   else src) + ".recovered.mcap"
+    out = os.fspath(out)
+    if os.path.abspath(out) == os.path.abspath(src):
+        raise ValueError(f"recover writes a new file; pass an output other than {src}")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # "not closed": that is why it is being recovered
+        reader = RunLogReader(src)
+        topics = reader.topics()
+        records = sorted(reader._streamed_records(set(topics)), key=lambda r: r.log_time)  # stops at any damage
+        schemas = {t: reader.schema(t) for t in topics}
+        metadata = reader.metadata
+    tmp = out + ".part"
+    with open(tmp, "wb") as f:
+        writer = Writer(f, compression=CompressionType.NONE)
+        writer.start(library="wtfg.runlog (recovered)")
+        writer.add_metadata(METADATA_NAME, metadata)
+        channels = {}
+        for t in topics:
+            name = "wtfg" + t.replace("/", ".") if t.startswith("/") else f"wtfg.{t}"
+            schema_id = writer.register_schema(name, _SCHEMA_ENCODING,
+                                               json.dumps(schemas[t], sort_keys=True).encode())
+            channels[t] = writer.register_channel(t, _MESSAGE_ENCODING, schema_id)
+        for r in records:
+            writer.add_message(channels[r.topic], r.log_time,
+                               json.dumps(r.message, allow_nan=False, separators=(",", ":")).encode(), r.log_time)
+        writer.finish()
+    os.replace(tmp, out)
+    return out, len(records)

@@ -160,10 +160,11 @@ def learn(model, frames_per_batch: int, iterations: int, out: Path, *, seed: int
     from tqdm import tqdm
 
     from wtfg.checkpoint import save_checkpoint
-    from wtfg.training import read_curve
+    from wtfg.training import check_budget, read_curve
 
     ckpt, curve_path = out / "checkpoint.pt", out / "curve.csv"
     start, episodes = (int(state["iteration"]), int(state["episodes"])) if state else (0, 0)
+    check_budget(start, iterations, out)
     curve = [r for r in read_curve(curve_path) if int(r["iteration"]) <= start] if state else []
     if state:
         model.set_random_seed(seed + SEED_STRIDE * start)

@@ -41,6 +41,7 @@ def train(ppo: PPO, env: ModulatorEnv, iterations: int, out: str | Path, *, seed
         ppo.load_state_dict(state["ppo"])
         generator.set_state(state["generator"])
         start, episodes, frames = state["iteration"], state["episodes"], state["frames"]
+        check_budget(start, iterations, out)
         curve = [r for r in read_curve(curve_path) if int(r["iteration"]) <= start]
     t0 = time.perf_counter() - (float(curve[-1]["wall_s"]) if curve else 0.0)
     for it in tqdm(range(start, iterations), desc="PPO", disable=not progress, initial=start, total=iterations):
@@ -62,6 +63,13 @@ def train(ppo: PPO, env: ModulatorEnv, iterations: int, out: str | Path, *, seed
             break
     _plot_curve(out / "curve.png", curve)
     return curve
+
+
+def check_budget(done: int, iterations: int, out: Path) -> None:
+    """Refuse to resume a run of ``done`` iterations with a smaller budget (it would be reported as the budget)."""
+    if done > iterations:
+        raise ValueError(f"the run in {out} already has {done} iterations, more than the {iterations} asked for: "
+                         f"ask for at least {done} (more extends it), or --overwrite to start over")
 
 
 def read_curve(path: Path) -> list[dict]:

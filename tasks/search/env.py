@@ -51,7 +51,7 @@ def sample_layout(config: SearchConfig, rng: np.random.Generator) -> Layout:
     arena = Arena()
     edge = max(c.target_radius, c.ground_radius) + 0.02
     pts = place_points(rng, c.targets + 1, arena.low + edge, arena.high - edge, max(c.separation, c.collect_distance
-                       + 0.03), what="targets (and the ground robot)")
+                       + 0.03), what=f"points (--targets {c.targets} and the ground robot)")
     ground, targets = pts[0], pts[1:]
     gap = 2 * c.ground_radius + 0.02
     clear = [(t, c.obstacle_radius + gap + c.target_radius) for t in targets]

@@ -34,13 +34,27 @@ DEMO_FIELDS = {
 """What ``wtfg demos search`` records per step: the TSP expert's labels with the selector's features."""
 
 
+def _assumed_scale(text: str) -> str:
+    """An ``--assumed`` value: ``matched`` or a positive noise scale (argparse reports anything else)."""
+    import argparse
+
+    if text != "matched":
+        try:
+            ok = float(text) > 0
+        except ValueError:
+            ok = False
+        if not ok:
+            raise argparse.ArgumentTypeError(f"{text!r} is neither 'matched' nor a positive noise scale (e.g. 1, 2)")
+    return text
+
+
 def _estimate_arguments(p) -> None:
     p.add_argument("--data", required=True, help="the --out folder of `wtfg run search` (its MCAP logs)")
     p.add_argument("--noise-scales", type=float, nargs="+", default=[1.0, 2.0, 4.0],
                    help="sensor noise scales (default: %(default)s)")
     p.add_argument("--dropouts", type=float, nargs="+", default=[0.0, 0.5, 0.8],
                    help="probabilities of dropping a reading (default: %(default)s)")
-    p.add_argument("--assumed", nargs="+", default=["matched", "1"],
+    p.add_argument("--assumed", nargs="+", default=["matched", "1"], type=_assumed_scale,
                    help="noise the graph assumes: matched or a scale (default: %(default)s)")
     p.add_argument("--by", choices=("estimator", "group"), default="group",
                    help="one row per estimator or per group of estimators (default: %(default)s)")

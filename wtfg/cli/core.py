@@ -1,8 +1,6 @@
-"""The core's own commands: ``wtfg replay``, ``wtfg figures``."""
+"""The core's own commands: ``wtfg replay``, ``wtfg recover``, ``wtfg figures``."""
 
 from __future__ import annotations
-
-import sys
 
 
 def _replay(args) -> int:
@@ -32,14 +30,30 @@ def add_replay(sub) -> None:
     replay.set_defaults(func=_replay)
 
 
+def _recover(args) -> int:
+    from wtfg.runlog import recover
+
+    out, kept = recover(args.log, args.out)
+    print(f"wtfg recover: {kept} messages of {args.log} rewritten as the finished MCAP file {out}")
+    return 0
+
+
+def add_recover(sub) -> None:
+    rec = sub.add_parser(
+        "recover", help="rewrite an interrupted run log (NAME.mcap.part) as a finished MCAP file",
+        description="A run that was killed leaves its log as NAME.mcap.part: whole steps up to the last one "
+        "flushed, but no index or footer, which wtfg reads and other MCAP readers refuse. This rewrites it, "
+        "every complete message kept, as NAME.mcap, which any MCAP reader (the mcap library, Foxglove) opens.",
+    )
+    rec.add_argument("log", help="the interrupted log (NAME.mcap.part), or any wtfg run log")
+    rec.add_argument("--out", default=None, help="the file to write (default: LOG without .part)")
+    rec.set_defaults(func=_recover, out_folder=lambda args: None)
+
+
 def _figures(args) -> int:
     from wtfg.figures import draw_figures
 
-    try:
-        made = draw_figures(args.dir, args.out)
-    except (FileNotFoundError, ValueError) as err:
-        print(f"wtfg figures: {err}", file=sys.stderr)
-        return 2
+    made = draw_figures(args.dir, args.out)
     print(f"wtfg figures: {len(made['figures'])} files; results page {made['page']}")
     return 0
 
@@ -52,4 +66,10 @@ def add_figures(sub) -> None:
     )
     fig.add_argument("dir", help="a folder written by `wtfg eval` (or a parent of several)")
     fig.add_argument("--out", default=None, help="where to write (default: DIR/figures)")
-    fig.set_defaults(func=_figures)
+    fig.set_defaults(func=_figures, out_folder=_figures_out)
+
+
+def _figures_out(args):
+    """``None``: ``wtfg figures`` claims no folder (it validates its input before it creates one, and what it
+    writes is drawn again from the tables by rerunning it)."""
+    return None

@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 from wtfg.cli.options import add_config_groups, configs_from_args
@@ -11,11 +10,6 @@ from wtfg.task import tasks_with
 
 RUN_OPTIONS = ("policy", "episodes", "seed", "checkpoint", "log", "plot", "out", "quiet")
 """The options every ``wtfg run TASK`` has; a config field of the same name keeps its default."""
-
-
-def _fail(command: str, err: Exception) -> int:
-    print(f"wtfg {command}: {err}", file=sys.stderr)
-    return 2
 
 
 def _print_metrics(summary: dict, metric: str) -> None:
@@ -32,13 +26,10 @@ def _run(args) -> int:
 
     torch.set_num_threads(1)  # small per-step tensors: extra threads only contend (DESIGN.md)
     task = get_task(args.task)
-    try:
-        configs = configs_from_args(task.configs, args, skip=RUN_OPTIONS)
-        s = run_episodes(task, args.policy, configs, Path(args.out), episodes=args.episodes, seed=args.seed,
-                         log=args.log, plot=args.plot, checkpoint=getattr(args, "checkpoint", None),
-                         progress=not args.quiet)
-    except ValueError as err:
-        return _fail(f"run {task.name}", err)
+    configs = configs_from_args(task.configs, args, skip=RUN_OPTIONS)
+    s = run_episodes(task, args.policy, configs, Path(args.out), episodes=args.episodes, seed=args.seed,
+                     log=args.log, plot=args.plot, checkpoint=getattr(args, "checkpoint", None),
+                     progress=not args.quiet)
     print(f"wtfg run {task.name}: policy {s['policy']}, {len(s['episodes'])} episodes from seed {args.seed} "
           "(mean ± std over episodes)")
     _print_metrics(s, task.metric)
@@ -89,12 +80,9 @@ def _demos(args) -> int:
 
     torch.set_num_threads(1)
     task = get_task(args.task)
-    try:
-        configs = configs_from_args(task.configs, args, skip=DEMOS_OPTIONS)
-        arrays = record_demos(task, configs, Path(args.out), episodes=args.episodes, seed=args.seed,
-                              progress=not args.quiet)
-    except ValueError as err:
-        return _fail(f"demos {task.name}", err)
+    configs = configs_from_args(task.configs, args, skip=DEMOS_OPTIONS)
+    arrays = record_demos(task, configs, Path(args.out), episodes=args.episodes, seed=args.seed,
+                          progress=not args.quiet)
     rows = len(next(iter(arrays.values()))) if arrays else 0
     print(f"wtfg demos {task.name}: {args.episodes} episodes of the {task.demos.policy} expert, {rows} rows")
     print(f"  demos: {Path(args.out) / 'demos.npz'}  (fields in demos.json)")
@@ -132,16 +120,13 @@ def _eval(args) -> int:
         seeds, episodes, values = task.quick["seeds"], task.quick["episodes"], task.quick["values"]
     methods = args.methods.split(",") if args.methods else None
     sweep_methods = args.sweep_methods.split(",") if args.sweep_methods else None
-    try:
-        if args.no_sweeps and (args.sweep or args.sweeps_only):
-            raise ValueError("--no-sweeps leaves out every sweep; drop it to run --sweep/--sweeps-only")
-        only = select_sweeps(task, args.sweep) if args.sweep else None
-        rows = evaluate(task, methods, seeds=seeds, episodes=episodes, out=Path(args.out), sweeps=not args.no_sweeps,
-                        values=values, sweep_methods=sweep_methods, sweep_episodes=args.sweep_episodes,
-                        backend=args.backend, workers=args.workers, progress=not args.quiet, only_sweeps=only,
-                        grid=not args.sweeps_only)
-    except (ValueError, RuntimeError) as err:
-        return _fail("eval", err)
+    if args.no_sweeps and (args.sweep or args.sweeps_only):
+        raise ValueError("--no-sweeps leaves out every sweep; drop it to run --sweep/--sweeps-only")
+    only = select_sweeps(task, args.sweep) if args.sweep else None
+    rows = evaluate(task, methods, seeds=seeds, episodes=episodes, out=Path(args.out), sweeps=not args.no_sweeps,
+                    values=values, sweep_methods=sweep_methods, sweep_episodes=args.sweep_episodes,
+                    backend=args.backend, workers=args.workers, progress=not args.quiet, only_sweeps=only,
+                    grid=not args.sweeps_only)
     summary = json.loads((Path(args.out) / "summary.json").read_text())
     m = summary["metric"]
     print(f"wtfg eval {task.name}: {len(rows)} episodes ({seeds} seeds × {episodes} episodes per method and "
@@ -190,13 +175,11 @@ def _train(args) -> int:
     from wtfg.learning import train_task
 
     torch.set_num_threads(args.threads)
-    out = Path(args.out or f"runs/train/{args.task}/{args.method}/seed{args.seed}")
-    try:
-        r = train_task(args.task, args.method, seed=args.seed, out=out, iterations=args.iterations,
-                       frames_per_batch=args.frames_per_batch, progress=not args.quiet, init=args.init,
-                       critic_warmup=args.critic_warmup, policy_lr=args.policy_lr, envs=args.envs)
-    except (ValueError, FileNotFoundError) as err:
-        return _fail("train", err)
+    out = _train_out(args)
+    r = train_task(args.task, args.method, seed=args.seed, out=out, iterations=args.iterations,
+                   frames_per_batch=args.frames_per_batch, progress=not args.quiet, init=args.init,
+                   critic_warmup=args.critic_warmup, policy_lr=args.policy_lr, envs=args.envs,
+                   overwrite=args.overwrite)
     head = f"wtfg train {r['task']} --method {r['method']} --seed {r['seed']}:"
     if "iterations" in r:
         print(f"{head} {r['iterations']} PPO iterations, {r['frames']} environment steps, {r['wall_s']:.1f} s")
@@ -208,6 +191,10 @@ def _train(args) -> int:
         print(f"{head} {r['wall_s']:.1f} s; {extra}")
         print(f"  {out}/model.pt (policy), training.json")
     return 0
+
+
+def _train_out(args) -> Path:
+    return Path(args.out or f"runs/train/{args.task}/{args.method}/seed{args.seed}")
 
 
 def add_train(sub) -> None:
@@ -241,7 +228,10 @@ def add_train(sub) -> None:
                     help="vector envs (each its own process) of an end-to-end baseline (default: 4) or of the "
                     "handover's rl (default: 2); fixed defaults, so a seed gives the same run on any machine")
     tr.add_argument("--quiet", action="store_true", help="no progress bar")
-    tr.set_defaults(func=_train)
+    tr.add_argument("--overwrite", action="store_true",
+                    help="start over in --out, deleting the run found there (default: resume it if it is the "
+                    "same run, refuse if not)")
+    tr.set_defaults(func=_train, out_folder=_train_out)
 
 
 def _evidence(args) -> int:
@@ -253,11 +243,8 @@ def _evidence(args) -> int:
     torch.set_num_threads(1)
     task = get_task(args.task)
     sizes = [int(s) for s in args.sizes.split(",")] if args.sizes else None
-    try:
-        dataset = task.evidence(args.data, args.max_rows)
-        r = task_evidence(dataset, args.out, sizes=sizes)
-    except (FileNotFoundError, ValueError) as err:
-        return _fail("evidence", err)
+    dataset = task.evidence(args.data, args.max_rows)
+    r = task_evidence(dataset, args.out, sizes=sizes)
     print(f"wtfg evidence {task.name}: {r['rows']} decisions from {args.data}")
     for rep in r["table"].reports:
         print(f"  {rep.name:<18} log evidence {rep.log_evidence:10.2f}   fit {rep.log_likelihood:10.2f}   d = {rep.d}")
@@ -285,10 +272,7 @@ def _estimate(args) -> int:
     from wtfg.task import get_task
 
     task = get_task(args.task)
-    try:
-        summary = task.estimate.run(args, Path(args.out), not args.quiet)
-    except (FileNotFoundError, ValueError) as err:
-        return _fail(f"estimate {task.name}", err)
+    summary = task.estimate.run(args, Path(args.out), not args.quiet)
     for line in task.estimate.report(summary, args):
         print(line)
     return 0
