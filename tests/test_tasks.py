@@ -169,8 +169,9 @@ def test_lazy_hooks_import_their_module_only_when_used():
 
 
 def test_a_bad_lazy_reference_or_training_hook_is_refused_clearly():
-    from wtfg.task import lazy
     from wtfg.tasks.demo.task import EvalDemoConfig
+
+    from wtfg.task import lazy
 
     with pytest.raises(ValueError, match="'module:attribute'"):
         lazy("wtfg.tasks.demo.training")
@@ -181,8 +182,9 @@ def test_a_bad_lazy_reference_or_training_hook_is_refused_clearly():
 
 
 def test_a_sweep_option_sets_its_config_field_with_the_fields_type():
-    from wtfg.task import Sweep
     from wtfg.tasks.demo.task import EvalDemoConfig
+
+    from wtfg.task import Sweep
 
     task = Task(name="t", summary="s", configs={"demo": EvalDemoConfig},
                 sweeps=(Sweep("period", (1, 2), option="demo.sighting_every"),
