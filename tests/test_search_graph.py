@@ -204,3 +204,13 @@ def test_same_seed_same_episode_through_the_graph(search_episode):
     assert a.map_entropy == b.map_entropy and a.metrics == b.metrics
     c = search_episode("aicon", 12, dataclasses.replace(env))
     assert not np.array_equal(a.ground, c.ground)
+
+
+def test_the_process_noise_options_reach_their_estimators():
+    from wtfg.tasks.search.config import GraphConfig
+
+    cfg = GraphConfig(drone_process_std=0.003, ground_process_std=0.004, relative_process_std=0.02)
+    g, names = build_search_graph(SearchConfig(targets=2), cfg)
+    assert g[names.drone].process_noise == pytest.approx(0.003**2)
+    assert g[names.ground].process_noise == pytest.approx(0.004**2)
+    assert all(g[r].process_noise == pytest.approx(0.02**2) for r in names.relatives)

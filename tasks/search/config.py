@@ -74,6 +74,9 @@ class GraphConfig:
     goal_eps: float = option(0.05, "smoothing of the fixed-distance cost [m]")
     seen_std: float = option(0.1, "a target's goal turns available once its drone-side std is below this [m]")
     lidar_std: float = option(0.05, "std of a LiDAR fix of a target (12 rays: 30 degree bins) [m]")
+    drone_process_std: float = option(0.01, "std of the quadrotor's position process noise per step [m]")
+    ground_process_std: float = option(0.01, "std of the ground robot's position process noise per step [m]")
+    relative_process_std: float = option(0.01, "std of a ground-frame target's process noise per step [m]")
     clearance: float = option(0.25, "keep-clear distance from an obstacle's centre [m]")
 
 

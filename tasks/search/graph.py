@@ -57,13 +57,16 @@ def build_search_graph(env: SearchConfig | None = None, config: GraphConfig | No
     g = Graph()
     targets = [f"target_{i}" for i in range(env.targets)]
     builders.add_localisation(g, "drone", action=DRONE_ACTION, sensor="drone_position", dt=env.dt,
-                              speed=env.drone_speed, sensor_std=env.sensor_noise, start_std=1.0)
+                              speed=env.drone_speed, sensor_std=env.sensor_noise, start_std=1.0,
+                              process_std=config.drone_process_std)
     mapping = builders.add_occupancy_mapping(g, position="drone", action=DRONE_ACTION, dt=env.dt, low=-1.0, high=1.0,
                                    size=env.grid, reach=env.drone_radius, goal=MAP_GOAL)
     builders.add_cross_robot_targets(g, targets, observer="drone", sighting_std=env.sensor_noise)
     builders.add_localisation(g, "ground", action=GROUND_ACTION, sensor="ground_position", dt=env.dt,
-                              speed=env.ground_speed, sensor_std=env.ground_noise, start_std=1.0)
-    rel = builders.add_abs2rel_framing(g, targets, robot="ground", action=GROUND_ACTION, dt=env.dt, prefix="rel")
+                              speed=env.ground_speed, sensor_std=env.ground_noise, start_std=1.0,
+                              process_std=config.ground_process_std)
+    rel = builders.add_abs2rel_framing(g, targets, robot="ground", action=GROUND_ACTION, dt=env.dt, prefix="rel",
+                                       process_std=config.relative_process_std)
     builders.add_lidar_fixes(g, rel, std=config.lidar_std, prefix="lidar")
     M = env.targets
     g.add(
