@@ -101,7 +101,7 @@ def _demo_command(args) -> int:
 
 
 def _add_demo_command(sub) -> None:
-    from wtfg.cli.options import add_config_arguments
+    from wtfg.cli.options import add_config_arguments, add_output_arguments
 
     demo = sub.add_parser(
         "demo", help="run a small self-contained AICON graph (point robot reaches a target)",
@@ -110,8 +110,7 @@ def _add_demo_command(sub) -> None:
         "(The same world is the task `demo` of `wtfg run/eval/train`.)",
     )
     add_config_arguments(demo, DemoConfig)
-    demo.add_argument("--out", default="runs/demo", help="output folder (default: %(default)s)")
-    demo.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_output_arguments(demo, "runs/demo")
     demo.set_defaults(func=_demo_command)
 
 

@@ -12,6 +12,15 @@ def flag(name: str) -> str:
     return "--" + name.replace("_", "-")
 
 
+def add_output_arguments(parser: argparse.ArgumentParser, default: str | None, *, quiet: bool = True,
+                         help: str | None = None) -> None:
+    """The output options of a command that writes a folder: ``--out`` (``default``) and, with a progress
+    bar, ``--quiet``."""
+    parser.add_argument("--out", default=default, help=help or "output folder (default: %(default)s)")
+    if quiet:
+        parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
 def add_config_arguments(parser: argparse.ArgumentParser, config_cls, choices: dict | None = None,
                          skip: Iterable[str] = ()) -> list[str]:
     """One ``--option`` per field of a config dataclass, with its default and help; returns the fields added.

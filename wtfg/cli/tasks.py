@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from wtfg.cli.options import add_config_groups, configs_from_args
+from wtfg.cli.options import add_config_groups, add_output_arguments, configs_from_args
 from wtfg.task import tasks_with
 
 RUN_OPTIONS = ("policy", "episodes", "seed", "checkpoint", "log", "plot", "out", "quiet")
@@ -64,8 +64,7 @@ def add_run(sub) -> None:
         p.add_argument("--plot", action="store_true", default=True, help="draw the task's figures (default)")
         p.add_argument("--no-plot", dest="plot", action="store_false", help="draw no figures")
         add_config_groups(p, task.configs, skip=RUN_OPTIONS)
-        p.add_argument("--out", default=f"runs/{name}", help="output folder (default: %(default)s)")
-        p.add_argument("--quiet", action="store_true", help="no progress bar")
+        add_output_arguments(p, f"runs/{name}")
         p.set_defaults(func=_run)
 
 
@@ -103,8 +102,7 @@ def add_demos(sub) -> None:
         p.add_argument("--seed", type=int, default=task.demos.seed,
                        help="seed of the first episode (default: %(default)s)")
         add_config_groups(p, task.configs, skip=DEMOS_OPTIONS)
-        p.add_argument("--out", default=f"runs/{name}_demos", help="output folder (default: %(default)s)")
-        p.add_argument("--quiet", action="store_true", help="no progress bar")
+        add_output_arguments(p, f"runs/{name}_demos")
         p.set_defaults(func=_demos)
 
 
@@ -164,8 +162,7 @@ def add_eval(sub) -> None:
     ev.add_argument("--backend", choices=("process", "serial", "ray"), default="process",
                     help="process pool (default), serial, or a Ray cluster (pip install -e '.[cluster]')")
     ev.add_argument("--workers", type=int, default=None, help="parallel episodes (default: all cores)")
-    ev.add_argument("--out", default="runs/eval", help="output folder (default: %(default)s)")
-    ev.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_output_arguments(ev, "runs/eval")
     ev.set_defaults(func=_eval)
 
 
@@ -262,7 +259,7 @@ def add_evidence(sub) -> None:
     )
     evd.add_argument("task", choices=list(tasks_with("evidence")), help="the task whose recordings --data holds")
     evd.add_argument("--data", required=True, help="the folder a task's `wtfg demos` command wrote")
-    evd.add_argument("--out", default="runs/evidence", help="output folder (default: %(default)s)")
+    add_output_arguments(evd, "runs/evidence", quiet=False)
     evd.add_argument("--sizes", default="", help="comma-separated dataset sizes for the curve (default: 10,30,100,...)")
     evd.add_argument("--max-rows", type=int, default=None, help="use only the first this many decisions")
     evd.set_defaults(func=_evidence)
@@ -288,7 +285,5 @@ def add_estimate(sub) -> None:
     for name, task in tasks_with("estimate").items():
         p = per_task.add_parser(name, help=task.estimate.help, description=task.estimate.description)
         task.estimate.add_arguments(p)
-        p.add_argument("--out", default=task.estimate.out or f"runs/{name}_estimate",
-                       help="output folder (default: %(default)s)")
-        p.add_argument("--quiet", action="store_true", help="no progress bar")
+        add_output_arguments(p, task.estimate.out or f"runs/{name}_estimate")
         p.set_defaults(func=_estimate)
