@@ -232,3 +232,13 @@ def test_an_evaluation_killed_and_rerun_gives_the_uninterrupted_table(tmp_path):
                     for r in csv.DictReader(f)]
 
     assert table(killed) == table(tmp_path / "whole")
+
+
+def test_a_shorter_rerun_leaves_no_stale_logs_of_the_longer_one(tmp_path):
+    base = ["run", "demo", "--steps", "30", "--out", str(tmp_path), "--quiet", "--no-plot"]
+    assert main([*base, "--episodes", "3"]) == 0
+    assert len(list(tmp_path.glob("episode_*.mcap"))) == 3
+    assert main([*base, "--episodes", "1", "--seed", "5"]) == 0
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert sorted(str(p) for p in tmp_path.glob("episode_*.mcap*")) == summary["outputs"]["logs"]
+    assert [Path(p).name for p in summary["outputs"]["logs"]] == ["episode_000_seed_5.mcap"]
