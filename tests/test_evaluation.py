@@ -219,3 +219,23 @@ def test_training_curves_get_one_panel_per_task(tmp_path):
     assert names == ["alpha_c_training.png", "beta_c_training.png"]
     page = (tmp_path / "figures" / "results.md").read_text()
     assert "alpha_c_training.png" in page and "beta_c_training.png" in page
+
+
+def test_ray_on_an_existing_multi_node_cluster_gives_the_process_pools_table(tmp_path, monkeypatch):
+    """`--ray-address` connects to a running cluster (no resource arguments, which Ray refuses there)."""
+    ray = pytest.importorskip("ray")
+    from ray.cluster_utils import Cluster
+
+    demo = get_task("demo")
+    kw = dict(seeds=2, episodes=1, values=1, workers=2)
+    pool = evaluate(demo, ("aicon",), out=tmp_path / "p", backend="process", **kw)
+    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1})
+    cluster.add_node(num_cpus=1)
+    try:
+        monkeypatch.setenv("RAY_ADDRESS", cluster.address)  # as `ray start --head` users set it
+        rows = evaluate(demo, ("aicon",), out=tmp_path / "r", backend="ray", **kw)  # num_cpus here: Ray refuses
+        assert len(cluster.list_all_nodes()) == 2
+    finally:
+        ray.shutdown()
+        cluster.shutdown()
+    assert rows == pool

@@ -222,7 +222,8 @@ def test_training_writes_a_loadable_selector_is_seeded_and_resumes(tmp_path):
     assert resumed["iterations"] == 2 and resumed["frames"] == 32
     twice = [train_rl(tmp_path / f"b{i}", 0, iterations=2, **kw) for i in range(2)]
     ra, rb = (read_curve(tmp_path / f"b{i}" / "curve.csv") for i in range(2))
-    for key in ("frames", "episodes", "mean_return", "policy_loss", "success_rate", "giver_grasped_rate"):
+    for key in ("frames", "episodes", "mean_return", "policy_loss", "approx_kl", "clip_fraction", "success_rate",
+                "giver_grasped_rate"):
         assert [r[key] for r in ra] == [r[key] for r in rb], key  # same seed, same run
     assert twice[0]["final_mean_return"] == twice[1]["final_mean_return"]
     a, b = load_selector(tmp_path / "b0" / "model.pt"), load_selector(tmp_path / "b1" / "model.pt")

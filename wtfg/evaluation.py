@@ -166,13 +166,24 @@ def _run_one(task: Task | str, spec: EpisodeSpec, configs=None) -> dict:
     return {**asdict(spec), "value": spec.key()[-1], **metrics}
 
 
+def _run_shared(shared: tuple, spec: EpisodeSpec) -> dict:
+    """:func:`_run_one` with the task and configs passed once (Ray hands the object-store value in)."""
+    task, configs = shared
+    return _run_one(task, spec, configs)
+
+
 def evaluate(task: Task | str, methods=None, *, seeds: int = 5, episodes: int = 100, out,
              sweeps: bool = True, values: int | None = None, sweep_methods=None, sweep_episodes: int | None = None,
              backend: str = "process", workers: int | None = None, progress: bool = False,
-             only_sweeps: dict | None = None, grid: bool = True, configs=None) -> list[dict]:
+             only_sweeps: dict | None = None, grid: bool = True, configs=None,
+             ray_address: str | None = None) -> list[dict]:
     """Run (or resume) the protocol into ``out``; returns the sorted table rows (see :func:`plan` for the grid).
 
     ``configs``: the task's configuration the episodes play (default: its defaults); the sweeps vary it.
+    ``backend="ray"``: the episodes run as Ray tasks on the cluster at ``ray_address`` (default: the
+    ``RAY_ADDRESS`` environment variable; ``"auto"``: the cluster `ray start --head` started on this
+    machine), whose nodes must have wtfg installed; without an address, a local Ray instance of
+    ``workers`` CPUs is started for the run.
     """
     from tqdm import tqdm
 
@@ -201,7 +212,7 @@ def evaluate(task: Task | str, methods=None, *, seeds: int = 5, episodes: int = 
     bar = tqdm(total=len(specs), initial=len(specs) - len(todo), desc=f"eval {task.name}", disable=not progress)
     t0 = time.perf_counter()
     with _Appender(log) as append:
-        for row in _execute(task, todo, backend, workers, configs):
+        for row in _execute(task, todo, backend, workers, configs, ray_address):
             append(row)
             bar.update()
     bar.close()
@@ -227,7 +238,7 @@ def evaluate(task: Task | str, methods=None, *, seeds: int = 5, episodes: int = 
     return rows
 
 
-def _execute(task: Task, todo: list[EpisodeSpec], backend: str, workers: int, configs=None):
+def _execute(task: Task, todo: list[EpisodeSpec], backend: str, workers: int, configs=None, ray_address=None):
     from wtfg.task import tasks
 
     if tasks().get(task.name) is task:
@@ -249,11 +260,15 @@ def _execute(task: Task, todo: list[EpisodeSpec], backend: str, workers: int, co
             import ray
         except ImportError:
             raise RuntimeError("backend 'ray' needs Ray: pip install -e '.[cluster]'") from None
+        address = ray_address or os.environ.get("RAY_ADDRESS") or None
         started = not ray.is_initialized()
-        if started:
+        if started and address:  # an existing cluster: it has its own resources (Ray refuses num_cpus here)
+            ray.init(address=address, log_to_driver=False)
+        elif started:
             ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
-        remote = ray.remote(_run_one)
-        pending = [remote.remote(task, s, configs) for s in todo]
+        remote = ray.remote(_run_shared)
+        shared = ray.put((task, configs))  # once in the object store, not pickled into every call
+        pending = [remote.remote(shared, s) for s in todo]
         try:
             while pending:
                 ready, pending = ray.wait(pending, num_returns=1)

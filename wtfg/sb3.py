@@ -184,6 +184,8 @@ def learn(model, frames_per_batch: int, iterations: int, out: Path, *, seed: int
                "policy_loss": float(logged.get("train/policy_gradient_loss", float("nan"))),
                "critic_loss": float(logged.get("train/value_loss", float("nan"))),
                "entropy": -float(logged.get("train/entropy_loss", float("nan"))),
+               "approx_kl": float(logged.get("train/approx_kl", float("nan"))),
+               "clip_fraction": float(logged.get("train/clip_fraction", float("nan"))),
                "wall_s": time.perf_counter() - t0, **episode_rates(recorder.finals)}
         curve.append(row)
         write_curve(curve_path, curve)

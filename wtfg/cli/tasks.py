@@ -124,7 +124,7 @@ def _eval(args) -> int:
     rows = evaluate(task, methods, seeds=seeds, episodes=episodes, out=Path(args.out), sweeps=not args.no_sweeps,
                     values=values, sweep_methods=sweep_methods, sweep_episodes=args.sweep_episodes,
                     backend=args.backend, workers=args.workers, progress=not args.quiet, only_sweeps=only,
-                    grid=not args.sweeps_only)
+                    grid=not args.sweeps_only, ray_address=args.ray_address)
     summary = json.loads((Path(args.out) / "summary.json").read_text())
     m = summary["metric"]
     print(f"wtfg eval {task.name}: {len(rows)} episodes ({seeds} seeds × {episodes} episodes per method and "
@@ -162,6 +162,9 @@ def add_eval(sub) -> None:
     ev.add_argument("--backend", choices=("process", "serial", "ray"), default="process",
                     help="process pool (default), serial, or a Ray cluster (pip install -e '.[cluster]')")
     ev.add_argument("--workers", type=int, default=None, help="parallel episodes (default: all cores)")
+    ev.add_argument("--ray-address", default=None, metavar="ADDRESS",
+                    help="with --backend ray: the running cluster to use (e.g. auto after `ray start --head`, or "
+                    "HOST:6379; default: $RAY_ADDRESS, else a local Ray instance of --workers CPUs)")
     add_output_arguments(ev, "runs/eval")
     ev.set_defaults(func=_eval)
 
