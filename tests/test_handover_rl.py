@@ -206,6 +206,35 @@ def test_selector_env_is_a_gymnasium_env_whose_rewards_come_from_the_frames(shor
             env.step([bad[0], STAY])
 
 
+def test_selector_env_plays_the_evaluations_episode(short_env):
+    """The MDP PPO trains on is the episode the evaluation plays: same choices, same frames, same end."""
+    from wtfg.tasks.handover.episodes import HandoverEpisodes
+    from wtfg.tasks.handover.rl import JointSelectorPolicy, SelectorEnv, greedy_choices, load_selector
+
+    from wtfg.episodes import play
+
+    net = load_selector()
+    eps = HandoverEpisodes({"env": short_env.config}, env=short_env)
+    policy = JointSelectorPolicy(net)
+    ep = play(eps, policy, 101)
+    played = [f.ground_truth for f in ep.rollout.frames]
+    env = SelectorEnv(episodes=eps)
+    obs, _ = env.reset(seed=101)
+    stepped, done, choices = [env._truth], False, []
+    while not done:
+        a = greedy_choices(net, torch.as_tensor(obs)[None], torch.as_tensor(env.action_masks())[None])[0]
+        choices.append(a.tolist())
+        obs, _, terminated, truncated, info = env.step(a.numpy())
+        stepped.append(env._truth)
+        done = terminated or truncated
+    assert info["success"] == bool(ep.metrics["success"]) and info["steps"] == len(played) - 1
+    assert len(choices) == len(policy.records)
+    assert len(stepped) == len(played)
+    for a, b in zip(stepped, played):  # the whole true state, both arms' end-effectors included
+        assert a.keys() == b.keys() and all(np.array_equal(np.asarray(a[k]), np.asarray(b[k])) for k in a)
+    assert not np.allclose(stepped[0]["ee_pos"], stepped[-1]["ee_pos"])  # the arms moved
+
+
 def test_training_writes_a_loadable_selector_is_seeded_and_resumes(tmp_path):
     pytest.importorskip("robosuite")
     from wtfg.tasks.handover.env import EnvConfig
