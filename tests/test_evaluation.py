@@ -239,3 +239,12 @@ def test_ray_on_an_existing_multi_node_cluster_gives_the_process_pools_table(tmp
         ray.shutdown()
         cluster.shutdown()
     assert rows == pool
+
+
+def test_evaluate_returns_python_values_not_the_tables_strings(tmp_path):
+    rows = evaluate(get_task("demo"), ("aicon",), seeds=1, episodes=1, values=1, out=tmp_path, backend="serial")
+    sweep = [r for r in rows if r["condition"] != "in_distribution"]
+    assert sweep and all(isinstance(r["value"], (int, float)) for r in sweep)
+    for r in rows:
+        assert isinstance(r["seed"], int) and isinstance(r["episode"], int)
+        assert isinstance(r["efficiency"], float) and 0.0 <= r["efficiency"] <= 1.0

@@ -177,7 +177,8 @@ def evaluate(task: Task | str, methods=None, *, seeds: int = 5, episodes: int = 
              backend: str = "process", workers: int | None = None, progress: bool = False,
              only_sweeps: dict | None = None, grid: bool = True, configs=None,
              ray_address: str | None = None) -> list[dict]:
-    """Run (or resume) the protocol into ``out``; returns the sorted table rows (see :func:`plan` for the grid).
+    """Run (or resume) the protocol into ``out``; returns the sorted table rows as Python values
+    (:func:`typed_row`; see :func:`plan` for the grid).
 
     ``configs``: the task's configuration the episodes play (default: its defaults); the sweeps vary it.
     ``backend="ray"``: the episodes run as Ray tasks on the cluster at ``ray_address`` (default: the
@@ -235,7 +236,24 @@ def evaluate(task: Task | str, methods=None, *, seeds: int = 5, episodes: int = 
                            "sweeps": [asdict(s) for s in task.sweeps],
                            "configs": None if configs is None else {g: asdict(c) for g, c in configs.items()},
                            "last_run": timing}, default=list)
-    return rows
+    return [typed_row(r) for r in rows]
+
+
+def typed_row(row: dict) -> dict:
+    """An episode row as Python values: ``seed`` and ``episode`` ints, metrics floats, the rest as written
+    (``value`` a number where it reads as one; ``""`` in distribution)."""
+    out = {}
+    for k, v in row.items():
+        if k in ("seed", "episode"):
+            out[k] = int(v)
+        elif k in ("task", "method", "condition") or v == "":
+            out[k] = v
+        else:
+            try:
+                out[k] = int(v) if k == "value" and v.lstrip("-").isdigit() else float(v)
+            except ValueError:
+                out[k] = v
+    return out
 
 
 def _execute(task: Task, todo: list[EpisodeSpec], backend: str, workers: int, configs=None, ray_address=None):
