@@ -13,8 +13,8 @@
   general law of eq. ``policy``: ``κ = softmax(z_κ)`` over the paths and ``Ξ = Exp(sym z_Ξ)``,
   with Gaussian exploration on ``(z_κ, z_Ξ)`` when it is trained by reinforcement.
 * The handover's LD selector of appendix B.2: :class:`ArmSelector` (per-arm MLP of width 32,
-  masked softmax, shared by both arms). Its RL selector is a Stable-Baselines3 policy
-  (:class:`wtfg.tasks.handover.rl.SelectorNet`, trained by ``MaskablePPO``).
+  masked softmax, shared by both arms). Its RL selector is a Stable-Baselines3 policy defined in
+  the handover's task package (``SelectorNet``, trained by ``MaskablePPO``).
 
 Batched inputs are :class:`ModulatorInput`; every mask is ``True`` where a slot is real/valid.
 """

@@ -1,8 +1,8 @@
 """Training with Stable-Baselines3: seeded vector envs and one resumable iteration loop.
 
 Two trainers sit on this module: the end-to-end baselines (:func:`wtfg.end_to_end.train_direct`,
-``PPO``/``RecurrentPPO``) and the handover's joint selector (:func:`wtfg.tasks.handover.rl.train_rl`,
-sb3-contrib ``MaskablePPO``). Both get from here:
+``PPO``/``RecurrentPPO``) and a task's own SB3 trainer (the handover's joint selector, on sb3-contrib
+``MaskablePPO``, in its task package). Both get from here:
 
 * **seeding** (:func:`vector_env`): ``n_envs`` copies of a ``gymnasium.Env`` factory, each playing
   its own seed sequence: env ``i``'s episode ``k`` resets with seed ``SEED_STRIDE·seed + n_envs·k + i``
