@@ -76,6 +76,9 @@ CASES = {
         lambda t: ((t / "f").write_text("x"), ["run", "demo", "--episodes", "1", "--out", str(t / "f" / "sub"),
                                                "--quiet"])[1],
         2, ["cannot create the output folder", "pass an --out you can write to"]),
+    "figures on a folder without tables": (
+        lambda t: ((t / "empty").mkdir(), ["figures", str(t / "empty")])[1],
+        2, ["found neither evaluation tables"]),
     "replay a missing log": (lambda t: ["replay", str(t / "nope.mcap"), "--quiet"], 2, ["no run log at"]),
     "replay a folder": (lambda t: ["replay", str(t), "--quiet"], 2, ["is a folder"]),
     "replay an empty file": (
@@ -242,3 +245,10 @@ def test_a_shorter_rerun_leaves_no_stale_logs_of_the_longer_one(tmp_path):
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert sorted(str(p) for p in tmp_path.glob("episode_*.mcap*")) == summary["outputs"]["logs"]
     assert [Path(p).name for p in summary["outputs"]["logs"]] == ["episode_000_seed_5.mcap"]
+
+
+def test_figures_create_nothing_before_they_find_their_tables(tmp_path, capsys):
+    (tmp_path / "empty").mkdir()
+    assert main(["figures", str(tmp_path / "empty")]) == 2
+    assert not (tmp_path / "empty" / "figures").exists()
+    assert main(["figures", str(tmp_path / "missing")]) == 2 and not (tmp_path / "missing").exists()
