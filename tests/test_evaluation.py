@@ -248,3 +248,50 @@ def test_evaluate_returns_python_values_not_the_tables_strings(tmp_path):
     for r in rows:
         assert isinstance(r["seed"], int) and isinstance(r["episode"], int)
         assert isinstance(r["efficiency"], float) and 0.0 <= r["efficiency"] <= 1.0
+
+
+def test_figures_give_each_method_one_colour_a_meaningful_order_and_rates_inside_zero_one():
+    from wtfg.figures import METHOD_ORDER, _interval, method_colour, ordered
+
+    assert ordered(["mlp", "tsp-optimum", "aicon", "rl", "mine", "ld"]) == ["rl", "ld", "aicon", "tsp-optimum",
+                                                                             "mlp", "mine"]
+    colours = [method_colour(m) for m in METHOD_ORDER]
+    assert len(set(colours)) == len(colours) and method_colour("rl") == colours[0]
+    lo, hi = _interval([0.0, 0.95, 0.5], [0.2, 0.2, 0.2], bounded=True)
+    assert lo == [0.0, 0.2, 0.2] and hi == pytest.approx([0.2, 0.05, 0.2])  # never below 0 or above 1
+    assert _interval([5.0], [2.0], bounded=False) == [[2.0], [2.0]]
+
+
+def test_the_performance_panel_shows_zero_bars_the_n_and_the_metrics_definition(tmp_path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib.figure import Figure
+
+    import wtfg.figures as figures
+
+    drawn = {}
+
+    def keep(fig: Figure, out, name):
+        drawn[name] = fig
+        return []
+
+    rows = [{"method": m, "condition": "in_distribution", "value": "", "seeds": "5", "episodes": "100",
+             "success_mean": v, "success_ci95": "0.1"} for m, v in (("mlp", "0.0"), ("rl", "0.6"), ("aicon", "0.3"))]
+    meta = {"task": "t", "metric": "success", "metric_help": "share handed over"}
+    orig, figures._save = figures._save, keep
+    try:
+        figures.panel_performance(meta, rows, tmp_path)
+    finally:
+        figures._save = orig
+    ax = drawn["t_b_performance"].axes[0]
+    assert [t.get_text() for t in ax.get_xticklabels()] == ["rl", "aicon", "mlp"]
+    zero = ax.patches[2]
+    assert zero.get_height() == 0.0 and zero.get_linewidth() > 0  # drawn as an edge at 0
+    texts = [t.get_text() for t in ax.texts]
+    assert "0.00" in texts and any("n = 100 episodes over 5 seeds" in t for t in texts)
+    assert "share handed over" in ax.get_ylabel()
+    from matplotlib.collections import LineCollection
+
+    bars = [c for c in ax.collections if isinstance(c, LineCollection)][0].get_segments()
+    assert min(y for seg in bars for _, y in seg) >= 0.0  # no interval below 0 (the zero bar's is cut)

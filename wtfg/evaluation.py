@@ -232,7 +232,8 @@ def evaluate(task: Task | str, methods=None, *, seeds: int = 5, episodes: int = 
               else None}
     if not todo and "last_run" in meta:  # nothing ran: keep the timing of the run that did the work
         timing = meta["last_run"]
-    write_json(meta_path, {"task": task.name, "metric": task.metric, "env_seeds": seeding,
+    write_json(meta_path, {"task": task.name, "metric": task.metric, "metric_help": task.metric_help,
+                           "env_seeds": seeding,
                            "sweeps": [asdict(s) for s in task.sweeps],
                            "configs": None if configs is None else {g: asdict(c) for g, c in configs.items()},
                            "last_run": timing}, default=list)

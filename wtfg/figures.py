@@ -49,6 +49,39 @@ def _save(fig: Figure, out: Path, name: str) -> list[Path]:
     return paths
 
 
+METHOD_ORDER = ("rl", "ld", "aicon", "max-grad", "tsp-planner", "expert", "knn", "tsp-optimum", "seen-oracle",
+                "mlp", "rnn", "mamba", "transformer")
+"""How panels order methods: the task factors (ours), analytical, experts and privileged, end-to-end."""
+_PALETTE = ("#1f77b4", "#17becf", "#2ca02c", "#bcbd22", "#8c564b", "#9467bd", "#e377c2", "#7f7f7f", "#c7c7c7",
+            "#ff7f0e", "#d62728", "#ffbb78", "#ff9896")
+
+
+def ordered(methods) -> list[str]:
+    """``methods`` in :data:`METHOD_ORDER` (unknown ones after, as given), each once."""
+    methods = list(dict.fromkeys(methods))
+    rank = {m: i for i, m in enumerate(METHOD_ORDER)}
+    return sorted(methods, key=lambda m: (rank.get(m, len(rank)), methods.index(m)))
+
+
+def method_colour(method: str) -> str:
+    """One colour per method, the same on every panel and task."""
+    if method in METHOD_ORDER:
+        return _PALETTE[METHOD_ORDER.index(method)]
+    return f"C{sum(map(ord, method)) % 10}"
+
+
+def _interval(means, cis, bounded: bool):
+    """``yerr`` for matplotlib: symmetric ``cis``, cut to ``[0, 1]`` where the metric is a rate or fraction."""
+    lo = [c if not bounded else min(c, max(m, 0.0)) for m, c in zip(means, cis)]
+    hi = [c if not bounded else min(c, max(1.0 - m, 0.0)) for m, c in zip(means, cis)]
+    return [lo, hi]
+
+
+def _bounded(rows: list[dict], metric: str) -> bool:
+    means = [_f(r[f"{metric}_mean"]) for r in rows]
+    return bool(means) and all(0.0 <= v <= 1.0 for v in means if v == v)
+
+
 def _f(x) -> float:
     try:
         return float(x)
@@ -58,15 +91,39 @@ def _f(x) -> float:
 
 def panel_performance(meta: dict, rows: list[dict], out: Path) -> list[Path]:
     m = meta["metric"]
-    ind = [r for r in rows if r["condition"] == IN_DISTRIBUTION]
-    fig = Figure(figsize=(1.2 + 0.8 * len(ind), 3.2))
+    by = {r["method"]: r for r in rows if r["condition"] == IN_DISTRIBUTION}
+    ind = [by[k] for k in ordered(by)]
+    fig = Figure(figsize=(1.6 + 0.8 * len(ind), 3.4))
     ax = fig.add_subplot()
-    x = range(len(ind))
-    ax.bar(x, [_f(r[f"{m}_mean"]) for r in ind], yerr=[_f(r[f"{m}_ci95"]) for r in ind], capsize=3,
-           color="tab:blue")
-    ax.set_xticks(list(x), [r["method"] for r in ind], rotation=30, ha="right")
-    ax.set(ylabel=m, title=f"{meta['task']}: performance (95 % CI over seeds)")
+    x = list(range(len(ind)))
+    means = [_f(r[f"{m}_mean"]) for r in ind]
+    colours = [method_colour(r["method"]) for r in ind]
+    ax.bar(x, means, yerr=_interval(means, [_f(r[f"{m}_ci95"]) for r in ind], _bounded(ind, m)), capsize=3,
+           color=colours, edgecolor=colours, linewidth=1.5)  # the edge keeps a zero bar visible
+    for xi, v in zip(x, means):
+        ax.annotate(f"{v:.2f}", (xi, max(v, 0.0)), ha="center", va="bottom", fontsize=7, xytext=(0, 2),
+                    textcoords="offset points")
+    ax.axhline(0.0, color="0.3", linewidth=0.8)
+    ax.set_xticks(x, [r["method"] for r in ind], rotation=30, ha="right")
+    ax.set(ylabel=_metric_label(meta), title=f"{meta['task']}: performance (95 % CI over seeds)")
+    ax.text(0.99, 0.98, _n(ind), transform=ax.transAxes, ha="right", va="top", fontsize=7)
     return _save(fig, out, f"{meta['task']}_b_performance")
+
+
+def _metric_label(meta: dict) -> str:
+    """The metric's name, with its definition when the evaluation recorded one."""
+    m = meta["metric"]
+    return f"{m}\n({meta['metric_help']})" if meta.get("metric_help") else m
+
+
+def _n(rows: list[dict]) -> str:
+    """"n = S seeds × E episodes" of a panel's rows (the range where they differ)."""
+    seeds = sorted({int(_f(r["seeds"])) for r in rows if "seeds" in r})
+    eps = sorted({int(_f(r["episodes"])) for r in rows if "episodes" in r})
+    if not seeds:
+        return ""
+    span = lambda v: str(v[0]) if len(v) == 1 else f"{v[0]}–{v[-1]}"  # noqa: E731
+    return f"n = {span(eps)} episodes over {span(seeds)} seeds per bar"
 
 
 def panel_sweep(meta: dict, rows: list[dict], sweep: dict, out: Path) -> list[Path]:
@@ -75,18 +132,21 @@ def panel_sweep(meta: dict, rows: list[dict], sweep: dict, out: Path) -> list[Pa
     panel = "d" if sweep.get("kind", "generalisation") == "generalisation" else "e"
     if any(_f(r["value"]) != _f(r["value"]) for r in sel):  # named conditions: grouped bars
         return _panel_categorical(meta, sel, sweep, out, panel)
-    fig = Figure(figsize=(4.6, 3.2))
+    fig = Figure(figsize=(4.6, 3.4))
     ax = fig.add_subplot()
-    for method in dict.fromkeys(r["method"] for r in sel):
+    bounded = _bounded(sel, m)
+    for method in ordered(r["method"] for r in sel):
         pts = sorted((_f(r["value"]), _f(r[f"{m}_mean"]), _f(r[f"{m}_ci95"])) for r in sel if r["method"] == method)
         xs, ys, es = zip(*pts)
-        ax.errorbar(xs, ys, yerr=es, marker="o", capsize=3, label=method)
+        ax.errorbar(xs, ys, yerr=_interval(ys, es, bounded), marker="o", capsize=3, label=method,
+                    color=method_colour(method))
     if sweep.get("training"):
         lo, hi = sweep["training"]
         pad = 0.1 if lo == hi else 0.0
         ax.axvspan(float(lo) - pad, float(hi) + pad, color="0.85", zorder=0, label="training range")
-    ax.set(xlabel=sweep.get("label") or cond, ylabel=m,
+    ax.set(xlabel=sweep.get("label") or cond, ylabel=_metric_label(meta),
            title=f"{meta['task']}: {'generalisation' if panel == 'd' else 'out of distribution'}")
+    ax.text(0.99, 0.02, _n(sel), transform=ax.transAxes, ha="right", va="bottom", fontsize=7)
     ax.legend(fontsize=7)
     return _save(fig, out, f"{meta['task']}_{panel}_{cond}")
 
@@ -94,18 +154,23 @@ def panel_sweep(meta: dict, rows: list[dict], sweep: dict, out: Path) -> list[Pa
 def _panel_categorical(meta: dict, sel: list[dict], sweep: dict, out: Path, panel: str) -> list[Path]:
     m, cond = meta["metric"], sweep["condition"]
     values = list(dict.fromkeys(r["value"] for r in sel))
-    methods = list(dict.fromkeys(r["method"] for r in sel))
+    methods = ordered(r["method"] for r in sel)
+    bounded = _bounded(sel, m)
     fig = Figure(figsize=(max(4.6, 1.5 + 0.9 * len(values)), 3.4))
     ax = fig.add_subplot()
     width = 0.8 / max(len(methods), 1)
     for k, method in enumerate(methods):
         by = {r["value"]: r for r in sel if r["method"] == method}
         xs = [i + k * width for i, v in enumerate(values) if v in by]
-        ax.bar(xs, [_f(by[v][f"{m}_mean"]) for v in values if v in by],
-               yerr=[_f(by[v][f"{m}_ci95"]) for v in values if v in by], width=width, capsize=2, label=method)
+        means = [_f(by[v][f"{m}_mean"]) for v in values if v in by]
+        colour = method_colour(method)
+        ax.bar(xs, means, yerr=_interval(means, [_f(by[v][f"{m}_ci95"]) for v in values if v in by], bounded),
+               width=width, capsize=2, label=method, color=colour, edgecolor=colour, linewidth=1.5)
     ax.set_xticks([i + 0.4 - width / 2 for i in range(len(values))], values, rotation=30, ha="right")
-    ax.set(ylabel=m)
+    ax.axhline(0.0, color="0.3", linewidth=0.8)
+    ax.set(ylabel=_metric_label(meta))
     ax.set_title(f"{meta['task']}: {sweep.get('label') or cond}", fontsize=9)
+    ax.text(0.99, 0.98, _n(sel), transform=ax.transAxes, ha="right", va="top", fontsize=7)
     ax.legend(fontsize=7)
     return _save(fig, out, f"{meta['task']}_{panel}_{cond}")
 
@@ -124,6 +189,8 @@ def panel_training(curves: list[Path], root: Path, out: Path) -> list[Path]:
     for c in curves:
         rec = _training_record(c)
         label = f"{rec['method']} (seed {rec.get('seed', 0)})" if "method" in rec else str(c.parent.relative_to(root))
+        if rec.get("init"):  # a fine-tuning run: its first point is the model it started from, not scratch
+            label += f", from {Path(rec['init']).stem}"
         by_task.setdefault(rec.get("task", "training"), []).append((label, _read(c)))
     paths = []
     for task, runs in by_task.items():

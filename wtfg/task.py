@@ -144,6 +144,7 @@ class Task:
         policies: the policy names :meth:`Episodes.policy` builds (the first is the default).
         learned: the policies among ``policies`` that load a trained model (``--checkpoint``).
         metric: the main metric among :meth:`Episodes.metrics`' keys.
+        metric_help: what the main metric measures, in a few words (on the figures' axes).
         sweeps: the evaluation's generalisation and out-of-distribution conditions.
         condition: ``(configs, condition, value) → configs`` for a sweep's value; needed only by
             sweeps that declare no :attr:`Sweep.option`.
@@ -174,6 +175,7 @@ class Task:
     policies: tuple[str, ...] = ()
     learned: tuple[str, ...] = ()
     metric: str = ""
+    metric_help: str = ""
     sweeps: tuple[Sweep, ...] = ()
     condition: Callable | None = None
     quick: Mapping[str, int] = field(default_factory=lambda: {"seeds": 2, "episodes": 2, "values": 2})

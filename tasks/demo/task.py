@@ -132,6 +132,7 @@ TASK = Task(
     episodes=DemoEpisodes,
     policies=tuple(GAINS),
     metric="efficiency",
+    metric_help="share of the step budget left at the target, 0 if missed",
     sweeps=(Sweep("sighting_every", (1, 2, 4, 8, 16), "generalisation", training=(4, 4),
                   label="range-bearing sensor period [steps]", option="demo.sighting_every"),
             Sweep("range_std", (0.02, 0.1, 0.3), "ood", label="range noise [m]", option="demo.range_std")),

@@ -73,6 +73,7 @@ TASK = Task(
     policies=POLICIES,
     learned=("ld", "rl"),
     metric="success",
+    metric_help="share of episodes whose object was handed over",
     sweeps=(Sweep("obstacles", (1, 2, 3, 4), "generalisation", training=(1, 1), label="number of box obstacles",
                   option="env.obstacles"),
             Sweep("ood", tuple(c for c in CONDITIONS if c != IN_DISTRIBUTION), "ood",

@@ -48,6 +48,7 @@ TASK = Task(
     policies=POLICIES,
     learned=("rl", "ld"),
     metric="stage_fraction",
+    metric_help="stages completed of 3, 1 for a success",
     sweeps=(Sweep("robots", (2, 3, 4, 5, 6), "generalisation", training=(2, 4), label="number of ground robots",
                   option="env.robots"),
             Sweep("obstacles", (0, 2, 4), "ood", label="number of static obstacles", option="env.obstacles")),

@@ -95,6 +95,7 @@ TASK = Task(
     policies=POLICIES,
     learned=("rl", "ld"),
     metric="efficiency",
+    metric_help="share of the step budget left when the last target is collected, 0 if one is left",
     sweeps=(Sweep("targets", (2, 4, 6, 8, 10), "generalisation", training=(2, 5), label="number of targets",
                   option="env.targets"),
             Sweep("obstacles", (0, 2, 4, 6), "ood", label="number of static obstacles", option="env.obstacles")),
