@@ -289,7 +289,7 @@ def test_the_performance_panel_shows_zero_bars_the_n_and_the_metrics_definition(
     zero = ax.patches[2]
     assert zero.get_height() == 0.0 and zero.get_linewidth() > 0  # drawn as an edge at 0
     texts = [t.get_text() for t in ax.texts]
-    assert "0.00" in texts and any("n = 100 episodes over 5 seeds" in t for t in texts)
+    assert "0.00" in texts and ax.get_xlabel() == "n = 100 episodes over 5 seeds per bar"
     assert "share handed over" in ax.get_ylabel()
     from matplotlib.collections import LineCollection
 

@@ -93,7 +93,7 @@ def panel_performance(meta: dict, rows: list[dict], out: Path) -> list[Path]:
     m = meta["metric"]
     by = {r["method"]: r for r in rows if r["condition"] == IN_DISTRIBUTION}
     ind = [by[k] for k in ordered(by)]
-    fig = Figure(figsize=(1.6 + 0.8 * len(ind), 3.4))
+    fig = Figure(figsize=(max(3.8, 1.6 + 0.8 * len(ind)), 3.6))
     ax = fig.add_subplot()
     x = list(range(len(ind)))
     means = [_f(r[f"{m}_mean"]) for r in ind]
@@ -105,8 +105,11 @@ def panel_performance(meta: dict, rows: list[dict], out: Path) -> list[Path]:
                     textcoords="offset points")
     ax.axhline(0.0, color="0.3", linewidth=0.8)
     ax.set_xticks(x, [r["method"] for r in ind], rotation=30, ha="right")
-    ax.set(ylabel=_metric_label(meta), title=f"{meta['task']}: performance (95 % CI over seeds)")
-    ax.text(0.99, 0.98, _n(ind), transform=ax.transAxes, ha="right", va="top", fontsize=7)
+    ax.set_ylabel(_metric_label(meta))
+    ax.set_title(f"{meta['task']}: performance (95 % CI over seeds)", fontsize=9)
+    ax.set_xlabel(_n(ind), fontsize=7)
+    if _bounded(ind, m):
+        ax.set_ylim(min(0.0, ax.get_ylim()[0]), 1.1)  # room for the labels above a bar at 1
     return _save(fig, out, f"{meta['task']}_b_performance")
 
 
@@ -123,7 +126,7 @@ def _n(rows: list[dict]) -> str:
     if not seeds:
         return ""
     span = lambda v: str(v[0]) if len(v) == 1 else f"{v[0]}–{v[-1]}"  # noqa: E731
-    return f"n = {span(eps)} episodes over {span(seeds)} seeds per bar"
+    return f"n = {span(eps)} episodes over {span(seeds)} seed{'s' if seeds[-1] != 1 else ''} per bar"
 
 
 def panel_sweep(meta: dict, rows: list[dict], sweep: dict, out: Path) -> list[Path]:
@@ -146,7 +149,8 @@ def panel_sweep(meta: dict, rows: list[dict], sweep: dict, out: Path) -> list[Pa
         ax.axvspan(float(lo) - pad, float(hi) + pad, color="0.85", zorder=0, label="training range")
     ax.set(xlabel=sweep.get("label") or cond, ylabel=_metric_label(meta),
            title=f"{meta['task']}: {'generalisation' if panel == 'd' else 'out of distribution'}")
-    ax.text(0.99, 0.02, _n(sel), transform=ax.transAxes, ha="right", va="bottom", fontsize=7)
+    ax.text(0.99, 0.02, _n(sel).replace(" per bar", " per point"), transform=ax.transAxes, ha="right",
+            va="bottom", fontsize=7)
     ax.legend(fontsize=7)
     return _save(fig, out, f"{meta['task']}_{panel}_{cond}")
 
@@ -170,7 +174,7 @@ def _panel_categorical(meta: dict, sel: list[dict], sweep: dict, out: Path, pane
     ax.axhline(0.0, color="0.3", linewidth=0.8)
     ax.set(ylabel=_metric_label(meta))
     ax.set_title(f"{meta['task']}: {sweep.get('label') or cond}", fontsize=9)
-    ax.text(0.99, 0.98, _n(sel), transform=ax.transAxes, ha="right", va="top", fontsize=7)
+    ax.set_xlabel(_n(sel), fontsize=7)
     ax.legend(fontsize=7)
     return _save(fig, out, f"{meta['task']}_{panel}_{cond}")
 
