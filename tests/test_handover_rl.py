@@ -157,6 +157,7 @@ def test_selector_ppo_fits_the_critic_at_its_own_learning_rate():
     assert {id(p) for p in actor_group["params"]} == actor and model.policy.log_beta is not None
     assert {id(p) for p in critic_group["params"]} == {id(p) for p in model.policy.parameters()} - actor
     assert {id(p) for p in model.policy.value_net.parameters()} <= {id(p) for p in critic_group["params"]}
+    assert model.policy.optimizer.defaults["eps"] == 1e-8 and not model.policy.ortho_init  # JointPPO's optimiser
     model.learn(64)  # SB3 resets the rates at each update
     assert actor_group["lr"] == pytest.approx(1e-4) and critic_group["lr"] == pytest.approx(3e-4)
     with pytest.raises(ValueError, match="critic_lr_scale"):

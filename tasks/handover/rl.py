@@ -303,6 +303,10 @@ class SelectorNet(MaskableActorCriticPolicy):
         self.steepest_prior, self.critic_lr_scale = steepest_prior, float(critic_lr_scale)
         kwargs.setdefault("net_arch", {"pi": [64, 64], "vf": [64, 64]})
         kwargs.setdefault("activation_fn", nn.Tanh)
+        # The earlier in-house PPO's optimiser and initialisation (PyTorch's Adam ε and default init,
+        # not SB3's 1e-5 and orthogonal): the one retraining that kept them did best (results/README.md).
+        kwargs.setdefault("optimizer_kwargs", {"eps": 1e-8})
+        kwargs.setdefault("ortho_init", False)
         super().__init__(*args, **kwargs)
 
     def _build_mlp_extractor(self) -> None:
