@@ -43,7 +43,7 @@ def load_demos(data: str | Path, task: str, fields: tuple[str, ...]) -> tuple[Pa
     except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:  # empty, truncated or not an .npz
         raise ValueError(f"{path} is not a readable demonstration file ({type(err).__name__}: {err or 'empty'}); "
                          f"record it again with `wtfg demos {task} --out {data}`") from None
-    if not isinstance(arrays, dict) or not arrays:
+    if not arrays:
         raise ValueError(f"{path} holds no arrays; record it again with `wtfg demos {task} --out {data}`")
     missing = [k for k in fields if k not in arrays]
     if missing:

@@ -111,6 +111,11 @@ def infer_schema(value: Any) -> dict:
     return {"type": "array", "items": infer_schema(items[0])}
 
 
+def _schema_name(topic: str) -> str:
+    """The schema name of a topic's messages: ``/beliefs/pose`` → ``wtfg.beliefs.pose``."""
+    return "wtfg" + topic.replace("/", ".") if topic.startswith("/") else f"wtfg.{topic}"
+
+
 class RunLogWriter:
     """Write a run log, one step at a time.
 
@@ -175,8 +180,7 @@ class RunLogWriter:
         if topic not in self._channels:
             if schema is None:
                 schema_text = json.dumps({"title": topic, **infer_schema(payload)}, sort_keys=True)
-            name = "wtfg" + topic.replace("/", ".") if topic.startswith("/") else f"wtfg.{topic}"
-            schema_id = self._writer.register_schema(name, _SCHEMA_ENCODING, schema_text.encode())
+            schema_id = self._writer.register_schema(_schema_name(topic), _SCHEMA_ENCODING, schema_text.encode())
             channel_id = self._writer.register_channel(topic, _MESSAGE_ENCODING, schema_id)
             self._channels[topic] = (channel_id, schema_text)
         elif schema_text is not None and schema_text != self._channels[topic][1]:
@@ -413,8 +417,10 @@ def recover(log: str | os.PathLike, out: str | os.PathLike | None = None) -> tup
     if not os.path.isfile(src):
         raise FileNotFoundError(f"no run log at {src}")
     if out is None:
-        out = src[: -len(".part")] if src.endswith(".part") else (src[: -len(".mcap")] if src.endswith(".mcap")
-                                                                   else src) + ".recovered.mcap"
+        if src.endswith(".part"):
+            out = src[: -len(".part")]
+        else:
+            out = (src[: -len(".mcap")] if src.endswith(".mcap") else src) + ".recovered.mcap"
     out = os.fspath(out)
     if os.path.abspath(out) == os.path.abspath(src):
         raise ValueError(f"recover writes a new file; pass an output other than {src}")
@@ -432,8 +438,7 @@ def recover(log: str | os.PathLike, out: str | os.PathLike | None = None) -> tup
         writer.add_metadata(METADATA_NAME, metadata)
         channels = {}
         for t in topics:
-            name = "wtfg" + t.replace("/", ".") if t.startswith("/") else f"wtfg.{t}"
-            schema_id = writer.register_schema(name, _SCHEMA_ENCODING,
+            schema_id = writer.register_schema(_schema_name(t), _SCHEMA_ENCODING,
                                                json.dumps(schemas[t], sort_keys=True).encode())
             channels[t] = writer.register_channel(t, _MESSAGE_ENCODING, schema_id)
         for r in records:

@@ -47,7 +47,7 @@ def add_recover(sub) -> None:
     )
     rec.add_argument("log", help="the interrupted log (NAME.mcap.part), or any wtfg run log")
     rec.add_argument("--out", default=None, help="the file to write (default: LOG without .part)")
-    rec.set_defaults(func=_recover, out_folder=lambda args: None)
+    rec.set_defaults(func=_recover, out_folder=_no_folder)
 
 
 def _figures(args) -> int:
@@ -66,10 +66,10 @@ def add_figures(sub) -> None:
     )
     fig.add_argument("dir", help="a folder written by `wtfg eval` (or a parent of several)")
     fig.add_argument("--out", default=None, help="where to write (default: DIR/figures)")
-    fig.set_defaults(func=_figures, out_folder=_figures_out)
+    fig.set_defaults(func=_figures, out_folder=_no_folder)
 
 
-def _figures_out(args):
-    """``None``: ``wtfg figures`` claims no folder (it validates its input before it creates one, and what it
-    writes is drawn again from the tables by rerunning it)."""
+def _no_folder(args):
+    """``None``: the command claims no output folder (``recover`` writes one file; ``figures`` validates its
+    input before it creates its folder, and redraws everything from the tables when rerun)."""
     return None
