@@ -295,3 +295,14 @@ def test_the_performance_panel_shows_zero_bars_the_n_and_the_metrics_definition(
 
     bars = [c for c in ax.collections if isinstance(c, LineCollection)][0].get_segments()
     assert min(y for seg in bars for _, y in seg) >= 0.0  # no interval below 0 (the zero bar's is cut)
+
+
+def test_the_batched_graph_gives_the_gtsam_graphs_table(tmp_path):
+    search = get_task("search")
+    kw = dict(seeds=1, episodes=3, sweeps=False, configs=search.smoke_configs())
+    gtsam = evaluate(search, ("aicon", "max-grad"), out=tmp_path / "g", backend="serial", **kw)
+    batched = evaluate(search, ("aicon", "max-grad"), out=tmp_path / "b", backend="process", workers=2, batch=3, **kw)
+    assert batched == gtsam and len(gtsam) == 6
+    assert json.loads((tmp_path / "b" / "evaluation.json").read_text())["last_run"]["batch"] == 3
+    with pytest.raises(ValueError, match="positive integer"):
+        evaluate(search, ("aicon",), out=tmp_path / "x", batch=0, **kw)

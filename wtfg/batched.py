@@ -64,6 +64,7 @@ Example:
 
 from __future__ import annotations
 
+import copy
 import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -303,8 +304,8 @@ class BatchedGraph:
     # ------------------------------------------------------------------------------------------
 
     def step(self, measurements: Mapping[str, object], actions: Mapping[str, object] | None = None, *,
-             present: Mapping[str, object] | None = None, gradients: bool = True) -> BatchedStepResult:
-        """Advance every copy one control step.
+             present: Mapping[str, object] | None = None, gradients: bool = True, envs=None) -> BatchedStepResult:
+        """Advance every copy (or the copies ``envs``) one control step.
 
         Args:
             measurements: sensor → ``(B, m)`` readings; a row with a NaN or infinite entry, an absent
@@ -313,7 +314,13 @@ class BatchedGraph:
             present: optional sensor → ``(B,)`` bool, False where a copy has no reading (combined with
                 the NaN rows).
             gradients: compute the per-copy path gradients.
+            envs: step only these copies (``(B,)`` bool, or indices): the inputs then have one row per
+                stepped copy, in increasing copy order (``k`` rows instead of ``B``), and so has the
+                result; the other copies are left exactly as they were (not even predicted). What a
+                vector of environments needs whose episodes end at different steps.
         """
+        if envs is not None:
+            return self._step_subset(self._envs(envs).nonzero().flatten(), measurements, actions, present, gradients)
         z, have = self._measurements(measurements, present or {})
         u = self._actions(actions or {})
         in_row = {k: v.clone() for k, v in self._in_row.items()}
@@ -347,6 +354,27 @@ class BatchedGraph:
             self.rejections[k] = self.rejections[k] + r
         self._warn(rejected)
         return BatchedStepResult(self.step_count, dict(beliefs), costs, avail, paths, rejected)
+
+    def _step_subset(self, idx, measurements, actions, present, gradients) -> BatchedStepResult:
+        """:meth:`step` on the copies ``idx`` alone: a view of ``len(idx)`` copies is stepped and its state
+        written back into those rows (the view shares the goal modes and the warnings)."""
+        if len(idx) == 0:
+            raise ValueError("step(envs=...): no copy selected; step at least one copy (or leave envs out)")
+        view = copy.copy(self)
+        view.batch = len(idx)
+        view.mean = {n: m[idx] for n, m in self.mean.items()}
+        view.cov = {n: c[idx] for n, c in self.cov.items()}
+        view.step_count = self.step_count[idx]
+        view.rejections = {k: r[idx] for k, r in self.rejections.items()}
+        view._in_row = {k: r[idx] for k, r in self._in_row.items()}
+        out = view.step(measurements, actions, present=present, gradients=gradients)
+        # commit into the rows of idx (out of place: tensors handed out before stay as they were)
+        self.mean = {n: m.index_copy(0, idx, view.mean[n]) for n, m in self.mean.items()}
+        self.cov = {n: c.index_copy(0, idx, view.cov[n]) for n, c in self.cov.items()}
+        self.step_count = self.step_count.index_copy(0, idx, view.step_count)
+        self.rejections = {k: r.index_copy(0, idx, view.rejections[k]) for k, r in self.rejections.items()}
+        self._in_row = {k: r.index_copy(0, idx, view._in_row[k]) for k, r in self._in_row.items()}
+        return out
 
     def _update(self, name, z, have, u, current, twins, in_row, rejected) -> tuple[Belief, dict]:
         """One estimator's update on every copy; with ``twins`` and ``name`` on a path, with autograd

@@ -82,7 +82,7 @@ def _options(episodes: Episodes, extra: Mapping) -> dict:
 
 def run_episodes(task: Task | str, policy: str, configs: Mapping | None = None, out: Path | None = None, *,
                  episodes: int = 5, seed: int = 0, log: bool = True, plot: bool = True,
-                 checkpoint: str | None = None, progress: bool = False) -> dict:
+                 checkpoint: str | None = None, progress: bool = False, batch: int = 1) -> dict:
     """``wtfg run``: ``episodes`` seeded episodes of ``policy``; writes ``summary.json`` (returned), logs, figures.
 
     Args:
@@ -94,6 +94,8 @@ def run_episodes(task: Task | str, policy: str, configs: Mapping | None = None, 
         log: one MCAP log per episode (``out/episode_KKK_seed_S.mcap``).
         plot: the task's figures.
         checkpoint: a ``model.pt`` for a learned policy (default: the shipped one).
+        batch: ``1`` (default): the GTSAM graph, one episode after the other; ``B > 1``: ``B`` episodes at
+            once on the batched torch graph (:func:`wtfg.vector.play_batched`: the same metrics, no MCAP logs).
     """
     from wtfg import __version__
 
@@ -102,6 +104,8 @@ def run_episodes(task: Task | str, policy: str, configs: Mapping | None = None, 
         raise ValueError(f"--episodes must be at least 1, got {episodes}")
     if policy not in task.policies:
         raise ValueError(f"task {task.name!r} has no policy {policy!r}; choose one of {', '.join(task.policies)}")
+    if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
+        raise ValueError(f"--batch is the number of environments played at once, a positive integer; got {batch!r}")
     if checkpoint and policy not in task.learned:
         raise ValueError(f"--checkpoint loads a trained model; policy {policy!r} has none "
                          f"(learned policies: {', '.join(task.learned) or 'none'})")
@@ -120,7 +124,18 @@ def run_episodes(task: Task | str, policy: str, configs: Mapping | None = None, 
         meta = {"task": task.name, "wtfg": __version__, "policy": policy, **eps.log_metadata()}
         t0 = time.perf_counter()
         try:
-            for k in range(seed, seed + episodes):
+            if batch > 1:
+                from wtfg.vector import play_batched
+
+                def done(ep):
+                    played.append(ep)
+                    if bar is not None:
+                        bar.update(1)
+
+                played_batch = play_batched(task, policy, range(seed, seed + episodes), eps.configs, batch=batch,
+                                            checkpoint=checkpoint, on_episode=done)
+                played[:] = played_batch  # in seed order
+            for k in range(seed, seed + episodes) if batch == 1 else ():
                 writer = None
                 if out is not None and log:
                     from wtfg.runlog import RunLogWriter
@@ -144,7 +159,8 @@ def run_episodes(task: Task | str, policy: str, configs: Mapping | None = None, 
         steps = sum(e.metrics.get("steps", 0.0) for e in played)
         summary = {
             "task": task.name, "policy": policy, "metric": task.metric,
-            "options": _options(eps, {"run": {"episodes": episodes, "seed": seed, "checkpoint": checkpoint or ""}}),
+            "options": _options(eps, {"run": {"episodes": episodes, "seed": seed, "checkpoint": checkpoint or "",
+                                              "batch": batch}}),
             "episodes": [{"seed": e.seed, **e.metrics, **e.details} for e in played],
             "aggregate": aggregate([e.metrics for e in played]),
             "env_steps_per_s": steps / wall if wall > 0 else float("nan"),

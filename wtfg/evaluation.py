@@ -155,28 +155,66 @@ def _fmt(v) -> str:
     return v if isinstance(v, str) else f"{float(v):g}"
 
 
-def _run_one(task: Task | str, spec: EpisodeSpec, configs=None) -> dict:
-    from wtfg.threads import one_thread
-
-    one_thread()  # one episode per core: intra-op threads would only contend
-    metrics = run_spec(task, spec, configs)
+def _row(spec: EpisodeSpec, metrics: dict) -> dict:
     bad = [k for k, v in metrics.items() if isinstance(v, float) and not math.isfinite(v)]
     if bad:
         raise ValueError(f"{spec}: metric(s) {', '.join(bad)} are not finite")
     return {**asdict(spec), "value": spec.key()[-1], **metrics}
 
 
-def _run_shared(shared: tuple, spec: EpisodeSpec) -> dict:
-    """:func:`_run_one` with the task and configs passed once (Ray hands the object-store value in)."""
-    task, configs = shared
-    return _run_one(task, spec, configs)
+def _run_one(task: Task | str, spec: EpisodeSpec, configs=None) -> dict:
+    from wtfg.threads import one_thread
+
+    one_thread()  # one episode per core: intra-op threads would only contend
+    return _row(spec, run_spec(task, spec, configs))
+
+
+def _run_unit(task: Task | str, unit: tuple[EpisodeSpec, ...], configs=None, batch: int = 1) -> list[dict]:
+    """The rows of one unit of work: a single episode on the GTSAM graph, or episodes of one method and
+    condition played together on ``batch`` environments of the batched torch graph
+    (:func:`wtfg.vector.play_batched`)."""
+    if batch <= 1:
+        return [_run_one(task, s, configs) for s in unit]
+    from wtfg.threads import one_thread
+    from wtfg.vector import play_batched
+
+    one_thread()
+    task = get_task(task)
+    first = unit[0]
+    played = play_batched(task, first.method, [s.env_seed for s in unit],
+                          task.configs_for(first.condition, first.value, configs), batch=batch)
+    return [_row(s, e.metrics) for s, e in zip(unit, played)]
+
+
+def _run_shared(shared: tuple, unit: tuple[EpisodeSpec, ...]) -> list[dict]:
+    """:func:`_run_unit` with the task, configs and batch passed once (Ray hands the object-store value in)."""
+    task, configs, batch = shared
+    return _run_unit(task, unit, configs, batch)
+
+
+def units(task: Task, specs: list[EpisodeSpec], batch: int = 1, workers: int = 1) -> list[tuple[EpisodeSpec, ...]]:
+    """The specs cut into units of work: one episode each (``batch`` 1, and always for the end-to-end
+    baselines, which have no graph), else runs of at most ``batch`` episodes of the same method and
+    condition, about ``len / workers`` each so that every worker gets work."""
+    if batch <= 1:
+        return [(s,) for s in specs]
+    out, groups = [], {}
+    for s in specs:
+        if s.method in task.end_to_end:
+            out.append((s,))
+        else:
+            groups.setdefault((s.method, s.condition, s.key()[-1]), []).append(s)
+    for group in groups.values():
+        size = max(1, min(batch, math.ceil(len(group) / max(workers, 1))))
+        out += [tuple(group[i:i + size]) for i in range(0, len(group), size)]
+    return out
 
 
 def evaluate(task: Task | str, methods=None, *, seeds: int = 5, episodes: int = 100, out,
              sweeps: bool = True, values: int | None = None, sweep_methods=None, sweep_episodes: int | None = None,
              backend: str = "process", workers: int | None = None, progress: bool = False,
              only_sweeps: dict | None = None, grid: bool = True, configs=None,
-             ray_address: str | None = None) -> list[dict]:
+             ray_address: str | None = None, batch: int = 1) -> list[dict]:
     """Run (or resume) the protocol into ``out``; returns the sorted table rows as Python values
     (:func:`typed_row`; see :func:`plan` for the grid).
 
@@ -185,6 +223,10 @@ def evaluate(task: Task | str, methods=None, *, seeds: int = 5, episodes: int = 
     ``RAY_ADDRESS`` environment variable; ``"auto"``: the cluster `ray start --head` started on this
     machine), whose nodes must have wtfg installed; without an address, a local Ray instance of
     ``workers`` CPUs is started for the run.
+
+    ``batch``: with ``batch > 1`` each worker plays up to ``batch`` episodes of one method and condition
+    at once on the batched torch graph (:func:`wtfg.vector.play_batched`; the GTSAM graph with 1, the
+    default). The table does not depend on it: the same episodes give the same rows.
     """
     from tqdm import tqdm
 
@@ -210,12 +252,16 @@ def evaluate(task: Task | str, methods=None, *, seeds: int = 5, episodes: int = 
         raise ValueError("nothing to evaluate: no in-distribution grid and no sweep selected")
     todo = [s for s in specs if tuple(map(str, s.key())) not in done]
     workers = workers or os.cpu_count() or 1
+    if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
+        raise ValueError(f"batch is the number of environments a worker plays at once, a positive integer; "
+                         f"got {batch!r}")
     bar = tqdm(total=len(specs), initial=len(specs) - len(todo), desc=f"eval {task.name}", disable=not progress)
     t0 = time.perf_counter()
     with _Appender(log) as append:
-        for row in _execute(task, todo, backend, workers, configs, ray_address):
-            append(row)
-            bar.update()
+        for rows in _execute(task, units(task, todo, batch, workers), backend, workers, configs, ray_address, batch):
+            for row in rows:
+                append(row)
+                bar.update()
     bar.close()
     wanted = {tuple(map(str, s.key())) for s in specs}
     unique = {}  # one row per episode key (the first written), whatever the log holds
@@ -228,8 +274,8 @@ def evaluate(task: Task | str, methods=None, *, seeds: int = 5, episodes: int = 
     write_json(out / "summary.json", {"task": task.name, "metric": task.metric, "methods": methods, "seeds": seeds,
                                       "episodes": episodes, "rows": summary})
     timing = {"episodes_run": len(todo), "wall_s": round(time.perf_counter() - t0, 3), "backend": backend,
-              "workers": workers, "seconds_per_episode": round((time.perf_counter() - t0) / len(todo), 3) if todo
-              else None}
+              "workers": workers, "batch": batch,
+              "seconds_per_episode": round((time.perf_counter() - t0) / len(todo), 3) if todo else None}
     if not todo and "last_run" in meta:  # nothing ran: keep the timing of the run that did the work
         timing = meta["last_run"]
     write_json(meta_path, {"task": task.name, "metric": task.metric, "metric_help": task.metric_help,
@@ -257,21 +303,23 @@ def typed_row(row: dict) -> dict:
     return out
 
 
-def _execute(task: Task, todo: list[EpisodeSpec], backend: str, workers: int, configs=None, ray_address=None):
+def _execute(task: Task, todo: list[tuple[EpisodeSpec, ...]], backend: str, workers: int, configs=None,
+             ray_address=None, batch: int = 1):
+    """Yield the rows of each unit of ``todo`` as it finishes."""
     from wtfg.task import tasks
 
     if tasks().get(task.name) is task:
         task = task.name  # workers find a registered task themselves: nothing to pickle
     if backend == "serial" or (backend == "process" and workers == 1):
         for s in todo:
-            yield _run_one(task, s, configs)
+            yield _run_unit(task, s, configs, batch)
     elif backend == "process":
         from concurrent.futures import as_completed
 
         from wtfg.workers import process_pool
 
         with process_pool(workers) as pool:
-            futures = [pool.submit(_run_one, task, s, configs) for s in todo]
+            futures = [pool.submit(_run_unit, task, s, configs, batch) for s in todo]
             for f in as_completed(futures):
                 yield f.result()
     elif backend == "ray":
@@ -286,7 +334,7 @@ def _execute(task: Task, todo: list[EpisodeSpec], backend: str, workers: int, co
         elif started:
             ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
         remote = ray.remote(_run_shared)
-        shared = ray.put((task, configs))  # once in the object store, not pickled into every call
+        shared = ray.put((task, configs, batch))  # once in the object store, not pickled into every call
         pending = [remote.remote(shared, s) for s in todo]
         try:
             while pending:
