@@ -107,9 +107,13 @@ def train_task(task: TaskTraining | str, method: str, *, seed: int = 0, out, ite
     ``critic_warmup``: PPO iterations that fit only the critic first (default: the task's, 0).
     ``policy_lr``: the actor's Adam step size (default: the task's, table ``tab:hyperparams``).
     ``envs``: the vector envs of an end-to-end baseline (default :data:`wtfg.end_to_end.DIRECT_ENVS`,
-    each in its own process; 1 plays in this one) or of a task's own rl trainer (the handover's
-    MaskablePPO; its default). ``frames_per_batch`` is over all of them, and
-    the number is part of the run: another gives another run of the same seed.
+    each in its own process; 1 plays in this one), of a task's own rl trainer (the handover's
+    MaskablePPO; its default), or of the task factor's PPO (``rl``/``ld`` on a task whose training env
+    is a :class:`wtfg.rollouts.GraphModulatorEnv`: ``envs`` environments whose graphs are one batched
+    torch graph, :class:`wtfg.rollouts.VectorModulatorEnv`; default: one env on its GTSAM graph).
+    ``frames_per_batch`` is over all of them, and the number is part of the run: another gives another
+    run of the same seed (for the task factor's PPO the rollouts do not depend on the number, but
+    differ from the single GTSAM env's in their sampling stream).
     """
     task = task if isinstance(task, TaskTraining) else task_training(task)
     if method not in METHODS:
@@ -120,10 +124,10 @@ def train_task(task: TaskTraining | str, method: str, *, seed: int = 0, out, ite
         raise ValueError(f"--init starts PPO on the task factor from a trained modulator; {task.name} trains "
                          f"--method {method} otherwise")
     if envs is not None:
-        if method not in KINDS and not own_rl:
-            raise ValueError(f"--envs sets the vector envs of an end-to-end baseline ({', '.join(KINDS)}) or of "
-                             f"a task's own rl trainer (the handover's); {task.name} --method {method} plays its "
-                             "episodes in this process (leave --envs out)")
+        if method not in KINDS and not own_rl and not ppo_on_modulator:
+            raise ValueError(f"--envs sets the vector envs of an end-to-end baseline ({', '.join(KINDS)}), of the "
+                             f"task factor's PPO or of a task's own rl trainer (the handover's); {task.name} --method "
+                             f"{method} plays its episodes in this process (leave --envs out)")
         if envs < 1:
             raise ValueError(f"--envs must be >= 1, got {envs}")
     if method in task.unavailable:
@@ -174,9 +178,17 @@ def train_task(task: TaskTraining | str, method: str, *, seed: int = 0, out, ite
         else:
             policy = task.modulator()
         trainer = PPO(policy, task.critic(), config)
-        env = task.modulator_env()
-        if method == "ld":
-            env = ExpertBonus(env, task.bonus)
+
+        def make_env():
+            env = task.modulator_env()
+            return ExpertBonus(env, task.bonus) if method == "ld" else env
+
+        if envs is None:
+            env = make_env()
+        else:  # envs environments whose graphs are one batched graph (wtfg.rollouts)
+            from wtfg.rollouts import VectorModulatorEnv
+
+            env = VectorModulatorEnv(make_env, envs)
         curve = train(trainer, env, iterations, out, seed=seed, progress=progress)
         save_checkpoint(out / "model.pt", {"task": task.name, "method": method, "spec": {"kind": "modulator"},
                                            "state_dict": policy.state_dict()})

@@ -158,6 +158,10 @@ class SelectorGainHead(nn.Module):
         if action is None:
             if greedy:
                 index, delta = select.probs.argmax(-1), gain.mean
+            elif isinstance(generator, (list, tuple)):  # one generator per team (rollouts independent of the batch)
+                u = team_uniforms(generator, inp.robot_mask, 3)
+                index = inverse_cdf(select.probs, u[..., 0])
+                delta = gain.mean + gain.stddev * box_muller(u[..., 1], u[..., 2]).to(gain.mean.dtype)
             else:
                 probs = select.probs
                 index = torch.multinomial(probs.flatten(0, 1), 1, generator=generator).view(probs.shape[:2])
@@ -197,7 +201,13 @@ class AdmissibleHead(nn.Module):
         std = torch.cat((self.log_std[0].exp().expand(P), self.log_std[1].exp().expand(self.d * self.d)))
         dist = Normal(mean, std)
         if action is None:
-            action = mean if greedy else mean + std * torch.randn(mean.shape, generator=generator)
+            if greedy:
+                action = mean
+            elif isinstance(generator, (list, tuple)):
+                raise NotImplementedError("one generator per team samples the selector head; the admissible head's "
+                                          "action is padded to the batch's path count, so draw it with one generator")
+            else:
+                action = mean + std * torch.randn(mean.shape, generator=generator)
         valid = torch.cat((inp.path_mask, torch.ones(*inp.path_mask.shape[:2], self.d * self.d, dtype=torch.bool)), -1)
         log_prob = (dist.log_prob(action) * valid).sum(-1)
         entropy = (dist.entropy() * valid).sum(-1)
@@ -253,11 +263,47 @@ class PathModulator(nn.Module):
         h = self.attention(h, src_key_padding_mask=~inp.robot_mask)
         return h, e
 
-    def forward(self, inp: ModulatorInput, *, greedy: bool = False, generator: torch.Generator | None = None,
+    def forward(self, inp: ModulatorInput, *, greedy: bool = False, generator=None,
                 action: torch.Tensor | None = None) -> Decision:
-        """Decide per robot; with ``action`` given, evaluate its log-probability instead (PPO)."""
+        """Decide per robot; with ``action`` given, evaluate its log-probability instead (PPO).
+
+        ``generator``: a ``torch.Generator`` for the sampling, or a list of one per team (row ``b`` drawn
+        from ``generator[b]`` alone, so a team's draw does not depend on the others in the batch).
+        """
         h, e = self.embed(inp)
         return self.head.decide(h, e, inp, greedy=greedy, generator=generator, action=action)
+
+
+def team_uniforms(generators, robot_mask: torch.Tensor, k: int) -> torch.Tensor:
+    """``(B, N, k)`` float64 uniforms in ``[0, 1)``: team ``b``'s from ``generators[b]`` alone, robot after robot.
+
+    Each call draws ``k`` values per robot of the team's own (unpadded: up to its last robot in
+    ``robot_mask``) size, and ``torch.rand`` of float64 is a prefix-stable stream, so a robot's draws
+    depend neither on the other teams nor on how many robots or paths the batch is padded to
+    (``torch.multinomial`` and ``torch.randn`` are not prefix-stable); padded robots get 0.5.
+    """
+    B, N = robot_mask.shape[:2]
+    if len(generators) != B:
+        raise ValueError(f"one generator per team: got {len(generators)} generators for a batch of {B} teams")
+    out = torch.full((B, N, k), 0.5, dtype=torch.float64)
+    for b, g in enumerate(generators):
+        real = robot_mask[b].nonzero()
+        n = int(real.max()) + 1 if len(real) else 0
+        out[b, :n] = torch.rand(n * k, generator=g, dtype=torch.float64).view(n, k)
+    return out
+
+
+def inverse_cdf(probs: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """The category of each row of ``probs`` (``(..., P)``) at the uniform ``u`` (``(...)``); zero-probability
+    categories (masked or padded paths) are never drawn."""
+    cdf = probs.double().cumsum(-1)
+    index = torch.searchsorted(cdf, (u * cdf[..., -1]).unsqueeze(-1), right=True).squeeze(-1)
+    return index.clamp(max=probs.shape[-1] - 1)
+
+
+def box_muller(u1: torch.Tensor, u2: torch.Tensor) -> torch.Tensor:
+    """Standard normals from two uniforms in ``[0, 1)``."""
+    return torch.sqrt(-2.0 * torch.log1p(-u1)) * torch.cos(2.0 * math.pi * u2)
 
 
 def masked_logits(logits: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:

@@ -156,6 +156,34 @@ class Rollout:
     episode_infos: list[dict] = field(default_factory=list)
 
 
+def _prefix(episodes: list[dict], frames: int) -> int | None:
+    """The length of the shortest prefix of finished episodes with at least ``frames`` team steps (``None``
+    while no such prefix is known)."""
+    total = 0
+    for k, e in enumerate(episodes):
+        if e["final"] is None:
+            return None
+        total += len(e["steps"])
+        if total >= frames:
+            return k + 1
+    return None
+
+
+def _team(decision, j: int, robots: int):
+    """Team ``j``'s decision in a padded batch, cut to its ``robots`` (what a single env's ``step`` reads)."""
+    from wtfg.modulator import Decision
+
+    if decision.kappa is not None:
+        raise NotImplementedError("vectorised rollouts decide with the selector head; the admissible head's "
+                                  "padded action cannot be cut to one team")
+
+    def cut(x):
+        return None if x is None else x[j:j + 1, :robots]
+
+    return Decision(action=cut(decision.action), log_prob=cut(decision.log_prob), entropy=cut(decision.entropy),
+                    selection=cut(decision.selection), gain=cut(decision.gain))
+
+
 class PPO:
     """Collects team steps from a :class:`ModulatorEnv` and updates a policy and a central critic."""
 
@@ -179,7 +207,13 @@ class PPO:
 
     @torch.no_grad()
     def collect(self, env: ModulatorEnv, frames: int, seeds, generator: torch.Generator) -> Rollout:
-        """Run whole episodes (seeds drawn from the iterator ``seeds``) until ``frames`` team steps."""
+        """Run whole episodes (seeds drawn from the iterator ``seeds``) until ``frames`` team steps.
+
+        ``env``: one :class:`ModulatorEnv` (episodes one after the other, sampled from ``generator``), or a
+        :class:`wtfg.rollouts.VectorModulatorEnv` (:meth:`collect_vector`).
+        """
+        if hasattr(env, "poll"):
+            return self.collect_vector(env, frames, seeds, generator)
         out, cfg = Rollout(), self.config
         while len(out.actions) < frames:  # team steps, as the curve counts them
             inp = env.reset(next(seeds))
@@ -207,6 +241,84 @@ class PPO:
                 out.targets.append(targets[t])
             out.episode_returns.append(ret)
             out.episode_infos.append(info)
+        return out
+
+    @torch.no_grad()
+    def collect_vector(self, venv, frames: int, seeds, generator: torch.Generator) -> Rollout:
+        """:meth:`collect` on the ``B`` envs of a :class:`wtfg.rollouts.VectorModulatorEnv`, one policy call per round.
+
+        The rollout does not depend on ``B``: episode ``k`` plays the ``k``-th seed of ``seeds``, its
+        decisions drawn from its own generator (seeded by the seed and one draw of ``generator`` per
+        call; :func:`wtfg.modulator.team_uniforms`), and the rollout keeps the shortest prefix of
+        episodes ``0, 1, ...`` that reaches ``frames`` team steps. Slots start episodes while the
+        episodes begun so far could still fall short; the surplus (fewer than ``B``) is dropped, and its
+        seeds are the next call's first. Same episodes as :meth:`collect` would play on those seeds,
+        except for the sampling stream.
+        """
+        cfg = self.config
+        salt = int(torch.randint(0, 2**62, (1,), generator=generator))
+        episodes: list[dict] = []
+        slot: dict[int, int] = {}  # slot → episode index
+
+        def lower_bound() -> int:  # team steps of the episodes begun so far, at least
+            return sum(len(e["steps"]) for e in episodes)
+
+        def begin(b: int) -> None:
+            if lower_bound() >= frames:  # the episodes begun will reach the budget: no more are needed
+                return
+            s = int(next(seeds))
+            g = torch.Generator().manual_seed((salt + s * 0x9E3779B97F4A7C15) % 2**63)
+            episodes.append({"seed": s, "gen": g, "steps": [], "rewards": [], "dones": [], "values": [],
+                             "return": 0.0, "info": {}, "final": None, "ended": None})
+            slot[b] = len(episodes) - 1
+            venv.start(b, s)
+
+        for b in range(venv.batch):
+            begin(b)
+        while slot:
+            ready = venv.poll()
+            ended = [b for b in sorted(ready) if episodes[slot[b]]["ended"] is not None]
+            if ended:  # the final observations: a cut-off episode bootstraps from the critic
+                values = self.critic(pad_inputs([ready[b] for b in ended]))
+                for j, b in enumerate(ended):
+                    e = episodes[slot.pop(b)]
+                    e["final"] = torch.zeros(()) if e["ended"] == "terminated" else values[j]
+                    begin(b)
+            live = [b for b in sorted(ready) if b not in ended]
+            if not live:
+                continue
+            batch = pad_inputs([ready[b] for b in live])
+            decision = self.policy(batch, generator=[episodes[slot[b]]["gen"] for b in live])
+            values = self.critic(batch)
+            for j, b in enumerate(live):
+                e, inp = episodes[slot[b]], ready[b]
+                team = _team(decision, j, inp.robots.shape[1])
+                e["values"].append(values[j])
+                e["steps"].append((inp, team.action[0], team.log_prob[0]))
+                reward, terminated, truncated, info = venv.act(b, team)
+                e["rewards"].append(torch.as_tensor(reward, dtype=torch.float32))
+                e["dones"].append(float(terminated))
+                e["return"] += float(torch.as_tensor(reward).sum())
+                if terminated or truncated:
+                    e["ended"], e["info"] = ("terminated" if terminated else "truncated"), info
+        keep = _prefix(episodes, frames)
+        out = Rollout()
+        for e in episodes[:keep]:
+            steps = e["steps"]
+            N = steps[0][0].robots.shape[1]
+            R = torch.stack(e["rewards"]).view(-1, N)
+            mask = torch.stack([st[0].robot_mask[0] for st in steps])
+            adv, targets = per_robot_gae(R, torch.stack([*e["values"], e["final"]]), torch.tensor(e["dones"]), mask,
+                                         cfg.gamma, cfg.lam)
+            for t, (i, a, lp) in enumerate(steps):
+                out.inputs.append(i)
+                out.actions.append(a)
+                out.log_probs.append(lp)
+                out.advantages.append(adv[t])
+                out.targets.append(targets[t])
+            out.episode_returns.append(e["return"])
+            out.episode_infos.append(e["info"])
+        out.surplus = len(episodes) - keep
         return out
 
     def update(self, rollout: Rollout, generator: torch.Generator) -> dict:

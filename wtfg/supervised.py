@@ -117,6 +117,20 @@ class ExpertBonus:
     def step(self, decision):
         labels = torch.as_tensor(self.env.expert())
         obs, reward, terminated, truncated, info = self.env.step(decision)
+        return (obs, *self._with_bonus(decision, labels, reward, terminated, truncated, info))
+
+    def act(self, decision):
+        """The wrapped env's :meth:`wtfg.rollouts.GraphModulatorEnv.act` with the bonus (in a vector env)."""
+        labels = torch.as_tensor(self.env.expert())
+        frame, reward, terminated, truncated, info = self.env.act(decision)
+        return (frame, *self._with_bonus(decision, labels, reward, terminated, truncated, info))
+
+    def _with_bonus(self, decision, labels, reward, terminated, truncated, info):
         hits = (decision.selection[0] == labels).float()
         reward = torch.as_tensor(reward, dtype=torch.float32) + self.bonus * hits
-        return obs, reward, terminated, truncated, {**info, "expert_hits": hits}
+        return reward, terminated, truncated, {**info, "expert_hits": hits}
+
+    def __getattr__(self, name):  # the wrapped env's phases and state (start, advance, graph, world_key, ...)
+        if name == "env":
+            raise AttributeError(name)
+        return getattr(self.env, name)

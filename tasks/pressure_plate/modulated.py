@@ -34,6 +34,7 @@ from wtfg.tasks.pressure_plate.expert import PressurePlateExpert
 from wtfg.tasks.pressure_plate.policies import PressurePlatePolicy
 
 from wtfg.modulator import Decision, ModulatorInput, PathModulator, robot_ids
+from wtfg.rollouts import GraphModulatorEnv
 from wtfg.task import lazy
 
 TEAM_FEATURES = ("left_room", "nearest_left", "nearest_right", "left_margin", "right_margin", "pressing",
@@ -155,8 +156,11 @@ class Modulated(PressurePlatePolicy):
         return out
 
 
-class PressurePlateModulatorEnv:
-    """The pressure plate seen by the task factor (:class:`wtfg.ppo.ModulatorEnv`)."""
+class PressurePlateModulatorEnv(GraphModulatorEnv):
+    """The pressure plate seen by the task factor (:class:`wtfg.ppo.ModulatorEnv`; batched by
+    :class:`wtfg.rollouts.VectorModulatorEnv`)."""
+
+    warmup = WARMUP  # the estimates settle while the drone explores; the robots wait
 
     def __init__(self, robots=(2, 3, 4), env: PressurePlateConfig | None = None, graph: GraphConfig | None = None,
                  policy: PolicyConfig | None = None):
@@ -165,37 +169,34 @@ class PressurePlateModulatorEnv:
         self._world = Worlds(lazy("wtfg.tasks.pressure_plate.graph:build_pressure_plate_graph"), self.base,
                              self.graph_config, "robots")
 
-    def reset(self, seed: int) -> ModulatorInput:
+    def begin(self, seed: int):
         from wtfg.tasks.pressure_plate.driver import PressurePlateDriver
 
         rng = np.random.default_rng(seed)
         n = self.robots[rng.integers(len(self.robots))]
         self.config, self.graph, self.names = self._world(n)
+        self.world_key = n
         self.driver = PressurePlateDriver(PressurePlateEnv(self.config), self.names)
-        self.graph.reset()
         self.helper = PressurePlatePolicy(self.names, self.config, self.policy_config)
         self.oracle = PressurePlateExpert(self.names, self.config.plate_radius)
         self.ids = robot_ids(n, torch.Generator().manual_seed(int(seed))).numpy()
         self.velocities, self.steps = np.zeros((n, 2)), 0
-        frame = self.driver.reset(seed)
-        for _ in range(WARMUP):  # the estimates settle while the drone explores; the robots wait
-            result = self.graph.step(frame.measurements, frame.actions)
-            actions = {a: np.zeros(2) for a in self.names.actions}
-            drone = self.helper.follow(result, self.names.map_goal, self.names.drone_action,
-                                       self.policy_config.drone_gain)
-            actions[self.names.drone_action] = clip_norm(drone, self.config.drone_speed).numpy()
-            frame = self.driver.step(actions)
-        return self._observe(frame)
+        return self.driver.reset(seed)
 
-    def _observe(self, frame) -> ModulatorInput:
-        self.result = self.graph.step(frame.measurements, frame.actions)
-        return features(self.result, self.names, self.config, self.velocities, self.ids, self.steps,
+    def warmup_actions(self, result):
+        actions = {a: np.zeros(2) for a in self.names.actions}
+        drone = self.helper.follow(result, self.names.map_goal, self.names.drone_action, self.policy_config.drone_gain)
+        actions[self.names.drone_action] = clip_norm(drone, self.config.drone_speed).numpy()
+        return actions
+
+    def observe(self, result) -> ModulatorInput:
+        return features(result, self.names, self.config, self.velocities, self.ids, self.steps,
                         self.policy_config.ground_gain)
 
     def expert(self) -> torch.Tensor:
         return torch.as_tensor(self.oracle.labels(self.result), dtype=torch.long)
 
-    def step(self, decision: Decision):
+    def act(self, decision: Decision):
         out = _commands(self.helper, self.result, decision, self.names, self.config)
         before = self.driver.episode_return
         frame = self.driver.step({k: v.numpy() for k, v in out.items()})
@@ -214,4 +215,4 @@ class PressurePlateModulatorEnv:
                     "success": float(m.success)}
         n = len(self.names.robots)
         terminated = done and self.driver.env.all_at_goal()  # else cut off at max_steps
-        return self._observe(frame), torch.full((n,), float(reward)), terminated, done and not terminated, info
+        return frame, torch.full((n,), float(reward)), terminated, done and not terminated, info

@@ -34,6 +34,7 @@ from wtfg.tasks.search.graph import GraphConfig, build_search_graph
 from wtfg.tasks.search.policies import PolicyConfig, SearchPolicy, TspExpert
 
 from wtfg.modulator import Decision, ModulatorInput, PathModulator
+from wtfg.rollouts import GraphModulatorEnv
 from wtfg.rules import steepest_step
 
 ROBOT_FEATURES, CONTEXT_FEATURES, PATH_FEATURES = 5, 5, 4
@@ -104,13 +105,16 @@ class Modulated(SearchPolicy):
         return {n.drone_action: clip_norm(drone, self.env.drone_speed), n.ground_action: ground}
 
 
-class SearchModulatorEnv:
-    """The search task seen by the task factor (:class:`wtfg.ppo.ModulatorEnv`).
+class SearchModulatorEnv(GraphModulatorEnv):
+    """The search task seen by the task factor (:class:`wtfg.ppo.ModulatorEnv`; batched by
+    :class:`wtfg.rollouts.VectorModulatorEnv`).
 
     Args:
         targets: the target counts an episode draws from (count variation within batches).
         env: the rest of the world's options.
     """
+
+    warmup = WARMUP  # the estimates settle while the drone explores; the ground robot waits
 
     def __init__(self, targets=(2, 3, 4, 5), env: SearchConfig | None = None, graph: GraphConfig | None = None,
                  policy: PolicyConfig | None = None):
@@ -118,35 +122,31 @@ class SearchModulatorEnv:
         self.graph_config, self.policy_config = graph or GraphConfig(), policy or PolicyConfig()
         self._world = Worlds(build_search_graph, self.base, self.graph_config, "targets")
 
-    def reset(self, seed: int) -> ModulatorInput:
+    def begin(self, seed: int):
         from wtfg.tasks.search.driver import SearchDriver
 
         m = self.targets[np.random.default_rng(seed).integers(len(self.targets))]
         self.config, self.graph, self.names = self._world(m)
+        self.world_key = m
         self.driver = SearchDriver(SearchEnv(self.config), self.names)
-        self.graph.reset()
         self.helper = SearchPolicy(self.names, self.config, self.policy_config)
         self.expert_oracle = TspExpert(self.names)
-        self.velocity, self.steps, self.infos = np.zeros(2), 0, {}
-        frame = self.driver.reset(seed)
-        for _ in range(WARMUP):  # the estimates settle while the drone explores; the ground robot waits
-            result = self.graph.step(frame.measurements, frame.actions)
-            drone = self.helper.explore(result)
-            frame = self.driver.step({self.names.drone_action: clip_norm(drone, self.config.drone_speed).numpy(),
-                                      self.names.ground_action: np.zeros(2)})
-        return self._observe(frame)
+        self.velocity, self.steps = np.zeros(2), 0
+        return self.driver.reset(seed)
 
-    def _observe(self, frame) -> ModulatorInput:
-        self.frame = frame
-        self.result = self.graph.step(frame.measurements, frame.actions)
-        return features(self.result, self.names, self.config, self.velocity, self.steps,
-                        self.policy_config.ground_gain)
+    def warmup_actions(self, result):
+        drone = self.helper.explore(result)
+        return {self.names.drone_action: clip_norm(drone, self.config.drone_speed).numpy(),
+                self.names.ground_action: np.zeros(2)}
+
+    def observe(self, result) -> ModulatorInput:
+        return features(result, self.names, self.config, self.velocity, self.steps, self.policy_config.ground_gain)
 
     def expert(self) -> torch.Tensor:
         goal = self.expert_oracle.label(self.result)[self.names.ground_action]
         return torch.tensor([-1 if goal is None else self.names.goals.index(goal)])
 
-    def step(self, decision: Decision):
+    def act(self, decision: Decision):
         n, r = self.names, self.result
         drone = self.helper.explore(r)
         k = int(decision.selection[0, 0])
@@ -169,4 +169,4 @@ class SearchModulatorEnv:
             info = {"efficiency": m.efficiency, "found": m.found, "targets": m.targets}
         terminated = done and bool(self.driver.env.collected.all())  # else cut off at max_steps
         reward = torch.tensor([reward], dtype=torch.float32)
-        return self._observe(frame), reward, terminated, done and not terminated, info
+        return frame, reward, terminated, done and not terminated, info

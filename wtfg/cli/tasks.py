@@ -229,7 +229,9 @@ def add_train(sub) -> None:
                     "model closer to where it started)")
     tr.add_argument("--envs", type=int, default=None, metavar="N",
                     help="vector envs (each its own process) of an end-to-end baseline (default: 4) or of the "
-                    "handover's rl (default: 2); fixed defaults, so a seed gives the same run on any machine")
+                    "handover's rl (default: 2); for the task factor's rl/ld on search and pressure plate, N "
+                    "environments stepped together on the batched torch graph (default: one env on GTSAM); "
+                    "fixed defaults, so a seed gives the same run on any machine")
     tr.add_argument("--quiet", action="store_true", help="no progress bar")
     tr.add_argument("--overwrite", action="store_true",
                     help="start over in --out, deleting the run found there (default: resume it if it is the "

@@ -1,0 +1,174 @@
+"""Vectorised rollouts of the task factor: ``B`` training environments, one batched graph, one policy call.
+
+:class:`GraphModulatorEnv` is the base of the tasks' :class:`wtfg.ppo.ModulatorEnv` s whose
+world factor is an AICON graph. A subclass says what happens *around* a graph step — start an
+episode (:meth:`~GraphModulatorEnv.begin`), the warm-up commands, the modulator's view of a step
+(:meth:`~GraphModulatorEnv.observe`), how a decision acts (:meth:`~GraphModulatorEnv.act`) —
+and never steps the graph itself. Run alone (``reset``/``step``) the env steps its own GTSAM
+graph; in a :class:`VectorModulatorEnv` the steps of ``B`` envs are one
+:class:`wtfg.batched.BatchedGraph` step. One definition of the task's logic serves both.
+
+:class:`VectorModulatorEnv` advances in *rounds*: every env with a frame waiting (warming up, or
+after its last decision) has it stepped in one batched graph step per graph structure; the envs
+whose observation is then ready are returned to the caller, who decides for all of them in one
+policy call and hands each decision back (:meth:`~VectorModulatorEnv.act`). Episodes of different
+lengths and warm-ups overlap freely: a finished env starts its next episode in the next round.
+:meth:`wtfg.ppo.PPO.collect` drives it (see there for why the rollout does not depend on ``B``).
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Callable, Hashable, Mapping
+
+import numpy as np
+import torch
+
+from wtfg.vector import stack_actions, stack_measurements
+
+__all__ = ["GraphModulatorEnv", "VectorModulatorEnv"]
+
+
+class GraphModulatorEnv(ABC):
+    """A :class:`wtfg.ppo.ModulatorEnv` built on an AICON graph that it never steps itself (module docstring).
+
+    After :meth:`begin`, :attr:`graph` is the episode's built graph and :attr:`world_key` names its
+    structure among the env's worlds (envs made by the same factory share keys: equal keys, equal
+    structures); :attr:`driver` is the episode's driver.
+    """
+
+    warmup: int = 0
+    """Graph steps before the first decision, each followed by :meth:`warmup_actions` (the estimates settle)."""
+
+    graph = None
+    world_key: Hashable = None
+    driver = None
+    result = None
+    """The graph's step result behind the current observation."""
+    observation = None
+
+    @abstractmethod
+    def begin(self, seed: int):
+        """Start the episode of ``seed`` (set :attr:`graph`, :attr:`world_key`, :attr:`driver`); returns its first
+        frame."""
+
+    def warmup_actions(self, result) -> Mapping[str, np.ndarray]:
+        """The commands of one warm-up step (by action name), from that step's graph result."""
+        raise NotImplementedError(f"{type(self).__name__} has warmup = {self.warmup} but no warmup_actions")
+
+    @abstractmethod
+    def observe(self, result):
+        """The modulator's :class:`wtfg.modulator.ModulatorInput` at the step ``result``."""
+
+    @abstractmethod
+    def act(self, decision):
+        """Apply ``decision`` at the current :attr:`result`; returns ``(next frame, rewards (N,), terminated,
+        truncated, info)`` (the frame's graph step comes next)."""
+
+    # -- the phases a vector env drives ---------------------------------------------------------
+
+    def start(self, seed: int):
+        """:meth:`begin` the episode and arm the warm-up; returns the frame to step."""
+        frame = self.begin(seed)
+        self._warm = self.warmup
+        return frame
+
+    def advance(self, result):
+        """Take the graph's ``result`` on the pending frame: the next frame to step while warming up, else
+        ``None`` (then :attr:`observation` is ready)."""
+        if getattr(self, "_warm", 0) > 0:
+            self._warm -= 1
+            return self.driver.step(dict(self.warmup_actions(result)))
+        self.result = result
+        self.observation = self.observe(result)
+        return None
+
+    # -- alone, on the env's own GTSAM graph ----------------------------------------------------
+
+    def reset(self, seed: int):
+        frame = self.start(seed)
+        self.graph.reset()
+        return self._settle(frame)
+
+    def step(self, decision):
+        frame, reward, terminated, truncated, info = self.act(decision)
+        return self._settle(frame), reward, terminated, truncated, info
+
+    def _settle(self, frame):
+        while frame is not None:
+            frame = self.advance(self.graph.step(frame.measurements, frame.actions))
+        return self.observation
+
+
+class VectorModulatorEnv:
+    """``batch`` envs from ``make_env`` (:class:`GraphModulatorEnv` s, or wrappers with the same phases, e.g.
+    :class:`wtfg.supervised.ExpertBonus`), their graphs the copies of one batched graph per structure.
+
+    Use: :meth:`start` an episode in a slot, :meth:`poll` for the slots whose observation is ready,
+    :meth:`act` each of them; a slot whose episode has ended gets its final observation from the
+    next :meth:`poll` and can then be started again.
+    """
+
+    def __init__(self, make_env: Callable[[], GraphModulatorEnv], batch: int):
+        if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
+            raise ValueError(f"batch is the number of environments, a positive integer; got {batch!r}")
+        self.batch = batch
+        self.envs = [make_env() for _ in range(batch)]
+        missing = [m for m in ("start", "advance", "act") if not hasattr(self.envs[0], m)]
+        if missing:
+            raise TypeError(f"{type(self.envs[0]).__name__} cannot run in a VectorModulatorEnv: it has no "
+                            f"{', '.join(missing)} (derive it from wtfg.rollouts.GraphModulatorEnv)")
+        self._graphs: dict = {}
+        self._pending: dict[int, object] = {}
+        self._key: dict[int, Hashable] = {}
+
+    def start(self, b: int, seed: int) -> None:
+        """Start the episode of ``seed`` in slot ``b`` (its frames are stepped from the next :meth:`poll` on)."""
+        from wtfg.batched import BatchedGraph
+
+        if b in self._pending:
+            raise RuntimeError(f"slot {b} has a frame waiting for its graph step: poll() before starting it again")
+        env = self.envs[b]
+        frame = env.start(seed)
+        key = env.world_key if env.world_key is not None else id(env.graph)
+        if key not in self._graphs:
+            self._graphs[key] = BatchedGraph(env.graph, batch=self.batch)
+        self._graphs[key].reset(envs=[b])
+        self._key[b] = key
+        self._pending[b] = frame
+
+    def poll(self) -> dict[int, object]:
+        """One round: step every waiting frame (one batched step per structure); returns slot → observation
+        of the slots now ready to decide (the rest are warming up)."""
+        ready = {}
+        groups: dict = {}
+        for b in self._pending:
+            groups.setdefault(self._key[b], []).append(b)
+        for key, idx in groups.items():
+            idx.sort()
+            bg = self._graphs[key]
+            frames = [self._pending[b] for b in idx]
+            z = stack_measurements(frames, bg.sensors)
+            u = stack_actions([f.actions for f in frames], bg.actions)
+            out = bg.step({n: torch.from_numpy(v) for n, v in z.items()},
+                          {n: torch.from_numpy(v) for n, v in u.items()}, envs=idx)
+            for j, b in enumerate(idx):
+                nxt = self.envs[b].advance(out.copy(j))
+                if nxt is None:
+                    del self._pending[b]
+                    ready[b] = self.envs[b].observation
+                else:
+                    self._pending[b] = nxt
+        return ready
+
+    def act(self, b: int, decision):
+        """Apply slot ``b``'s ``decision`` (one team's); returns ``(rewards (N,), terminated, truncated, info)``."""
+        if b in self._pending:
+            raise RuntimeError(f"slot {b} is not ready to act: its frame waits for the next poll()")
+        frame, reward, terminated, truncated, info = self.envs[b].act(decision)
+        self._pending[b] = frame
+        return reward, terminated, truncated, info
+
+    def expert(self, b: int):
+        """Slot ``b``'s expert labels at its current observation (where its env has an oracle)."""
+        return self.envs[b].expert()
