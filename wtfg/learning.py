@@ -30,6 +30,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
+from functools import partial
 from pathlib import Path
 
 import torch
@@ -93,7 +94,7 @@ def task_training(name) -> TaskTraining:
 def train_task(task: TaskTraining | str, method: str, *, seed: int = 0, out, iterations: int | None = None,
                frames_per_batch: int | None = None, progress: bool = False, init=None,
                critic_warmup: int | None = None, policy_lr: float | None = None, envs: int | None = None,
-               overwrite: bool = False) -> dict:
+               workers: int = 1, overwrite: bool = False) -> dict:
     """Train ``method`` on ``task`` into ``out`` (resuming a run found there); returns the training record.
 
     A run's identity (task, method, seed, PPO settings, ``init``, ``envs``: everything that shapes
@@ -113,7 +114,9 @@ def train_task(task: TaskTraining | str, method: str, *, seed: int = 0, out, ite
     torch graph, :class:`wtfg.rollouts.VectorModulatorEnv`; default: one env on its GTSAM graph).
     ``frames_per_batch`` is over all of them, and the number is part of the run: another gives another
     run of the same seed (for the task factor's PPO the rollouts do not depend on the number, but
-    differ from the single GTSAM env's in their sampling stream).
+    differ from the single GTSAM env's in their sampling stream). ``workers``: the processes those
+    ``envs`` are split over (:class:`wtfg.rollouts.ProcessVectorEnv`; the same rollouts, not part of
+    the run's identity).
     """
     task = task if isinstance(task, TaskTraining) else task_training(task)
     if method not in METHODS:
@@ -130,6 +133,9 @@ def train_task(task: TaskTraining | str, method: str, *, seed: int = 0, out, ite
                              f"{method} plays its episodes in this process (leave --envs out)")
         if envs < 1:
             raise ValueError(f"--envs must be >= 1, got {envs}")
+    if workers != 1 and (envs is None or not ppo_on_modulator or not 1 <= workers <= envs):
+        raise ValueError(f"--workers {workers} splits the --envs of the task factor's PPO over processes: give "
+                         "--envs N with 1 <= workers <= N (rl/ld on a task with batched rollouts)")
     if method in task.unavailable:
         raise ValueError(f"{task.name}: method {method!r} is not available: {task.unavailable[method]}")
     out = Path(out)
@@ -179,17 +185,22 @@ def train_task(task: TaskTraining | str, method: str, *, seed: int = 0, out, ite
             policy = task.modulator()
         trainer = PPO(policy, task.critic(), config)
 
-        def make_env():
-            env = task.modulator_env()
-            return ExpertBonus(env, task.bonus) if method == "ld" else env
-
+        make_env = partial(_training_env, task.modulator_env, task.bonus if method == "ld" else None)
         if envs is None:
             env = make_env()
+        elif workers > 1:  # envs environments in `workers` processes, each stepping its share as one batch
+            from wtfg.rollouts import ProcessVectorEnv
+
+            env = ProcessVectorEnv(make_env, envs, workers)
         else:  # envs environments whose graphs are one batched graph (wtfg.rollouts)
             from wtfg.rollouts import VectorModulatorEnv
 
             env = VectorModulatorEnv(make_env, envs)
-        curve = train(trainer, env, iterations, out, seed=seed, progress=progress)
+        try:
+            curve = train(trainer, env, iterations, out, seed=seed, progress=progress)
+        finally:
+            if hasattr(env, "close"):
+                env.close()
         save_checkpoint(out / "model.pt", {"task": task.name, "method": method, "spec": {"kind": "modulator"},
                                            "state_dict": policy.state_dict()})
         record = {"iterations": len(curve), "frames": int(curve[-1]["frames"]) if curve else 0,
@@ -205,6 +216,12 @@ def train_task(task: TaskTraining | str, method: str, *, seed: int = 0, out, ite
         record["ppo"] = asdict(config)
     write_json(out / "training.json", record)
     return record
+
+
+def _training_env(modulator_env, bonus):
+    """One training env of the task factor (with the expert bonus for ``ld``); picklable as a partial."""
+    env = modulator_env()
+    return env if bonus is None else ExpertBonus(env, bonus)
 
 
 RUN_FILE = "run.json"

@@ -290,12 +290,13 @@ class PPO:
             batch = pad_inputs([ready[b] for b in live])
             decision = self.policy(batch, generator=[episodes[slot[b]]["gen"] for b in live])
             values = self.critic(batch)
+            teams = {b: _team(decision, j, ready[b].robots.shape[1]) for j, b in enumerate(live)}
+            acted = venv.act_all(teams)
             for j, b in enumerate(live):
-                e, inp = episodes[slot[b]], ready[b]
-                team = _team(decision, j, inp.robots.shape[1])
+                e, inp, team = episodes[slot[b]], ready[b], teams[b]
                 e["values"].append(values[j])
                 e["steps"].append((inp, team.action[0], team.log_prob[0]))
-                reward, terminated, truncated, info = venv.act(b, team)
+                reward, terminated, truncated, info = acted[b]
                 e["rewards"].append(torch.as_tensor(reward, dtype=torch.float32))
                 e["dones"].append(float(terminated))
                 e["return"] += float(torch.as_tensor(reward).sum())

@@ -18,6 +18,7 @@ lengths and warm-ups overlap freely: a finished env starts its next episode in t
 
 from __future__ import annotations
 
+import os
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Hashable, Mapping
 
@@ -26,7 +27,7 @@ import torch
 
 from wtfg.vector import stack_actions, stack_measurements
 
-__all__ = ["GraphModulatorEnv", "VectorModulatorEnv"]
+__all__ = ["GraphModulatorEnv", "ProcessVectorEnv", "VectorModulatorEnv"]
 
 
 class GraphModulatorEnv(ABC):
@@ -169,6 +170,125 @@ class VectorModulatorEnv:
         self._pending[b] = frame
         return reward, terminated, truncated, info
 
-    def expert(self, b: int):
-        """Slot ``b``'s expert labels at its current observation (where its env has an oracle)."""
-        return self.envs[b].expert()
+    def act_all(self, decisions: Mapping[int, object]) -> dict[int, tuple]:
+        """:meth:`act` for every slot of ``decisions`` (slot → one team's decision); returns slot → its result."""
+        return {b: self.act(b, d) for b, d in decisions.items()}
+
+    def close(self) -> None:
+        """Nothing to release (the envs live in this process)."""
+
+
+class ProcessVectorEnv:
+    """A :class:`VectorModulatorEnv` split over ``workers`` processes: slot ``b`` lives in worker ``b mod W``.
+
+    The same interface (:meth:`start`, :meth:`poll`, :meth:`act_all`), the same rollouts (each slot's
+    episode is the same whichever process plays it); the workers step their physics and their
+    batched graphs in parallel while this process decides. ``make_env`` must be picklable (a
+    module-level function or class, or a ``functools.partial`` of one): the workers are spawned.
+    """
+
+    def __init__(self, make_env: Callable, batch: int, workers: int):
+        import multiprocessing as mp
+
+        if isinstance(workers, bool) or not isinstance(workers, int) or not 1 <= workers <= batch:
+            raise ValueError(f"workers must be an integer in [1, batch = {batch}], got {workers!r}")
+        self.batch, self.workers = batch, workers
+        ctx = mp.get_context("spawn")
+        self._pipes, self._procs = [], []
+        for w in range(workers):
+            mine, theirs = ctx.Pipe()
+            p = ctx.Process(target=_worker, args=(theirs, make_env, len(range(w, batch, workers)), os.getpid()),
+                            daemon=True, name=f"wtfg-rollout-{w}")
+            p.start()
+            theirs.close()
+            self._pipes.append(mine)
+            self._procs.append(p)
+        for w, pipe in enumerate(self._pipes):
+            _answer(pipe, w)  # the worker built its envs (or says why it could not)
+        self._starts: dict[int, list] = {w: [] for w in range(workers)}
+
+    def start(self, b: int, seed: int) -> None:
+        self._starts[b % self.workers].append((b // self.workers, int(seed)))
+
+    def poll(self) -> dict[int, object]:
+        for w, pipe in enumerate(self._pipes):
+            pipe.send(("poll", self._starts[w]))
+            self._starts[w] = []
+        ready = {}
+        for w, pipe in enumerate(self._pipes):
+            ready.update({i * self.workers + w: obs for i, obs in _answer(pipe, w).items()})
+        return ready
+
+    def act_all(self, decisions: Mapping[int, object]) -> dict[int, tuple]:
+        parts: dict[int, dict] = {w: {} for w in range(self.workers)}
+        for b, d in decisions.items():
+            parts[b % self.workers][b // self.workers] = d
+        for w, pipe in enumerate(self._pipes):
+            pipe.send(("act", parts[w]))
+        out = {}
+        for w, pipe in enumerate(self._pipes):
+            out.update({i * self.workers + w: r for i, r in _answer(pipe, w).items()})
+        return out
+
+    def close(self) -> None:
+        for pipe in self._pipes:
+            try:
+                pipe.send(("close", None))
+            except (BrokenPipeError, OSError):
+                pass
+        for p in self._procs:
+            p.join(timeout=5)
+            if p.is_alive():
+                p.terminate()
+
+    def __del__(self):
+        if getattr(self, "_procs", None):
+            self.close()
+            self._procs = []
+
+
+def _answer(pipe, w: int):
+    try:
+        kind, value = pipe.recv()
+    except EOFError:
+        raise RuntimeError(f"rollout worker {w} exited without answering (its traceback is above; a script that "
+                           "starts workers needs `if __name__ == '__main__':`)") from None
+    if kind == "error":
+        raise RuntimeError(f"rollout worker {w} failed:\n{value}")
+    return value
+
+
+def _worker(pipe, make_env, batch: int, parent: int) -> None:
+    """A worker of :class:`ProcessVectorEnv`: its own vector env of ``batch`` slots, driven over ``pipe``."""
+    import threading
+    import time
+    import traceback
+
+    from wtfg.threads import one_thread
+
+    def watch():  # end with the parent, also when it was killed
+        while os.getppid() == parent:
+            time.sleep(1.0)
+        os._exit(0)
+
+    threading.Thread(target=watch, daemon=True).start()
+    one_thread()
+    try:
+        venv = VectorModulatorEnv(make_env, batch)
+        pipe.send(("ok", None))
+    except Exception:  # noqa: BLE001 - reported to the parent, which raises
+        pipe.send(("error", traceback.format_exc()))
+        return
+    while True:
+        cmd, payload = pipe.recv()
+        if cmd == "close":
+            return
+        try:
+            if cmd == "poll":
+                for b, seed in payload:
+                    venv.start(b, seed)
+                pipe.send(("ok", venv.poll()))
+            elif cmd == "act":
+                pipe.send(("ok", venv.act_all(payload)))
+        except Exception:  # noqa: BLE001
+            pipe.send(("error", traceback.format_exc()))

@@ -182,7 +182,7 @@ def _train(args) -> int:
     r = train_task(args.task, args.method, seed=args.seed, out=out, iterations=args.iterations,
                    frames_per_batch=args.frames_per_batch, progress=not args.quiet, init=args.init,
                    critic_warmup=args.critic_warmup, policy_lr=args.policy_lr, envs=args.envs,
-                   overwrite=args.overwrite)
+                   workers=args.workers, overwrite=args.overwrite)
     head = f"wtfg train {r['task']} --method {r['method']} --seed {r['seed']}:"
     if "iterations" in r:
         print(f"{head} {r['iterations']} PPO iterations, {r['frames']} environment steps, {r['wall_s']:.1f} s")
@@ -232,6 +232,9 @@ def add_train(sub) -> None:
                     "handover's rl (default: 2); for the task factor's rl/ld on search and pressure plate, N "
                     "environments stepped together on the batched torch graph (default: one env on GTSAM); "
                     "fixed defaults, so a seed gives the same run on any machine")
+    tr.add_argument("--workers", type=int, default=1, metavar="W",
+                    help="with --envs N on the task factor's rl/ld: split the N environments over W processes (the "
+                    "same rollouts, faster on W cores; default: %(default)s)")
     tr.add_argument("--quiet", action="store_true", help="no progress bar")
     tr.add_argument("--overwrite", action="store_true",
                     help="start over in --out, deleting the run found there (default: resume it if it is the "
