@@ -145,3 +145,41 @@ def test_a_vector_env_refuses_an_env_without_phases_and_misuse():
         venv.act(0, None)
     with pytest.raises(RuntimeError, match="poll"):
         venv.start(0, 2)
+
+
+def test_worker_processes_give_the_same_rollout():
+    import dataclasses
+    from functools import partial
+
+    from wtfg.tasks.search.modulated import SearchModulatorEnv
+
+    from wtfg.learning import _training_env
+    from wtfg.rollouts import ProcessVectorEnv
+
+    t = task_training("search")
+    short = dataclasses.replace(SearchModulatorEnv().base, max_steps=30)
+    make = partial(_training_env, partial(SearchModulatorEnv, targets=(2, 3), env=short), None)  # picklable
+    out = {}
+    for name, venv in (("local", lambda: VectorModulatorEnv(make, 4)),
+                       ("workers", lambda: ProcessVectorEnv(make, 4, 2))):
+        torch.manual_seed(0)
+        ppo = PPO(t.modulator(), t.critic(), t.ppo)
+        env = venv()
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                out[name] = ppo.collect(env, 120, itertools.count(11), torch.Generator().manual_seed(2))
+        finally:
+            env.close()
+    assert out["local"].episode_returns == out["workers"].episode_returns
+    assert all(torch.equal(a, b) for a, b in zip(out["local"].actions, out["workers"].actions))
+    assert len(out["local"].actions) == len(out["workers"].actions) >= 120
+
+
+def test_train_refuses_workers_without_batched_envs(tmp_path):
+    from wtfg.learning import train_task
+
+    with pytest.raises(ValueError, match="--workers 2 splits the --envs"):
+        train_task("search", "rl", out=tmp_path, iterations=1, workers=2)
+    with pytest.raises(ValueError, match="--workers 3 splits the --envs"):
+        train_task("search", "rl", out=tmp_path, iterations=1, envs=2, workers=3)
