@@ -20,7 +20,10 @@ and dropped so that it does not depend on ``B`` (begun in parallel past the budg
 :func:`wtfg.episodes.play` on the GTSAM graph against :func:`wtfg.vector.play_batched` with ``B``
 environments; env-steps/s over the whole run. The VMAS figures quoted as the anchor are the
 paper's simulator on this machine, physics only (issue text): 3.9k env-steps/s at batch 32, 28.7k
-at batch 4096. ``torch`` on one thread per process.
+at batch 4096. **Handover** (``--handover``): the handover RL env (:class:`wtfg.tasks.handover.rl.SelectorEnv`:
+robosuite plus its GTSAM graph, what ``MaskablePPO`` trains on) with random valid choices in ``W``
+processes, against the same processes' time inside robosuite's ``step`` (bare robosuite steps/s,
+summed over the workers). ``torch`` on one thread per process.
 """
 
 from __future__ import annotations
@@ -100,6 +103,51 @@ def evaluate(task: str, episodes: int, batch: int) -> dict:
     return {"steps": steps, "wall": wall, "sps": steps / wall}
 
 
+def handover_worker(steps: int, seed: int) -> tuple[int, float, float]:
+    """``(steps, wall s, robosuite s)`` of ``steps`` handover RL env steps with random valid choices."""
+    import logging
+
+    import numpy as np
+
+    one_thread(1)
+    warnings.simplefilter("ignore")
+    logging.getLogger("robosuite").setLevel(logging.ERROR)
+    from wtfg.tasks.handover.rl import CHOICES, SelectorEnv
+
+    env = SelectorEnv()
+    rng = np.random.default_rng(seed)
+    env.reset(seed=seed)
+    driver = env.episodes.driver
+    sim0, t0, done = driver.sim_time, time.perf_counter(), 0
+    sim = 0.0
+    for _ in range(steps):
+        mask = env.action_masks().reshape(2, CHOICES)
+        a = [rng.choice(np.flatnonzero(m)) for m in mask]
+        _, _, term, trunc, _ = env.step(a)
+        done += 1
+        if term or trunc:
+            sim += driver.sim_time - sim0
+            env.reset(seed=int(rng.integers(2**31)))
+            sim0 = driver.sim_time
+    sim += driver.sim_time - sim0
+    wall = time.perf_counter() - t0
+    env.close()
+    return done, wall, sim
+
+
+def handover(steps: int, workers: int) -> dict:
+    """The handover RL env (robosuite + its GTSAM graph) in ``workers`` processes, against bare robosuite."""
+    from concurrent.futures import ProcessPoolExecutor
+    from multiprocessing import get_context
+
+    with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
+        out = list(pool.map(handover_worker, [steps] * workers, range(workers)))
+    total = sum(o[0] for o in out)
+    wall = max(o[1] for o in out)
+    bare = sum(o[0] / o[2] for o in out)  # W × bare robosuite steps/s (each worker's own)
+    return {"steps": total, "sps": total / wall, "bare": bare}
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
@@ -108,6 +156,8 @@ def main(argv=None) -> int:
     p.add_argument("--batches", type=int, nargs="+", default=[8, 32], help="B of the batched rows")
     p.add_argument("--workers", type=int, default=2, help="W of the batched B × W rows (1: none)")
     p.add_argument("--eval", type=int, default=8, metavar="EPISODES", help="AICON evaluation episodes (0: skip)")
+    p.add_argument("--handover", type=int, default=150, metavar="STEPS",
+                   help="handover RL env steps per worker, against bare robosuite (0: skip)")
     a = p.parse_args(argv)
     one_thread(1)
     warnings.simplefilter("ignore")
@@ -135,6 +185,12 @@ def main(argv=None) -> int:
                 base = base or r["sps"]
                 print(f"{task:<15}{label:<14}{r['steps']:>10.0f}{r['wall']:>8.1f}{r['sps']:>12.0f}"
                       f"{r['sps'] / base:>8.1f}x", flush=True)
+    if a.handover:
+        print(f"\nhandover RL env (robosuite + GTSAM graph, random valid choices), {a.handover} steps per worker\n")
+        print(f"{'workers':>8}{'env-steps/s':>13}{'W x bare robosuite':>20}{'fraction':>10}{'target':>8}")
+        for w in sorted({1, a.workers}):
+            r = handover(a.handover, w)
+            print(f"{w:>8}{r['sps']:>13.1f}{r['bare']:>20.1f}{r['sps'] / r['bare']:>10.2f}{0.7:>8}", flush=True)
     print("\nanchor: VMAS physics alone on this machine, 3.9k env-steps/s at batch 32, 28.7k at batch 4096")
     return 0
 

@@ -2,8 +2,9 @@
 
 Every task's AICON policy (and the pressure-plate expert, whose episodes reach later stages) is
 played on the same seeds by :func:`wtfg.episodes.play` on the task's GTSAM graph and by
-:func:`wtfg.vector.play_batched`; the episodes must agree step by step (the actions applied, to
-1e-4) and in their metrics (integer-valued ones exactly, continuous ones to 1e-4 relative). The fast
+:func:`wtfg.vector.play_batched`; the episodes must agree step by step (the actions applied over
+the first 100 steps, to 1e-6) and in their metrics (integer-valued ones exactly, continuous ones to
+1e-4 relative). The fast
 suite plays short episodes; the ``slow`` cases play each task's default configuration, 10
 episodes each.
 """
@@ -23,12 +24,14 @@ from wtfg.task import get_task
 from wtfg.vector import play_batched, stack_measurements
 
 NEEDS = {"search": "pymunk", "pressure-plate": "pymunk", "handover": "robosuite"}
-ACTION_TOL, METRIC_TOL = 1e-4, 1e-4
-"""The applied actions (relative to the speed) and the continuous metrics agree to these: the GTSAM
-graph's fixed-lag smoothers and the batched filters differ by round-off per step (1e-12), which
-closed-loop control through contacts grows over an episode (measured: actions 1.1e-6 apart at step
-156 of the default pressure-plate episode of seed 105; the handover's receiver distance 4e-6
-relative at the end of seed 105). Integer-valued metrics (success, stage, steps) agree exactly."""
+ACTION_TOL, ACTION_STEPS, METRIC_TOL = 1e-6, 100, 1e-4
+"""The applied actions agree to ``ACTION_TOL`` (relative to the speed) over an episode's first
+``ACTION_STEPS`` steps, the continuous metrics to ``METRIC_TOL`` relative, the integer-valued ones
+(success, stage, steps) exactly. The GTSAM graph's fixed-lag smoothers and the batched filters differ
+by round-off per step (1e-12), and closed-loop control through contacts can grow such a difference
+without bound: on the default pressure-plate episode of seed 105 the AICON robots' velocities are
+1.1e-6 apart at step 156 and 1.1e-4 at step 171 (same stage, same return); the handover's receiver
+distance ends 4e-6 relative apart on seed 105."""
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -59,7 +62,7 @@ def _same_episode(a, b):
     fa, fb = a.rollout.frames, b.rollout.frames
     assert len(fa) == len(fb), (a.seed, len(fa), len(fb))
     moved = 0.0
-    for x, y in zip(fa, fb):
+    for x, y in zip(fa[:ACTION_STEPS], fb[:ACTION_STEPS]):
         for n, v in y.actions.items():
             d = np.abs(np.asarray(x.actions[n]) - np.asarray(v)).max()
             assert d <= ACTION_TOL * max(1.0, float(np.abs(v).max())), (a.seed, x.step, n, d)

@@ -8,6 +8,7 @@ An :class:`Interconnection` is written once, as a pure batched torch function. T
 from __future__ import annotations
 
 import abc
+import weakref
 from collections.abc import Callable, Sequence
 
 import torch
@@ -190,10 +191,33 @@ def folded_noise(
         if k == slot or C is None:
             continue
         Jk = J if batched else J[0]
-        total = total + Jk @ C @ Jk.mT
+        d = _diagonal(C)
+        total = total + ((Jk * d) @ Jk.mT if d is not None else Jk @ C @ Jk.mT)
     if batched and total.ndim == 2:  # no folded input: the constant noise, one per copy
         total = total.expand(values[slot].shape[0], *total.shape)
     return 0.5 * (total + total.mT)
+
+
+_DIAGONALS: dict[int, tuple] = {}  # id(C) → (weak reference to C, its diagonal or None)
+
+
+def _diagonal(C: torch.Tensor) -> torch.Tensor | None:
+    """The diagonal of a constant ``(n, n)`` covariance that is diagonal (a sensor's noise, mostly), else ``None``.
+
+    Decided once per tensor (a weak cache): ``J diag(d) Jᵀ`` is then ``(J * d) Jᵀ``, which for the 100-reading
+    grid sensors of the search map is most of the fold's cost. A covariance with autograd history or a
+    batch dimension is always folded in full.
+    """
+    if C.ndim != 2 or C.requires_grad:
+        return None
+    hit = _DIAGONALS.get(id(C))
+    if hit is not None and hit[0]() is C:
+        return hit[1]
+    d = torch.diagonal(C)
+    diag = d.clone() if torch.equal(torch.diag(d), C) else None
+    key = id(C)
+    _DIAGONALS[key] = (weakref.ref(C, lambda _, key=key: _DIAGONALS.pop(key, None)), diag)
+    return diag
 
 
 def _covariance(noise, dim: int, what: str) -> torch.Tensor:
