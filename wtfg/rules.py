@@ -21,13 +21,12 @@ from wtfg.paths import ActionPaths
 
 def steepest(paths: ActionPaths, goal: str | None = None) -> int | None:
     """Index of the available path (of ``goal``'s, if given) with the largest gradient norm (``None`` if none is)."""
-    ok = paths.available
-    if goal is not None:
-        ok = ok & torch.tensor([p.goal == goal for p in paths.paths], dtype=torch.bool)
-    norms = paths.gradients.norm(dim=1).masked_fill(~ok, -1.0)
-    if len(norms) == 0 or norms.max() < 0:
-        return None
-    return int(norms.argmax())
+    best, index = -1.0, None  # the first of equal norms wins, as argmax's
+    for i, (norm, ok, p) in enumerate(zip(paths.gradients.norm(dim=1).tolist(), paths.available.tolist(),
+                                          paths.paths)):
+        if ok and (goal is None or p.goal == goal) and norm > best:
+            best, index = norm, i
+    return index
 
 
 def steepest_step(paths: ActionPaths, gain: float = 1.0, goal: str | None = None) -> torch.Tensor:
