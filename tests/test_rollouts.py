@@ -104,7 +104,7 @@ def test_a_ppo_rollout_does_not_depend_on_the_number_of_environments(task):
                                       torch.Generator().manual_seed(2))
     one, three = rollouts[1], rollouts[3]
     assert len(one.actions) >= 70 and len(one.actions) == len(three.actions)
-    assert three.surplus > 0  # the speculative episodes were dropped, not kept
+    assert 0 <= three.surplus < 3  # episodes played past the prefix are dropped, fewer than B
     assert one.episode_returns == pytest.approx(three.episode_returns, abs=1e-5)
     for name in ("actions", "log_probs", "advantages", "targets"):
         for x, y in zip(getattr(one, name), getattr(three, name)):

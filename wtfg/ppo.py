@@ -250,22 +250,33 @@ class PPO:
         The rollout does not depend on ``B``: episode ``k`` plays the ``k``-th seed of ``seeds``, its
         decisions drawn from its own generator (seeded by the seed and one draw of ``generator`` per
         call; :func:`wtfg.modulator.team_uniforms`), and the rollout keeps the shortest prefix of
-        episodes ``0, 1, ...`` that reaches ``frames`` team steps. Slots start episodes while the
-        episodes begun so far could still fall short; the surplus (fewer than ``B``) is dropped, and its
-        seeds are the next call's first. Same episodes as :meth:`collect` would play on those seeds,
-        except for the sampling stream.
+        episodes ``0, 1, …`` that reaches ``frames`` team steps. Which slot plays which episode,
+        and when, changes only the wall time: a free slot starts the next episode unless the episodes
+        begun are expected to fill the budget (those in flight counted at their length so far or the
+        mean length of the episodes finished in this call or the last, whichever is larger); with
+        none in flight and the budget short, it starts one. Episodes played past the prefix (the
+        ``surplus``, fewer than ``B``) are dropped and their seeds are the next call's first. Same
+        episodes as :meth:`collect` would play on those seeds, except for the sampling stream.
         """
         cfg = self.config
         salt = int(torch.randint(0, 2**62, (1,), generator=generator))
         episodes: list[dict] = []
         slot: dict[int, int] = {}  # slot → episode index
+        idle: set[int] = set()
 
-        def lower_bound() -> int:  # team steps of the episodes begun so far, at least
-            return sum(len(e["steps"]) for e in episodes)
+        def expected() -> float | None:  # the mean episode length, from this call's or the last call's episodes
+            done = [len(e["steps"]) for e in episodes if e["final"] is not None]
+            return sum(done) / len(done) if done else getattr(self, "_episode_length", None)
 
         def begin(b: int) -> None:
-            if lower_bound() >= frames:  # the episodes begun will reach the budget: no more are needed
+            mean = expected()
+            begun = sum(len(e["steps"]) if e["final"] is not None or mean is None else max(len(e["steps"]), mean)
+                        for e in episodes)
+            played = sum(len(e["steps"]) for e in episodes)
+            if played >= frames or (begun >= frames and slot):  # filled, or expected to be by those in flight
+                idle.add(b)
                 return
+            idle.discard(b)
             s = int(next(seeds))
             g = torch.Generator().manual_seed((salt + s * 0x9E3779B97F4A7C15) % 2**63)
             episodes.append({"seed": s, "gen": g, "steps": [], "rewards": [], "dones": [], "values": [],
@@ -283,7 +294,9 @@ class PPO:
                 for j, b in enumerate(ended):
                     e = episodes[slot.pop(b)]
                     e["final"] = torch.zeros(()) if e["ended"] == "terminated" else values[j]
-                    begin(b)
+                for b in sorted({*ended, *idle}):
+                    if _prefix(episodes, frames) is None:
+                        begin(b)
             live = [b for b in sorted(ready) if b not in ended]
             if not live:
                 continue
@@ -303,6 +316,7 @@ class PPO:
                 if terminated or truncated:
                     e["ended"], e["info"] = ("terminated" if terminated else "truncated"), info
         keep = _prefix(episodes, frames)
+        self._episode_length = sum(len(e["steps"]) for e in episodes) / len(episodes)
         out = Rollout()
         for e in episodes[:keep]:
             steps = e["steps"]

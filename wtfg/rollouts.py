@@ -19,6 +19,7 @@ lengths and warm-ups overlap freely: a finished env starts its next episode in t
 from __future__ import annotations
 
 import os
+import pickle
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Hashable, Mapping
 
@@ -197,7 +198,8 @@ class ProcessVectorEnv:
         self._pipes, self._procs = [], []
         for w in range(workers):
             mine, theirs = ctx.Pipe()
-            p = ctx.Process(target=_worker, args=(theirs, make_env, len(range(w, batch, workers)), os.getpid()),
+            p = ctx.Process(target=_worker, args=(theirs, make_env, len(range(w, batch, workers)), os.getpid(),
+                                                  _picklable_filters()),
                             daemon=True, name=f"wtfg-rollout-{w}")
             p.start()
             theirs.close()
@@ -212,7 +214,7 @@ class ProcessVectorEnv:
 
     def poll(self) -> dict[int, object]:
         for w, pipe in enumerate(self._pipes):
-            pipe.send(("poll", self._starts[w]))
+            _send(pipe, ("poll", self._starts[w]))
             self._starts[w] = []
         ready = {}
         for w, pipe in enumerate(self._pipes):
@@ -224,7 +226,7 @@ class ProcessVectorEnv:
         for b, d in decisions.items():
             parts[b % self.workers][b // self.workers] = d
         for w, pipe in enumerate(self._pipes):
-            pipe.send(("act", parts[w]))
+            _send(pipe, ("act", parts[w]))
         out = {}
         for w, pipe in enumerate(self._pipes):
             out.update({i * self.workers + w: r for i, r in _answer(pipe, w).items()})
@@ -233,7 +235,7 @@ class ProcessVectorEnv:
     def close(self) -> None:
         for pipe in self._pipes:
             try:
-                pipe.send(("close", None))
+                _send(pipe, ("close", None))
             except (BrokenPipeError, OSError):
                 pass
         for p in self._procs:
@@ -247,9 +249,19 @@ class ProcessVectorEnv:
             self._procs = []
 
 
+def _send(pipe, message) -> None:
+    """Plain pickle over the pipe: ``multiprocessing`` would hand torch tensors over as shared-memory file
+    descriptors, which run out (``received 0 items of ancdata``) with many small tensors in flight."""
+    pipe.send_bytes(pickle.dumps(message, protocol=pickle.HIGHEST_PROTOCOL))
+
+
+def _receive(pipe):
+    return pickle.loads(pipe.recv_bytes())
+
+
 def _answer(pipe, w: int):
     try:
-        kind, value = pipe.recv()
+        kind, value = _receive(pipe)
     except EOFError:
         raise RuntimeError(f"rollout worker {w} exited without answering (its traceback is above; a script that "
                            "starts workers needs `if __name__ == '__main__':`)") from None
@@ -258,11 +270,27 @@ def _answer(pipe, w: int):
     return value
 
 
-def _worker(pipe, make_env, batch: int, parent: int) -> None:
+def _picklable_filters() -> list:
+    """This process's warning filters, for the workers (a caller that silenced the gates' notes silences theirs)."""
+    import pickle
+    import warnings
+
+    out = []
+    for f in warnings.filters:
+        try:
+            pickle.dumps(f)
+        except Exception:  # noqa: BLE001 - a filter that cannot travel stays behind
+            continue
+        out.append(f)
+    return out
+
+
+def _worker(pipe, make_env, batch: int, parent: int, filters=()) -> None:
     """A worker of :class:`ProcessVectorEnv`: its own vector env of ``batch`` slots, driven over ``pipe``."""
     import threading
     import time
     import traceback
+    import warnings
 
     from wtfg.threads import one_thread
 
@@ -274,21 +302,24 @@ def _worker(pipe, make_env, batch: int, parent: int) -> None:
     threading.Thread(target=watch, daemon=True).start()
     one_thread()
     try:
+        for action, message, category, module, lineno in reversed(list(filters)):  # the parent's, in its order
+            warnings.filterwarnings(action, getattr(message, "pattern", message) or "", category,
+                                    getattr(module, "pattern", module) or "", lineno)
         venv = VectorModulatorEnv(make_env, batch)
-        pipe.send(("ok", None))
+        _send(pipe, ("ok", None))
     except Exception:  # noqa: BLE001 - reported to the parent, which raises
-        pipe.send(("error", traceback.format_exc()))
+        _send(pipe, ("error", traceback.format_exc()))
         return
     while True:
-        cmd, payload = pipe.recv()
+        cmd, payload = _receive(pipe)
         if cmd == "close":
             return
         try:
             if cmd == "poll":
                 for b, seed in payload:
                     venv.start(b, seed)
-                pipe.send(("ok", venv.poll()))
+                _send(pipe, ("ok", venv.poll()))
             elif cmd == "act":
-                pipe.send(("ok", venv.act_all(payload)))
+                _send(pipe, ("ok", venv.act_all(payload)))
         except Exception:  # noqa: BLE001
-            pipe.send(("error", traceback.format_exc()))
+            _send(pipe, ("error", traceback.format_exc()))
