@@ -12,7 +12,11 @@ targets per episode; pressure plate: 2–4 robots), the rollout PPO trains on:
   without ``--envs``);
 - ``batched B``: :class:`wtfg.rollouts.VectorModulatorEnv` of ``B`` envs (``wtfg train --envs B``);
 - ``batched B × W``: :class:`wtfg.rollouts.ProcessVectorEnv`, the ``B`` envs split over ``W``
-  processes (``--envs B --workers W``); the workers' start-up is not timed (a training run pays it once).
+  processes (``--envs B --workers W``).
+
+Each row times the second of two collections on the same env (the first, of ``frames / 8``, builds
+the graphs and the workers and gives the scheduler the episodes' mean length, as every training
+iteration but the first has them).
 
 ``frames/s`` counts the kept team steps; ``surplus`` is the number of episodes the rollout played
 and dropped so that it does not depend on ``B`` (begun in parallel past the budget; fewer than ``B``).
@@ -73,6 +77,9 @@ def collect(task: str, frames: int, batch: int, workers: int, seed: int = 0) -> 
     else:
         env = VectorModulatorEnv(make, batch)
     try:
+        # an untimed first collection: graphs built, and the scheduler knows the episodes' mean length,
+        # as in every iteration of a training run but its first
+        ppo.collect(env, max(frames // 8, 1), itertools.count(20_000 + seed), torch.Generator().manual_seed(seed))
         t0 = time.perf_counter()
         r = ppo.collect(env, frames, itertools.count(10_000 + seed), torch.Generator().manual_seed(seed))
         wall = time.perf_counter() - t0
