@@ -8,6 +8,7 @@
 from __future__ import annotations
 
 import itertools
+import json
 import warnings
 
 import pytest
@@ -183,3 +184,24 @@ def test_train_refuses_workers_without_batched_envs(tmp_path):
         train_task("search", "rl", out=tmp_path, iterations=1, workers=2)
     with pytest.raises(ValueError, match="--workers 3 splits the --envs"):
         train_task("search", "rl", out=tmp_path, iterations=1, envs=2, workers=3)
+
+
+def test_batched_training_resumes_to_the_uninterrupted_run(tmp_path):
+    from wtfg.checkpoint import load_checkpoint
+    from wtfg.learning import train_task
+
+    kw = dict(seed=3, frames_per_batch=60, envs=3)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        straight = train_task("search", "ld", out=tmp_path / "a", iterations=2, **kw)
+        train_task("search", "ld", out=tmp_path / "b", iterations=1, **kw)
+        resumed = train_task("search", "ld", out=tmp_path / "b", iterations=2, **kw)  # an interrupted run, resumed
+    assert straight["frames"] == resumed["frames"] >= 120
+    assert straight["final_mean_return"] == pytest.approx(resumed["final_mean_return"], abs=1e-9)
+    # the checkpoint keeps the scheduler's mean episode length, so the resumed run batches its rounds as
+    # the uninterrupted one did (batched differently, the float32 forward agrees only to round-off, and
+    # Adam turns that into weights ~1e-5 apart)
+    a, b = (load_checkpoint(tmp_path / d / "model.pt")["state_dict"] for d in "ab")
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    assert json.loads((tmp_path / "a" / "run.json").read_text())["envs"] == 3

@@ -171,3 +171,21 @@ def test_stack_measurements_marks_missing_readings_and_names_a_wrong_size():
     assert z["p"][0].tolist() == [1.0, 2.0] and np.isnan(z["p"][1]).all()
     with pytest.raises(ValueError, match="sensor 'p': frame 0"):
         stack_measurements([Frame(0, 0.0, {"p": [1.0, 2.0, 3.0]})], g.sensors)
+
+
+def test_wtfg_run_batch_gives_the_same_summary_without_logs(tmp_path, capsys):
+    import json
+
+    from wtfg.cli import main
+
+    for b in (1, 3):
+        assert main(["run", "demo", "--episodes", "3", "--seed", "4", "--batch", str(b), "--out",
+                     str(tmp_path / f"b{b}"), "--quiet"]) == 0
+    one, three = (json.loads((tmp_path / f"b{b}" / "summary.json").read_text()) for b in (1, 3))
+    assert [e["seed"] for e in three["episodes"]] == [4, 5, 6]
+    for a, b in zip(one["episodes"], three["episodes"]):
+        assert a == pytest.approx(b, rel=1e-9)
+    assert three["options"]["run"]["batch"] == 3
+    assert not list((tmp_path / "b3").glob("*.mcap")) and list((tmp_path / "b1").glob("*.mcap"))
+    with pytest.raises(ValueError, match="--batch"):
+        main(["run", "demo", "--batch", "0", "--out", str(tmp_path / "x"), "--quiet"])

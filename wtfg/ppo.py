@@ -196,10 +196,12 @@ class PPO:
     def state_dict(self) -> dict:
         return {"policy": self.policy.state_dict(), "critic": self.critic.state_dict(),
                 "policy_opt": self.policy_opt.state_dict(), "critic_opt": self.critic_opt.state_dict(),
-                "updates": self.updates}
+                "updates": self.updates, "episode_length": getattr(self, "_episode_length", None)}
 
     def load_state_dict(self, state: dict) -> None:
         self.updates = int(state.get("updates", 0))
+        if state.get("episode_length") is not None:  # collect_vector's schedule: a resumed run batches as before
+            self._episode_length = float(state["episode_length"])
         self.policy.load_state_dict(state["policy"])
         self.critic.load_state_dict(state["critic"])
         self.policy_opt.load_state_dict(state["policy_opt"])
