@@ -179,13 +179,15 @@ def test_wtfg_run_batch_gives_the_same_summary_without_logs(tmp_path, capsys):
     from wtfg.cli import main
 
     for b in (1, 3):
-        assert main(["run", "demo", "--episodes", "3", "--seed", "4", "--batch", str(b), "--out",
-                     str(tmp_path / f"b{b}"), "--quiet"]) == 0
+        assert main(["run", "search", "--targets", "2", "--max-steps", "40", "--episodes", "3", "--seed", "4",
+                     "--batch", str(b), "--out", str(tmp_path / f"b{b}"), "--quiet"]) == 0
     one, three = (json.loads((tmp_path / f"b{b}" / "summary.json").read_text()) for b in (1, 3))
     assert [e["seed"] for e in three["episodes"]] == [4, 5, 6]
     for a, b in zip(one["episodes"], three["episodes"]):
         assert a == pytest.approx(b, rel=1e-9)
+    assert any(e["found_fraction"] > 0 for e in one["episodes"])
     assert three["options"]["run"]["batch"] == 3
     assert not list((tmp_path / "b3").glob("*.mcap")) and list((tmp_path / "b1").glob("*.mcap"))
-    with pytest.raises(ValueError, match="--batch"):
-        main(["run", "demo", "--batch", "0", "--out", str(tmp_path / "x"), "--quiet"])
+    capsys.readouterr()
+    assert main(["run", "search", "--batch", "0", "--out", str(tmp_path / "x"), "--quiet"]) == 2
+    assert "--batch is the number of environments" in capsys.readouterr().err

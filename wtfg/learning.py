@@ -127,9 +127,11 @@ def train_task(task: TaskTraining | str, method: str, *, seed: int = 0, out, ite
         raise ValueError(f"--init starts PPO on the task factor from a trained modulator; {task.name} trains "
                          f"--method {method} otherwise")
     if envs is not None:
-        if method not in KINDS and not own_rl and not ppo_on_modulator:
+        batchable = _batched_rollouts(task)
+        if method not in KINDS and not own_rl and not (ppo_on_modulator and batchable):
             raise ValueError(f"--envs sets the vector envs of an end-to-end baseline ({', '.join(KINDS)}), of the "
-                             f"task factor's PPO or of a task's own rl trainer (the handover's); {task.name} --method "
+                             "task factor's PPO where its training env is a wtfg.rollouts.GraphModulatorEnv (search, "
+                             f"pressure plate) or of a task's own rl trainer (the handover's); {task.name} --method "
                              f"{method} plays its episodes in this process (leave --envs out)")
         if envs < 1:
             raise ValueError(f"--envs must be >= 1, got {envs}")
@@ -216,6 +218,14 @@ def train_task(task: TaskTraining | str, method: str, *, seed: int = 0, out, ite
         record["ppo"] = asdict(config)
     write_json(out / "training.json", record)
     return record
+
+
+def _batched_rollouts(task: TaskTraining) -> bool:
+    """Whether the task factor's training env can run in a :class:`wtfg.rollouts.VectorModulatorEnv`."""
+    from wtfg.rollouts import GraphModulatorEnv
+
+    env = task.modulator_env
+    return env is not None and isinstance(env, type) and issubclass(env, GraphModulatorEnv)
 
 
 def _training_env(modulator_env, bonus):

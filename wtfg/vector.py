@@ -17,7 +17,12 @@ returned in the order of ``seeds`` whatever order they finished in.
 **Against the GTSAM backend** the batched estimators are the filters (one Gauss–Newton step per
 update) where the tasks' GTSAM estimators are fixed-lag smoothers; on the task graphs their
 estimates agree to 1e-12 (``benchmarks/README.md``), so the same seeds give the same episodes
-(``tests/test_vector.py`` checks every task's AICON policy episode by episode).
+(``tests/test_vector.py`` checks every task's AICON policy episode by episode). Where the smoother's
+relinearisation matters, they do not: on the demo graph (a range–bearing sighting of a far target
+from a broad prior, where one Gauss–Newton step is poor and the smoother re-solves its window)
+AICON reaches the target on seeds 100–109 10 times in 10 on GTSAM (target estimate 0.03 m off at
+the end) and once on the batched filter (0.7–6 m off). Check such a graph against the GTSAM backend
+before batching it.
 
 The per-copy policy sees the copy's step as the single graph's :class:`wtfg.graph.StepResult`
 (:meth:`wtfg.batched.BatchedStepResult.copy`) and, as its ``graph`` argument, a view of its own
