@@ -316,3 +316,37 @@ def test_graph_build_picks_the_backend():
                        ({"backend": "jax", "batch": 2}, "unknown backend")]:
         with pytest.raises(ValueError, match=match):
             g.build(**bad)
+
+
+def test_iterated_updates_converge_to_the_map_of_one_nonlinear_step():
+    """With ``iterations=k`` an update is the iterated EKF: relinearised at its own estimate it converges to the
+    minimiser of ``‖x − μ⁻‖²_{P⁻} + ‖h(x) − z‖²_R`` (scipy, independent), which one EKF step misses."""
+    import numpy as np
+    from scipy.optimize import minimize
+    from wtfg.factors import BeaconRange
+
+    import wtfg
+
+    prior_mean, prior_var, noise = np.array([0.0, 0.0]), 4.0, 0.01
+    beacons = [(3.0, 0.0), (0.0, 2.5)]
+    world = wtfg.Graph().add(
+        *[wtfg.Sensor(f"r{i}", 1, noise) for i in range(2)],
+        wtfg.RecursiveEstimator("x", 2, (prior_mean.tolist(), [prior_var, prior_var]), process_noise=1e-9),
+        *[BeaconRange(f"range{i}", "x", f"r{i}", position=b) for i, b in enumerate(beacons)],
+    ).build()
+    truth = np.array([1.5, 1.2])
+    z = {f"r{i}": torch.tensor([[float(np.hypot(*(np.array(b) - truth)))]], dtype=torch.float64)
+         for i, b in enumerate(beacons)}
+
+    def objective(x):
+        P = prior_var + 1e-9
+        r = [z[f"r{i}"].item() - np.hypot(*(np.array(b) - x)) for i, b in enumerate(beacons)]
+        return float(((x - prior_mean) ** 2).sum() / P + sum(v * v for v in r) / noise)
+
+    best = minimize(objective, prior_mean + 0.1, method="BFGS", options={"gtol": 1e-12}).x
+    one = BatchedGraph(world, batch=1).step(z).beliefs["x"].mean[0].numpy()
+    it = BatchedGraph(world, batch=1, iterations=20).step(z).beliefs["x"].mean[0].numpy()
+    assert np.abs(it - best).max() < 1e-6, (it, best)
+    assert np.abs(one - best).max() > 1e-3  # one step is not there: the test can tell them apart
+    with pytest.raises(ValueError, match="iterations"):
+        BatchedGraph(world, batch=1, iterations=0)

@@ -191,3 +191,18 @@ def test_wtfg_run_batch_gives_the_same_summary_without_logs(tmp_path, capsys):
     capsys.readouterr()
     assert main(["run", "search", "--batch", "0", "--out", str(tmp_path / "x"), "--quiet"]) == 2
     assert "--batch is the number of environments" in capsys.readouterr().err
+
+
+def test_iterated_updates_give_the_demo_the_gtsam_smoothers_success():
+    """On the demo's range–bearing sighting one Gauss–Newton step is poor (the GTSAM smoother re-solves its
+    window); three iterated-EKF steps per update reach the target where GTSAM does."""
+    task = get_task("demo")
+    seeds = list(range(100, 106))
+    gtsam = _reference(task, "aicon", seeds, task.default_configs())
+    one, three = (play_batched(task, "aicon", seeds, batch=6, iterations=k) for k in (1, 3))
+    assert all(e.metrics["success"] == 1.0 for e in gtsam)
+    assert sum(e.metrics["success"] for e in one) < len(seeds)  # the EKF alone misses the target
+    assert all(e.metrics["success"] == 1.0 for e in three)
+    assert max(e.metrics["target_error"] for e in three) < 0.05
+    with pytest.raises(ValueError, match="Gauss–Newton"):
+        play_batched(task, "aicon", seeds, batch=2, iterations=0)

@@ -197,9 +197,15 @@ class BatchedGraph:
     Args:
         graph: a built :class:`wtfg.AiconGraph`, a :class:`wtfg.Graph` builder or its wiring.
         batch: the number of copies ``B``.
+        iterations: Gauss–Newton steps per update (default 1: the EKF step above, what the GTSAM
+            filter computes). With ``k > 1`` each update is an iterated EKF: the factors are
+            relinearised at the updated mean, ``μ_{i+1} = μ⁻ − K_i (r_i + H_i (μ⁻ − μ_i))``, and
+            the covariance and gradient paths are those of the last iterate (autograd through all
+            of them): closer to what GTSAM's fixed-lag smoother reports on a strongly nonlinear
+            factor met from a broad prior (a range–bearing sighting), where one step is poor.
     """
 
-    def __init__(self, graph, batch: int):
+    def __init__(self, graph, batch: int, iterations: int = 1):
         from wtfg.graph import Graph
 
         if isinstance(graph, Graph):
@@ -212,8 +218,12 @@ class BatchedGraph:
             raise TypeError(f"BatchedGraph needs a built AiconGraph, a Graph or its Wiring, got {type(graph).__name__}")
         if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
             raise ValueError(f"BatchedGraph: batch is the number of copies, a positive integer; got {batch!r}")
+        if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 1:
+            raise ValueError(f"BatchedGraph: iterations is the number of Gauss–Newton steps per update, a positive "
+                             f"integer (1: the EKF, GTSAM's filter); got {iterations!r}")
         self.structure = structure
         self.batch = batch
+        self.iterations = iterations
         self.order = structure.order
         self.paths = enumerate_paths(structure)
         self._on_path = {n for p in self.paths for n in p.trace[1:-1]}
@@ -385,7 +395,7 @@ class BatchedGraph:
             act, store = action_leaves(u, self.structure.drives[name]) if twin else (u, {})
             controls = [act[a] for a in spec.process.controls]
             mean_pred, cov_pred = predict(spec, current[name], controls)
-            linearized, masks = [], []
+            linearized, masks, factors = [], [], []
             for ic, slot in self.structure.feeds[name]:
                 ok = torch.ones(self.batch, dtype=torch.bool)
                 for k in ic.inputs:
@@ -401,7 +411,15 @@ class BatchedGraph:
                         continue
                 linearized.append((r, H, R))
                 masks.append(ok)
+                factors.append(TwinFactor(ic, slot, values, covs))
             belief = correct(mean_pred, cov_pred, linearized, masks)
+            for _ in range(self.iterations - 1):  # iterated EKF: relinearise at the updated mean
+                x = belief.mean
+                relinearized = []
+                for f in factors:
+                    r, H, R = linearize(f, x, batched=True)
+                    relinearized.append((r + (H @ (mean_pred - x).unsqueeze(-1)).squeeze(-1), H, R))
+                belief = correct(mean_pred, cov_pred, relinearized, masks)
         bad = ~(torch.isfinite(belief.mean).all(1) & torch.isfinite(belief.cov).flatten(1).all(1))
         if bool(bad.any()):
             used = [ic.name for ic, _ in self.structure.feeds[name]]

@@ -82,7 +82,8 @@ def _options(episodes: Episodes, extra: Mapping) -> dict:
 
 def run_episodes(task: Task | str, policy: str, configs: Mapping | None = None, out: Path | None = None, *,
                  episodes: int = 5, seed: int = 0, log: bool = True, plot: bool = True,
-                 checkpoint: str | None = None, progress: bool = False, batch: int = 1) -> dict:
+                 checkpoint: str | None = None, progress: bool = False, batch: int = 1,
+                 gn_iterations: int = 1) -> dict:
     """``wtfg run``: ``episodes`` seeded episodes of ``policy``; writes ``summary.json`` (returned), logs, figures.
 
     Args:
@@ -96,6 +97,7 @@ def run_episodes(task: Task | str, policy: str, configs: Mapping | None = None, 
         checkpoint: a ``model.pt`` for a learned policy (default: the shipped one).
         batch: ``1`` (default): the GTSAM graph, one episode after the other; ``B > 1``: ``B`` episodes at
             once on the batched torch graph (:func:`wtfg.vector.play_batched`: the same metrics, no MCAP logs).
+        gn_iterations: with ``batch > 1``, Gauss–Newton steps per estimator update of the batched graph.
     """
     from wtfg import __version__
 
@@ -133,7 +135,7 @@ def run_episodes(task: Task | str, policy: str, configs: Mapping | None = None, 
                         bar.update(1)
 
                 played_batch = play_batched(task, policy, range(seed, seed + episodes), eps.configs, batch=batch,
-                                            checkpoint=checkpoint, on_episode=done)
+                                            checkpoint=checkpoint, on_episode=done, iterations=gn_iterations)
                 played[:] = played_batch  # in seed order
             for k in range(seed, seed + episodes) if batch == 1 else ():
                 writer = None
@@ -160,7 +162,7 @@ def run_episodes(task: Task | str, policy: str, configs: Mapping | None = None, 
         summary = {
             "task": task.name, "policy": policy, "metric": task.metric,
             "options": _options(eps, {"run": {"episodes": episodes, "seed": seed, "checkpoint": checkpoint or "",
-                                              "batch": batch}}),
+                                              "batch": batch, "gn_iterations": gn_iterations}}),
             "episodes": [{"seed": e.seed, **e.metrics, **e.details} for e in played],
             "aggregate": aggregate([e.metrics for e in played]),
             "env_steps_per_s": steps / wall if wall > 0 else float("nan"),

@@ -169,7 +169,8 @@ def _run_one(task: Task | str, spec: EpisodeSpec, configs=None) -> dict:
     return _row(spec, run_spec(task, spec, configs))
 
 
-def _run_unit(task: Task | str, unit: tuple[EpisodeSpec, ...], configs=None, batch: int = 1) -> list[dict]:
+def _run_unit(task: Task | str, unit: tuple[EpisodeSpec, ...], configs=None, batch: int = 1,
+              iterations: int = 1) -> list[dict]:
     """The rows of one unit of work: a single episode on the GTSAM graph, or episodes of one method and
     condition played together on ``batch`` environments of the batched torch graph
     (:func:`wtfg.vector.play_batched`)."""
@@ -182,14 +183,14 @@ def _run_unit(task: Task | str, unit: tuple[EpisodeSpec, ...], configs=None, bat
     task = get_task(task)
     first = unit[0]
     played = play_batched(task, first.method, [s.env_seed for s in unit],
-                          task.configs_for(first.condition, first.value, configs), batch=batch)
+                          task.configs_for(first.condition, first.value, configs), batch=batch, iterations=iterations)
     return [_row(s, e.metrics) for s, e in zip(unit, played)]
 
 
 def _run_shared(shared: tuple, unit: tuple[EpisodeSpec, ...]) -> list[dict]:
     """:func:`_run_unit` with the task, configs and batch passed once (Ray hands the object-store value in)."""
-    task, configs, batch = shared
-    return _run_unit(task, unit, configs, batch)
+    task, configs, batch, iterations = shared
+    return _run_unit(task, unit, configs, batch, iterations)
 
 
 def units(task: Task, specs: list[EpisodeSpec], batch: int = 1, workers: int = 1) -> list[tuple[EpisodeSpec, ...]]:
@@ -214,7 +215,7 @@ def evaluate(task: Task | str, methods=None, *, seeds: int = 5, episodes: int = 
              sweeps: bool = True, values: int | None = None, sweep_methods=None, sweep_episodes: int | None = None,
              backend: str = "process", workers: int | None = None, progress: bool = False,
              only_sweeps: dict | None = None, grid: bool = True, configs=None,
-             ray_address: str | None = None, batch: int = 1) -> list[dict]:
+             ray_address: str | None = None, batch: int = 1, gn_iterations: int = 1) -> list[dict]:
     """Run (or resume) the protocol into ``out``; returns the sorted table rows as Python values
     (:func:`typed_row`; see :func:`plan` for the grid).
 
@@ -226,7 +227,8 @@ def evaluate(task: Task | str, methods=None, *, seeds: int = 5, episodes: int = 
 
     ``batch``: with ``batch > 1`` each worker plays up to ``batch`` episodes of one method and condition
     at once on the batched torch graph (:func:`wtfg.vector.play_batched`; the GTSAM graph with 1, the
-    default). The table does not depend on it: the same episodes give the same rows.
+    default). The table does not depend on it: the same episodes give the same rows. ``gn_iterations``:
+    Gauss–Newton steps per update of the batched graph (:class:`wtfg.batched.BatchedGraph`).
     """
     from tqdm import tqdm
 
@@ -258,7 +260,8 @@ def evaluate(task: Task | str, methods=None, *, seeds: int = 5, episodes: int = 
     bar = tqdm(total=len(specs), initial=len(specs) - len(todo), desc=f"eval {task.name}", disable=not progress)
     t0 = time.perf_counter()
     with _Appender(log) as append:
-        for rows in _execute(task, units(task, todo, batch, workers), backend, workers, configs, ray_address, batch):
+        for rows in _execute(task, units(task, todo, batch, workers), backend, workers, configs, ray_address, batch,
+                             gn_iterations):
             for row in rows:
                 append(row)
                 bar.update()
@@ -274,7 +277,7 @@ def evaluate(task: Task | str, methods=None, *, seeds: int = 5, episodes: int = 
     write_json(out / "summary.json", {"task": task.name, "metric": task.metric, "methods": methods, "seeds": seeds,
                                       "episodes": episodes, "rows": summary})
     timing = {"episodes_run": len(todo), "wall_s": round(time.perf_counter() - t0, 3), "backend": backend,
-              "workers": workers, "batch": batch,
+              "workers": workers, "batch": batch, "gn_iterations": gn_iterations,
               "seconds_per_episode": round((time.perf_counter() - t0) / len(todo), 3) if todo else None}
     if not todo and "last_run" in meta:  # nothing ran: keep the timing of the run that did the work
         timing = meta["last_run"]
@@ -304,7 +307,7 @@ def typed_row(row: dict) -> dict:
 
 
 def _execute(task: Task, todo: list[tuple[EpisodeSpec, ...]], backend: str, workers: int, configs=None,
-             ray_address=None, batch: int = 1):
+             ray_address=None, batch: int = 1, iterations: int = 1):
     """Yield the rows of each unit of ``todo`` as it finishes."""
     from wtfg.task import tasks
 
@@ -312,14 +315,14 @@ def _execute(task: Task, todo: list[tuple[EpisodeSpec, ...]], backend: str, work
         task = task.name  # workers find a registered task themselves: nothing to pickle
     if backend == "serial" or (backend == "process" and workers == 1):
         for s in todo:
-            yield _run_unit(task, s, configs, batch)
+            yield _run_unit(task, s, configs, batch, iterations)
     elif backend == "process":
         from concurrent.futures import as_completed
 
         from wtfg.workers import process_pool
 
         with process_pool(workers) as pool:
-            futures = [pool.submit(_run_unit, task, s, configs, batch) for s in todo]
+            futures = [pool.submit(_run_unit, task, s, configs, batch, iterations) for s in todo]
             for f in as_completed(futures):
                 yield f.result()
     elif backend == "ray":
@@ -334,7 +337,7 @@ def _execute(task: Task, todo: list[tuple[EpisodeSpec, ...]], backend: str, work
         elif started:
             ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
         remote = ray.remote(_run_shared)
-        shared = ray.put((task, configs, batch))  # once in the object store, not pickled into every call
+        shared = ray.put((task, configs, batch, iterations))  # once in the object store, not pickled into every call
         pending = [remote.remote(shared, s) for s in todo]
         try:
             while pending:

@@ -21,8 +21,10 @@ estimates agree to 1e-12 (``benchmarks/README.md``), so the same seeds give the 
 relinearisation matters, they do not: on the demo graph (a range–bearing sighting of a far target
 from a broad prior, where one Gauss–Newton step is poor and the smoother re-solves its window)
 AICON reaches the target on seeds 100–109 10 times in 10 on GTSAM (target estimate 0.03 m off at
-the end) and once on the batched filter (0.7–6 m off). Check such a graph against the GTSAM backend
-before batching it.
+the end) and once on the batched filter (0.7–6 m off). ``iterations=3`` (an iterated EKF,
+:class:`wtfg.batched.BatchedGraph`) reaches it 10 times in 10, 0.04 m off at most; on the task
+graphs 1 and 3 give the GTSAM episodes alike. Check such a graph against the GTSAM backend before
+batching it.
 
 The per-copy policy sees the copy's step as the single graph's :class:`wtfg.graph.StepResult`
 (:meth:`wtfg.batched.BatchedStepResult.copy`) and, as its ``graph`` argument, a view of its own
@@ -113,7 +115,8 @@ class _Copy:
 
 
 def play_batched(task, policy: str, seeds: Sequence[int], configs: Mapping | None = None, *, batch: int = 8,
-                 checkpoint=None, keep: bool = False, on_episode: Callable | None = None) -> list:
+                 checkpoint=None, keep: bool = False, on_episode: Callable | None = None,
+                 iterations: int = 1) -> list:
     """Play one episode per seed of ``policy`` on ``batch`` environments at once (module docstring).
 
     Args:
@@ -125,6 +128,8 @@ def play_batched(task, policy: str, seeds: Sequence[int], configs: Mapping | Non
         checkpoint: a ``model.pt`` for a learned policy (default: the shipped one).
         keep: keep each episode's rollout (frames and step results).
         on_episode: ``(episode) → None``, called as each episode finishes (e.g. a progress bar).
+        iterations: Gauss–Newton steps per estimator update (:class:`wtfg.batched.BatchedGraph`; 1: the
+            EKF, which the task graphs' GTSAM smoothers match).
 
     Returns:
         One :class:`wtfg.episodes.Episode` per seed, in the order of ``seeds``.
@@ -160,7 +165,7 @@ def play_batched(task, policy: str, seeds: Sequence[int], configs: Mapping | Non
             graph = eps.graph(seed)
             key = slots[0].graph(seed)  # slot 0's graph for this seed: one batched graph per structure
             if id(key) not in batched:
-                batched[id(key)] = BatchedGraph(key, batch=B)
+                batched[id(key)] = BatchedGraph(key, batch=B, iterations=iterations)
                 keys[id(key)] = key
             batched[id(key)].reset(envs=[b])
             frame = eps.driver.reset(seed)

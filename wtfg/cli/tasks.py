@@ -8,7 +8,7 @@ from pathlib import Path
 from wtfg.cli.options import add_config_groups, add_output_arguments, configs_from_args
 from wtfg.task import tasks_with
 
-RUN_OPTIONS = ("policy", "episodes", "seed", "checkpoint", "batch", "log", "plot", "out", "quiet")
+RUN_OPTIONS = ("policy", "episodes", "seed", "checkpoint", "batch", "gn_iterations", "log", "plot", "out", "quiet")
 """The options every ``wtfg run TASK`` has; a config field of the same name keeps its default."""
 
 
@@ -28,7 +28,7 @@ def _run(args) -> int:
     configs = configs_from_args(task.configs, args, skip=RUN_OPTIONS)
     s = run_episodes(task, args.policy, configs, Path(args.out), episodes=args.episodes, seed=args.seed,
                      log=args.log and args.batch == 1, plot=args.plot, checkpoint=getattr(args, "checkpoint", None),
-                     progress=not args.quiet, batch=args.batch)
+                     progress=not args.quiet, batch=args.batch, gn_iterations=args.gn_iterations)
     print(f"wtfg run {task.name}: policy {s['policy']}, {len(s['episodes'])} episodes from seed {args.seed} "
           "(mean ± std over episodes)")
     _print_metrics(s, task.metric)
@@ -58,6 +58,10 @@ def add_run(sub) -> None:
         p.add_argument("--batch", type=int, default=1, metavar="B",
                        help="play B episodes at once on the batched torch graph (same metrics, faster, no MCAP "
                        "logs); default 1: the GTSAM graph, one episode after the other")
+        p.add_argument("--gn-iterations", type=int, default=1, metavar="K",
+                       help="with --batch: Gauss–Newton steps per estimator update of the batched graph (default 1, "
+                       "the EKF, which the tasks' GTSAM graphs match; 3 where one step is poor, e.g. the demo's "
+                       "range–bearing sighting)")
         if task.learned:
             p.add_argument("--checkpoint", default=None, metavar="MODEL",
                            help=f"model.pt of a trained {'/'.join(task.learned)} policy (default: the shipped one)")
@@ -125,7 +129,8 @@ def _eval(args) -> int:
     rows = evaluate(task, methods, seeds=seeds, episodes=episodes, out=Path(args.out), sweeps=not args.no_sweeps,
                     values=values, sweep_methods=sweep_methods, sweep_episodes=args.sweep_episodes,
                     backend=args.backend, workers=args.workers, progress=not args.quiet, only_sweeps=only,
-                    grid=not args.sweeps_only, ray_address=args.ray_address, batch=args.batch)
+                    grid=not args.sweeps_only, ray_address=args.ray_address, batch=args.batch,
+                    gn_iterations=args.gn_iterations)
     summary = json.loads((Path(args.out) / "summary.json").read_text())
     m = summary["metric"]
     print(f"wtfg eval {task.name}: {len(rows)} episodes ({seeds} seeds × {episodes} episodes per method and "
@@ -166,6 +171,8 @@ def add_eval(sub) -> None:
     ev.add_argument("--batch", type=int, default=1, metavar="B",
                     help="each worker plays up to B episodes of a method at once on the batched torch graph (the "
                     "same table, faster); default 1: the GTSAM graph, one episode per worker")
+    ev.add_argument("--gn-iterations", type=int, default=1, metavar="K",
+                    help="with --batch: Gauss–Newton steps per estimator update of the batched graph (default 1)")
     ev.add_argument("--ray-address", default=None, metavar="ADDRESS",
                     help="with --backend ray: the running cluster to use (e.g. auto after `ray start --head`, or "
                     "HOST:6379; default: $RAY_ADDRESS, else a local Ray instance of --workers CPUs)")
