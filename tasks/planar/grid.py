@@ -37,10 +37,15 @@ class GridSpec:
         return self.size * self.size
 
     def centres(self) -> np.ndarray:
-        """``(G², 2)`` cell centres (x, y), row-major."""
-        c = self.low + (np.arange(self.size) + 0.5) * self.cell
-        xx, yy = np.meshgrid(c, c)
-        return np.stack([xx.ravel(), yy.ravel()], 1)
+        """``(G², 2)`` cell centres (x, y), row-major (computed once per grid; read-only)."""
+        out = self.__dict__.get("_centres")  # a frozen dataclass: cached beside its fields
+        if out is None:
+            c = self.low + (np.arange(self.size) + 0.5) * self.cell
+            xx, yy = np.meshgrid(c, c)
+            out = np.stack([xx.ravel(), yy.ravel()], 1)
+            out.flags.writeable = False
+            self.__dict__["_centres"] = out
+        return out
 
     def index_of(self, p) -> np.ndarray:
         """Cell index of each point ``(..., 2)`` (points on the border go to the nearest cell)."""

@@ -219,10 +219,13 @@ class SearchEnv(ParallelEnv):
         return new
 
     def occupancy(self) -> np.ndarray:
-        """``(G²,)`` true occupancy: obstacles and uncollected targets."""
-        c = self.config
-        live = [(t, c.target_radius) for t, k in zip(self.layout.targets, self.collected) if not k]
-        return np.maximum(self._static_occupancy, occupancy_of(self.spec, live))
+        """``(G²,)`` true occupancy: obstacles and uncollected targets (recomputed when a target is collected)."""
+        key = self.collected.tobytes()
+        if getattr(self, "_occupancy", (None,))[0] != key or self._occupancy[2] is not self.layout:
+            c = self.config
+            live = [(t, c.target_radius) for t, k in zip(self.layout.targets, self.collected) if not k]
+            self._occupancy = (key, np.maximum(self._static_occupancy, occupancy_of(self.spec, live)), self.layout)
+        return self._occupancy[1].copy()
 
     def _sense(self) -> None:
         c, rng = self.config, self._rng
