@@ -49,6 +49,11 @@ class GraphModulatorEnv(ABC):
     """The graph's step result behind the current observation."""
     observation = None
 
+    def world_key_for(self, seed: int) -> Hashable | None:
+        """The :attr:`world_key` the episode of ``seed`` will have, where it is known before :meth:`begin`
+        (``None``: not known; :class:`ProcessVectorEnv` then places episodes by slot)."""
+        return None
+
     @abstractmethod
     def begin(self, seed: int):
         """Start the episode of ``seed`` (set :attr:`graph`, :attr:`world_key`, :attr:`driver`); returns its first
@@ -180,12 +185,16 @@ class VectorModulatorEnv:
 
 
 class ProcessVectorEnv:
-    """A :class:`VectorModulatorEnv` split over ``workers`` processes: slot ``b`` lives in worker ``b mod W``.
+    """A :class:`VectorModulatorEnv` split over ``workers`` processes.
 
-    The same interface (:meth:`start`, :meth:`poll`, :meth:`act_all`), the same rollouts (each slot's
+    The same interface (:meth:`start`, :meth:`poll`, :meth:`act_all`) and the same rollouts (each
     episode is the same whichever process plays it); the workers step their physics and their
-    batched graphs in parallel while this process decides. ``make_env`` must be picklable (a
-    module-level function or class, or a ``functools.partial`` of one): the workers are spawned.
+    batched graphs in parallel while this process decides. An episode is placed by its graph
+    structure where the env can tell it from the seed (:meth:`GraphModulatorEnv.world_key_for`):
+    each structure has one worker (assigned in order of first appearance), so a round's batched
+    steps are shared out between the workers instead of every worker stepping every structure with
+    fewer copies; otherwise slot ``b`` plays in worker ``b mod W``. ``make_env`` must be picklable
+    (a module-level function or class, or a ``functools.partial`` of one): the workers are spawned.
     """
 
     def __init__(self, make_env: Callable, batch: int, workers: int):
@@ -194,12 +203,12 @@ class ProcessVectorEnv:
         if isinstance(workers, bool) or not isinstance(workers, int) or not 1 <= workers <= batch:
             raise ValueError(f"workers must be an integer in [1, batch = {batch}], got {workers!r}")
         self.batch, self.workers = batch, workers
+        self._probe = make_env()  # tells an episode's structure from its seed
         ctx = mp.get_context("spawn")
         self._pipes, self._procs = [], []
         for w in range(workers):
             mine, theirs = ctx.Pipe()
-            p = ctx.Process(target=_worker, args=(theirs, make_env, len(range(w, batch, workers)), os.getpid(),
-                                                  _picklable_filters()),
+            p = ctx.Process(target=_worker, args=(theirs, make_env, batch, os.getpid(), _picklable_filters()),
                             daemon=True, name=f"wtfg-rollout-{w}")
             p.start()
             theirs.close()
@@ -208,9 +217,24 @@ class ProcessVectorEnv:
         for w, pipe in enumerate(self._pipes):
             _answer(pipe, w)  # the worker built its envs (or says why it could not)
         self._starts: dict[int, list] = {w: [] for w in range(workers)}
+        self._free = {w: list(range(batch))[::-1] for w in range(workers)}  # each worker can hold every slot
+        self._where: dict[int, tuple[int, int]] = {}  # slot → (worker, its local slot)
+        self._slot: dict[tuple[int, int], int] = {}
+        self._owner: dict = {}  # structure → worker
 
     def start(self, b: int, seed: int) -> None:
-        self._starts[b % self.workers].append((b // self.workers, int(seed)))
+        key = getattr(self._probe, "world_key_for", lambda s: None)(int(seed))
+        if key is None:
+            w = b % self.workers
+        else:
+            w = self._owner.setdefault(key, len(self._owner) % self.workers)
+        if b in self._where:  # the slot's last episode has ended: free its place
+            old = self._where.pop(b)
+            del self._slot[old]
+            self._free[old[0]].append(old[1])
+        i = self._free[w].pop()
+        self._where[b], self._slot[(w, i)] = (w, i), b
+        self._starts[w].append((i, int(seed)))
 
     def poll(self) -> dict[int, object]:
         for w, pipe in enumerate(self._pipes):
@@ -218,18 +242,19 @@ class ProcessVectorEnv:
             self._starts[w] = []
         ready = {}
         for w, pipe in enumerate(self._pipes):
-            ready.update({i * self.workers + w: obs for i, obs in _answer(pipe, w).items()})
+            ready.update({self._slot[(w, i)]: obs for i, obs in _answer(pipe, w).items()})
         return ready
 
     def act_all(self, decisions: Mapping[int, object]) -> dict[int, tuple]:
         parts: dict[int, dict] = {w: {} for w in range(self.workers)}
         for b, d in decisions.items():
-            parts[b % self.workers][b // self.workers] = d
+            w, i = self._where[b]
+            parts[w][i] = d
         for w, pipe in enumerate(self._pipes):
             _send(pipe, ("act", parts[w]))
         out = {}
         for w, pipe in enumerate(self._pipes):
-            out.update({i * self.workers + w: r for i, r in _answer(pipe, w).items()})
+            out.update({self._slot[(w, i)]: r for i, r in _answer(pipe, w).items()})
         return out
 
     def close(self) -> None:

@@ -169,11 +169,14 @@ class PressurePlateModulatorEnv(GraphModulatorEnv):
         self._world = Worlds(lazy("wtfg.tasks.pressure_plate.graph:build_pressure_plate_graph"), self.base,
                              self.graph_config, "robots")
 
+    def world_key_for(self, seed: int) -> int:
+        """The episode's robot count (its graph structure), drawn from the seed."""
+        return self.robots[np.random.default_rng(seed).integers(len(self.robots))]
+
     def begin(self, seed: int):
         from wtfg.tasks.pressure_plate.driver import PressurePlateDriver
 
-        rng = np.random.default_rng(seed)
-        n = self.robots[rng.integers(len(self.robots))]
+        n = self.world_key_for(seed)
         self.config, self.graph, self.names = self._world(n)
         self.world_key = n
         self.driver = PressurePlateDriver(PressurePlateEnv(self.config), self.names)

@@ -122,10 +122,14 @@ class SearchModulatorEnv(GraphModulatorEnv):
         self.graph_config, self.policy_config = graph or GraphConfig(), policy or PolicyConfig()
         self._world = Worlds(build_search_graph, self.base, self.graph_config, "targets")
 
+    def world_key_for(self, seed: int) -> int:
+        """The episode's target count (its graph structure), drawn from the seed."""
+        return self.targets[np.random.default_rng(seed).integers(len(self.targets))]
+
     def begin(self, seed: int):
         from wtfg.tasks.search.driver import SearchDriver
 
-        m = self.targets[np.random.default_rng(seed).integers(len(self.targets))]
+        m = self.world_key_for(seed)
         self.config, self.graph, self.names = self._world(m)
         self.world_key = m
         self.driver = SearchDriver(SearchEnv(self.config), self.names)
