@@ -106,7 +106,7 @@ class _Copy:
 
     seed: int
     index: int  # position in the seed list
-    graph: object  # the episode's built AiconGraph (the batched graph's key)
+    graph: int  # id of slot 0's built graph for the episode's seed (the batched graph's key)
     view: CopyView
     frame: object
     actions: dict = field(default_factory=dict)
@@ -152,9 +152,8 @@ def play_batched(task, policy: str, seeds: Sequence[int], configs: Mapping | Non
     slots = [task.episodes(configs) for _ in range(B)]
     try:
         rules = [s.policy(policy, checkpoint or None) for s in slots]
-        gradients = True
         batched: dict[int, BatchedGraph] = {}  # id(built graph of slot 0) → its batched graph
-        keys: dict[int, object] = {}
+        keys: dict[int, object] = {}  # those graphs, held so that their ids stay theirs
         waiting = list(enumerate(seeds))[::-1]
         running: dict[int, _Copy] = {}
         done: dict[int, Episode] = {}
@@ -202,7 +201,7 @@ def play_batched(task, policy: str, seeds: Sequence[int], configs: Mapping | Non
                 z = stack_measurements([c.frame for c in copies], bg.sensors)
                 u = stack_actions([c.frame.actions for c in copies], bg.actions)
                 out = bg.step({n: torch.from_numpy(v) for n, v in z.items()},
-                              {n: torch.from_numpy(v) for n, v in u.items()}, envs=idx, gradients=gradients)
+                              {n: torch.from_numpy(v) for n, v in u.items()}, envs=idx, gradients=True)
                 share = (time.perf_counter() - ts) / len(idx)
                 for j, (b, c) in enumerate(zip(idx, copies)):
                     ts = time.perf_counter()
