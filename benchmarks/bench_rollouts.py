@@ -87,9 +87,8 @@ def collect(task: str, frames: int, batch: int, workers: int, seed: int = 0) -> 
         if hasattr(env, "close"):
             env.close()
     kept = len(r.actions)
-    surplus = getattr(r, "surplus", 0)
     return {"frames": kept, "episodes": len(r.episode_returns), "wall": wall, "fps": kept / wall,
-            "surplus_episodes": surplus}
+            "surplus_episodes": r.surplus}
 
 
 def evaluate(task: str, episodes: int, batch: int) -> dict:

@@ -154,6 +154,24 @@ class Rollout:
     targets: list[torch.Tensor] = field(default_factory=list)
     episode_returns: list[float] = field(default_factory=list)
     episode_infos: list[dict] = field(default_factory=list)
+    surplus: int = 0
+    """Episodes :meth:`PPO.collect_vector` played past the kept prefix and dropped."""
+
+    def add_episode(self, steps, rewards, values, dones, episode_return: float, info: dict, config) -> None:
+        """Append one whole episode: ``steps`` ``(input, action, log_prob)``, its rewards and dones per step,
+        ``values`` ``V(s^0..s^T)`` (the last 0 for a terminal state), with per-robot GAE (:func:`per_robot_gae`)."""
+        N = steps[0][0].robots.shape[1]
+        R = torch.stack(rewards).view(-1, N)
+        mask = torch.stack([s[0].robot_mask[0] for s in steps])
+        adv, targets = per_robot_gae(R, torch.stack(values), torch.tensor(dones), mask, config.gamma, config.lam)
+        for t, (i, a, lp) in enumerate(steps):
+            self.inputs.append(i)
+            self.actions.append(a)
+            self.log_probs.append(lp)
+            self.advantages.append(adv[t])
+            self.targets.append(targets[t])
+        self.episode_returns.append(episode_return)
+        self.episode_infos.append(info)
 
 
 def _prefix(episodes: list[dict], frames: int) -> int | None:
@@ -231,18 +249,7 @@ class PPO:
                 ret += float(torch.as_tensor(reward).sum())
             # a terminal state has no value; a cut-off one bootstraps from the critic
             values.append(torch.zeros(()) if terminated else self.critic(inp)[0])
-            N = steps[0][0].robots.shape[1]
-            R = torch.stack(rewards).view(-1, N)
-            mask = torch.stack([s[0].robot_mask[0] for s in steps])
-            adv, targets = per_robot_gae(R, torch.stack(values), torch.tensor(dones), mask, cfg.gamma, cfg.lam)
-            for t, (i, a, lp) in enumerate(steps):
-                out.inputs.append(i)
-                out.actions.append(a)
-                out.log_probs.append(lp)
-                out.advantages.append(adv[t])
-                out.targets.append(targets[t])
-            out.episode_returns.append(ret)
-            out.episode_infos.append(info)
+            out.add_episode(steps, rewards, values, dones, ret, info, cfg)
         return out
 
     @torch.no_grad()
@@ -321,20 +328,8 @@ class PPO:
         self._episode_length = sum(len(e["steps"]) for e in episodes) / len(episodes)
         out = Rollout()
         for e in episodes[:keep]:
-            steps = e["steps"]
-            N = steps[0][0].robots.shape[1]
-            R = torch.stack(e["rewards"]).view(-1, N)
-            mask = torch.stack([st[0].robot_mask[0] for st in steps])
-            adv, targets = per_robot_gae(R, torch.stack([*e["values"], e["final"]]), torch.tensor(e["dones"]), mask,
-                                         cfg.gamma, cfg.lam)
-            for t, (i, a, lp) in enumerate(steps):
-                out.inputs.append(i)
-                out.actions.append(a)
-                out.log_probs.append(lp)
-                out.advantages.append(adv[t])
-                out.targets.append(targets[t])
-            out.episode_returns.append(e["return"])
-            out.episode_infos.append(e["info"])
+            out.add_episode(e["steps"], e["rewards"], [*e["values"], e["final"]], e["dones"], e["return"], e["info"],
+                            cfg)
         out.surplus = len(episodes) - keep
         return out
 

@@ -24,9 +24,8 @@ from abc import ABC, abstractmethod
 from collections.abc import Callable, Hashable, Mapping
 
 import numpy as np
-import torch
 
-from wtfg.vector import stack_actions, stack_measurements
+from wtfg.vector import step_frames
 
 __all__ = ["GraphModulatorEnv", "ProcessVectorEnv", "VectorModulatorEnv"]
 
@@ -153,12 +152,7 @@ class VectorModulatorEnv:
             groups.setdefault(self._key[b], []).append(b)
         for key, idx in groups.items():
             idx.sort()
-            bg = self._graphs[key]
-            frames = [self._pending[b] for b in idx]
-            z = stack_measurements(frames, bg.sensors)
-            u = stack_actions([f.actions for f in frames], bg.actions)
-            out = bg.step({n: torch.from_numpy(v) for n, v in z.items()},
-                          {n: torch.from_numpy(v) for n, v in u.items()}, envs=idx)
+            out, _ = step_frames(self._graphs[key], [self._pending[b] for b in idx], idx)
             for j, b in enumerate(idx):
                 nxt = self.envs[b].advance(out.copy(j))
                 if nxt is None:
@@ -312,19 +306,13 @@ def _picklable_filters() -> list:
 
 def _worker(pipe, make_env, batch: int, parent: int, filters=()) -> None:
     """A worker of :class:`ProcessVectorEnv`: its own vector env of ``batch`` slots, driven over ``pipe``."""
-    import threading
-    import time
     import traceback
     import warnings
 
     from wtfg.threads import one_thread
+    from wtfg.workers import exit_with_parent
 
-    def watch():  # end with the parent, also when it was killed
-        while os.getppid() == parent:
-            time.sleep(1.0)
-        os._exit(0)
-
-    threading.Thread(target=watch, daemon=True).start()
+    exit_with_parent(parent)
     one_thread()
     try:
         for action, message, category, module, lineno in reversed(list(filters)):  # the parent's, in its order

@@ -45,7 +45,7 @@ import torch
 
 from wtfg.belief import DTYPE
 
-__all__ = ["play_batched", "stack_actions", "stack_measurements"]
+__all__ = ["play_batched", "stack_actions", "stack_measurements", "step_frames"]
 
 
 def stack_measurements(frames: Sequence, sensors: Mapping) -> dict[str, np.ndarray]:
@@ -81,6 +81,17 @@ def stack_actions(actions: Sequence[Mapping[str, np.ndarray]], specs: Mapping) -
                 rows[i] = np.asarray(v, dtype=np.float64).reshape(-1)
         out[name] = rows
     return out
+
+
+def step_frames(graph, frames: Sequence, envs) -> tuple:
+    """One :meth:`wtfg.batched.BatchedGraph.step` of the copies ``envs`` (increasing) on their ``frames``
+    (readings and the actions that led to them); returns ``(result, readings)``, the readings as stacked by
+    :func:`stack_measurements`."""
+    z = stack_measurements(frames, graph.sensors)
+    u = stack_actions([f.actions for f in frames], graph.actions)
+    out = graph.step({n: torch.from_numpy(v) for n, v in z.items()},
+                     {n: torch.from_numpy(v) for n, v in u.items()}, envs=envs)
+    return out, z
 
 
 class CopyView:
@@ -198,10 +209,7 @@ def play_batched(task, policy: str, seeds: Sequence[int], configs: Mapping | Non
                     continue
                 copies = [running[b] for b in idx]
                 ts = time.perf_counter()
-                z = stack_measurements([c.frame for c in copies], bg.sensors)
-                u = stack_actions([c.frame.actions for c in copies], bg.actions)
-                out = bg.step({n: torch.from_numpy(v) for n, v in z.items()},
-                              {n: torch.from_numpy(v) for n, v in u.items()}, envs=idx, gradients=True)
+                out, z = step_frames(bg, [c.frame for c in copies], idx)
                 share = (time.perf_counter() - ts) / len(idx)
                 for j, (b, c) in enumerate(zip(idx, copies)):
                     ts = time.perf_counter()

@@ -17,13 +17,18 @@ POLL_S = 1.0
 """How often a worker checks that its parent is alive [s]."""
 
 
-def _start(parent: int, initializer, initargs: tuple) -> None:
+def exit_with_parent(parent: int) -> None:
+    """Start a daemon thread that ends this process once ``parent`` (a pid) is gone, also when it was killed."""
     def watch():
         while os.getppid() == parent:
             time.sleep(POLL_S)
         os._exit(0)
 
     threading.Thread(target=watch, daemon=True, name="exit-with-parent").start()
+
+
+def _start(parent: int, initializer, initargs: tuple) -> None:
+    exit_with_parent(parent)
     if initializer is not None:
         initializer(*initargs)
 

@@ -171,6 +171,7 @@ class SearchEnv(ParallelEnv):
         self.steps = 0
         self.agents = list(self.possible_agents)
         self._static_occupancy = occupancy_of(self.spec, [(o, c.obstacle_radius) for o in layout.obstacles])
+        self._occupancy = None  # (collected flags, occupancy) of this layout, filled by occupancy()
         self._sense()
         self._potential = self._tsp_potential()
         return self._observations(), self._infos()
@@ -221,10 +222,10 @@ class SearchEnv(ParallelEnv):
     def occupancy(self) -> np.ndarray:
         """``(G²,)`` true occupancy: obstacles and uncollected targets (recomputed when a target is collected)."""
         key = self.collected.tobytes()
-        if getattr(self, "_occupancy", (None,))[0] != key or self._occupancy[2] is not self.layout:
+        if self._occupancy is None or self._occupancy[0] != key:
             c = self.config
             live = [(t, c.target_radius) for t, k in zip(self.layout.targets, self.collected) if not k]
-            self._occupancy = (key, np.maximum(self._static_occupancy, occupancy_of(self.spec, live)), self.layout)
+            self._occupancy = (key, np.maximum(self._static_occupancy, occupancy_of(self.spec, live)))
         return self._occupancy[1].copy()
 
     def _sense(self) -> None:
