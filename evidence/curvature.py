@@ -26,6 +26,8 @@ from torch.func import jacrev
 from wtfg.evidence.likelihoods import misfit, output_hessian_root
 
 STRUCTURES = ("exact", "ggn", "kron", "diag")
+DENSE_GGN_MAX = 2000
+"""``kron`` keeps the joint GGN of the ``dense`` blocks up to this many parameters, their diagonal above."""
 
 
 class LaplaceError(RuntimeError):
@@ -117,20 +119,23 @@ class DiagonalCurvature(Curvature):
 
 
 class KroneckerCurvature(Curvature):
-    """Block-diagonal ``C``: ``(1/N) G ⊗ A`` per linear block, full matrices for the dense blocks.
+    """Block-diagonal ``C``: ``(1/n) G ⊗ A`` per linear block, full matrices or diagonals for the dense blocks.
 
-    ``kron`` is a list of ``(index (out·(in+1),), G (out, out), A (in+1, in+1), n)``; ``dense`` a list
-    of ``(index, matrix)``.
+    ``kron`` is a list of ``(index (out·(in+1),), G (out, out), A (in+1, in+1), n)`` (``n`` the rows
+    behind ``A``); ``dense`` a list of ``(index, matrix)``; ``diagonal`` a list of ``(index, (k,) diagonal)``.
     """
 
     structure = "kron"
 
-    def __init__(self, dim: int, kron: list, dense: list):
+    def __init__(self, dim: int, kron: list, dense: list, diagonal: list = ()):
         self.dim = dim
         self.kron = kron
-        self.dense_blocks = dense
+        self.dense_blocks = list(dense)
+        self.diagonal_blocks = list(diagonal)
         self._kron_eig = [(torch.linalg.eigvalsh(g) / n, torch.linalg.eigvalsh(a)) for _, g, a, n in kron]
-        self._dense = [DenseCurvature(m, "kron") for _, m in dense]
+        # (index, curvature of those parameters) for the dense and the diagonal blocks alike
+        self._rest = ([(index, DenseCurvature(m, "kron")) for index, m in self.dense_blocks]
+                      + [(index, DiagonalCurvature(d)) for index, d in self.diagonal_blocks])
 
     def _block_values(self, scale, alpha, group_index):
         for (index, *_), (eg, ea) in zip(self.kron, self._kron_eig):
@@ -145,7 +150,7 @@ class KroneckerCurvature(Curvature):
         total = scale.new_zeros(()) if isinstance(scale, torch.Tensor) else torch.zeros((), dtype=torch.float64)
         for _, values in self._block_values(scale, alpha, group_index):
             total = total + torch.log(values).sum()
-        for (index, _), block in zip(self.dense_blocks, self._dense):
+        for index, block in self._rest:
             local_groups, local_index = group_index[index].unique(return_inverse=True)
             total = total + block.logdet(scale, alpha[local_groups], local_index)
         return total
@@ -154,7 +159,7 @@ class KroneckerCurvature(Curvature):
         out = torch.zeros(len(alpha), dtype=torch.float64)
         for g, values in self._block_values(scale, alpha, group_index):
             out[g] += (1.0 / values).sum()
-        for (index, _), block in zip(self.dense_blocks, self._dense):
+        for index, block in self._rest:
             local_groups, local_index = group_index[index].unique(return_inverse=True)
             out = out.index_add(0, local_groups, block.trace_inverse(scale, alpha[local_groups], local_index))
         return out
@@ -165,6 +170,8 @@ class KroneckerCurvature(Curvature):
             c[index.unsqueeze(1), index.unsqueeze(0)] = torch.kron(g, a) / n
         for index, m in self.dense_blocks:
             c[index.unsqueeze(1), index.unsqueeze(0)] = m
+        for index, d in self.diagonal_blocks:
+            c[index, index] = d
         return c
 
 
@@ -201,35 +208,78 @@ def _ggn_matrix(policy, data, theta, index=None) -> torch.Tensor:
 
 
 def _kron(policy, data, theta, layout) -> KroneckerCurvature:
+    """K-FAC for the linear blocks; for the dense ones their GGN (joint up to :data:`DENSE_GGN_MAX` parameters,
+    else its diagonal): from exact per-row gradients where the forward pass recorded a layer norm's affine
+    part (:class:`wtfg.evidence.networks.NormAffine`), by Jacobians for the rest."""
     linear = [b for b in layout.blocks if b.kind == "linear"]
     theta_g = theta.detach().clone().requires_grad_(True)
     record: list = []
     f = policy.outputs(layout.unflatten(theta_g), data, record)
-    recorded = {name: (a, s) for name, a, s in record}
-    missing = [b.name for b in linear if b.name not in recorded]
+    calls: dict[str, list] = {}
+    norms = [r for r in record if not isinstance(r, tuple)]
+    for name, a, s in (r for r in record if isinstance(r, tuple)):  # a layer applied more than once: once per call
+        calls.setdefault(name, []).append((a, s))
+    missing = [b.name for b in linear if b.name not in calls]
     if missing:
         raise LaplaceError(f"{policy.name}: linear blocks {missing} were not recorded by its forward pass; "
                            "pass record to every MLP call")
+    n, k = f.shape
+    bad = [r for r in norms if r.s.shape[0] != n]
+    if bad:
+        raise LaplaceError(f"{policy.name}: a recorded layer norm's leading dimension is {bad[0].s.shape[0]}, not the "
+                           f"{n} rows: per-row gradients need the rows first")
     root = output_hessian_root(policy.likelihood, f)
     names = [b.name for b in linear]
-    g_factors = {name: torch.zeros(recorded[name][1].shape[1], recorded[name][1].shape[1], dtype=torch.float64)
+    outputs = [s for name in names for _, s in calls[name]] + [r.s for r in norms]
+    owners = [name for name in names for _ in calls[name]]
+    g_factors = {name: torch.zeros(calls[name][0][1].shape[1], calls[name][0][1].shape[1], dtype=torch.float64)
                  for name in names}
-    for j in range(f.shape[1] if names else 0):
-        grads = torch.autograd.grad(f, [recorded[name][1] for name in names], grad_outputs=root[:, :, j],
-                                    retain_graph=True, allow_unused=True)
-        for name, g in zip(names, grads):
+    per_row = {name: torch.zeros(k, n, layout.slices[name].stop - layout.slices[name].start, dtype=torch.float64)
+               for r in norms for name in (r.weight, r.bias) if name is not None}
+    for j in range(k if outputs else 0):
+        grads = torch.autograd.grad(f, outputs, grad_outputs=root[:, :, j], retain_graph=True, allow_unused=True)
+        for name, g in zip(owners, grads):
             if g is not None:
                 g_factors[name] += g.T @ g
-    n = len(data)
-    kron = [(torch.arange(layout.slices[b.name].start, layout.slices[b.name].stop), g_factors[b.name],
-             recorded[b.name][0].detach().T @ recorded[b.name][0].detach(), n) for b in linear]
-    dense_index = [torch.arange(layout.slices[b.name].start, layout.slices[b.name].stop)
-                   for b in layout.blocks if b.kind == "dense"]
-    dense = []
-    if dense_index:
-        index = torch.cat(dense_index)
-        dense = [(index, _ggn_matrix(policy, data, theta.detach(), index))]
-    return KroneckerCurvature(layout.dim, kron, dense)
+        for r, g in zip(norms, grads[len(owners):]):
+            if g is None:
+                continue
+            rows = g.reshape(n, -1, g.shape[-1])
+            if r.weight is not None:
+                per_row[r.weight][j] += (rows * r.xhat.detach().reshape(rows.shape)).sum(1)
+            if r.bias is not None:
+                per_row[r.bias][j] += rows.sum(1)
+    kron = []
+    for b in linear:
+        a = torch.cat([a.detach() for a, _ in calls[b.name]])
+        # rows: one per (decision, position) the layer saw — K-FAC "expand" for shared weights
+        kron.append((torch.arange(layout.slices[b.name].start, layout.slices[b.name].stop), g_factors[b.name],
+                     a.T @ a, a.shape[0]))
+    dense, diagonal = [], []
+
+    def add(index, pieces):
+        if len(index) <= DENSE_GGN_MAX:
+            c = torch.zeros(len(index), len(index), dtype=torch.float64)
+            for m in pieces:
+                flat = m.reshape(-1, len(index))
+                c += flat.T @ flat
+            dense.append((index, c))
+        else:  # too many for one matrix: their diagonal
+            diag = torch.zeros(len(index), dtype=torch.float64)
+            for m in pieces:
+                diag += (m.reshape(-1, len(index)) ** 2).sum(0)
+            diagonal.append((index, diag))
+
+    def indices(blocks):
+        return torch.cat([torch.arange(layout.slices[b].start, layout.slices[b].stop) for b in blocks])
+
+    if per_row:
+        add(indices(per_row), [torch.cat(list(per_row.values()), dim=2)])
+    rest = [b.name for b in layout.blocks if b.kind == "dense" and b.name not in per_row]
+    if rest:
+        index = indices(rest)
+        add(index, _ggn_pieces(policy, data, theta.detach(), index))
+    return KroneckerCurvature(layout.dim, kron, dense, diagonal)
 
 
 def curvature(policy, data, theta: torch.Tensor, structure: str) -> Curvature:
@@ -255,7 +305,8 @@ def curvature(policy, data, theta: torch.Tensor, structure: str) -> Curvature:
     elif isinstance(result, DiagonalCurvature):
         pieces = [result.diagonal]
     else:
-        pieces = [m for _, g, a, _ in result.kron for m in (g, a)] + [m for _, m in result.dense_blocks]
+        pieces = ([m for _, g, a, _ in result.kron for m in (g, a)] + [m for _, m in result.dense_blocks]
+                  + [d for _, d in result.diagonal_blocks])
     if not all(bool(torch.isfinite(p).all()) for p in pieces):
         raise LaplaceError(f"{policy.name}: the {structure} curvature has NaN or inf entries; check the dataset's "
                            "scale and the MAP fit")

@@ -6,6 +6,8 @@ Row ``n`` of a :class:`PolicyDataset` is one decision of one robot at one step:
 * ``gradients`` ``(N, P, A)`` and ``available`` ``(N, P)``: the AICON path gradients
   ``∇^p_a g_k`` of that step (eq. ``chain``) and which paths were available;
 * ``raw`` ``(N, R)``: the raw observations an end-to-end network would read instead;
+* ``inputs``: named tensors ``(N, ...)`` a task-scale class reads as they are (e.g. the fields of
+  the :class:`wtfg.modulator.ModulatorInput` the trained modulator saw, :mod:`wtfg.evidence.networks`);
 * the target, one of (or both): ``actions`` ``(N, A)``, a continuous command explained by a
   Gaussian likelihood, or ``choices`` ``(N,)``, a selected path index explained by a categorical one.
 
@@ -14,7 +16,9 @@ The task layer (recorded runs, demonstrations) only has to fill these tensors.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, fields
+from types import MappingProxyType
 
 import torch
 
@@ -34,6 +38,8 @@ class PolicyDataset:
         gradients: ``(N, P, A)`` path gradients, or ``None`` (classes that need them say so).
         available: ``(N, P)`` availability of each path; all available when ``None``.
         raw: ``(N, R)`` raw observations for end-to-end classes, or ``None``.
+        inputs: ``{name: (N, ...) tensor}`` further per-row inputs (floating ones converted to
+            float64, the rest kept), or ``None``.
     """
 
     context: torch.Tensor
@@ -42,6 +48,7 @@ class PolicyDataset:
     gradients: torch.Tensor | None = None
     available: torch.Tensor | None = None
     raw: torch.Tensor | None = None
+    inputs: Mapping[str, torch.Tensor] | None = None
 
     def __post_init__(self):
         def setf(name, value):
@@ -70,6 +77,19 @@ class PolicyDataset:
             value = getattr(self, name)
             if value is not None and not bool(torch.isfinite(value).all()):
                 raise DatasetError(f"{name} holds NaN or inf values; drop or repair those rows first")
+        if self.inputs is not None:
+            inputs = {}
+            for name, value in self.inputs.items():
+                value = torch.as_tensor(value)
+                if value.is_floating_point():
+                    value = value.to(torch.float64)
+                    if not bool(torch.isfinite(value).all()):
+                        raise DatasetError(f"inputs[{name!r}] holds NaN or inf values; drop or repair those rows first")
+                if value.ndim == 0 or value.shape[0] != n:
+                    raise DatasetError(f"inputs[{name!r}] must have N={n} rows like context, got shape "
+                                       f"{tuple(value.shape)}")
+                inputs[name] = value
+            setf("inputs", MappingProxyType(inputs))
         if self.gradients is not None:
             p = self.gradients.shape[1]
             available = (torch.ones(n, p, dtype=torch.bool) if self.available is None
@@ -138,8 +158,14 @@ class PolicyDataset:
 
     def subset(self, index) -> PolicyDataset:
         """The rows ``index`` (a slice, an index tensor or a boolean mask) as a new dataset."""
-        return PolicyDataset(**{f.name: (None if getattr(self, f.name) is None else getattr(self, f.name)[index])
-                                for f in fields(self)})
+        def rows(value):
+            if value is None:
+                return None
+            if isinstance(value, Mapping):
+                return {k: v[index] for k, v in value.items()}
+            return value[index]
+
+        return PolicyDataset(**{f.name: rows(getattr(self, f.name)) for f in fields(self)})
 
     def head(self, n: int) -> PolicyDataset:
         """The first ``n`` rows (a dataset-size sweep takes nested prefixes)."""

@@ -145,13 +145,16 @@ class SelectorGainHead(nn.Module):
             return torch.zeros(paths.shape[:-1], dtype=paths.dtype)
         return self.log_beta.exp() * paths[..., :2].norm(dim=-1).clamp(min=1e-6).log()
 
-    def distributions(self, h, e, path_mask, paths):
-        """``Categorical`` over paths and ``Normal`` over ``Δκ`` per robot."""
+    def logits(self, h, e, path_mask, paths) -> torch.Tensor:
+        """``(B, N, P)`` unnormalised path logits per robot (:data:`NEG` where a path is unavailable)."""
         P = e.shape[2]
         joint = torch.cat((h.unsqueeze(2).expand(-1, -1, P, -1), e), dim=-1)
-        logits = (self.score(joint).squeeze(-1) + self.steepness(paths)).masked_fill(~path_mask, NEG)
+        return (self.score(joint).squeeze(-1) + self.steepness(paths)).masked_fill(~path_mask, NEG)
+
+    def distributions(self, h, e, path_mask, paths):
+        """``Categorical`` over paths and ``Normal`` over ``Δκ`` per robot."""
         loc, raw = self.gain(h).unbind(-1)
-        return Categorical(logits=logits), Normal(loc, nn.functional.softplus(raw) + 1e-4)
+        return Categorical(logits=self.logits(h, e, path_mask, paths)), Normal(loc, nn.functional.softplus(raw) + 1e-4)
 
     def decide(self, h, e, inp: ModulatorInput, *, greedy: bool, generator=None, action=None) -> Decision:
         select, gain = self.distributions(h, e, inp.path_mask, inp.paths)
@@ -273,6 +276,13 @@ class PathModulator(nn.Module):
         h = self.fusion(torch.cat((r, c), dim=-1))
         h = self.attention(h, src_key_padding_mask=~inp.robot_mask)
         return h, e
+
+    def path_logits(self, inp: ModulatorInput) -> torch.Tensor:
+        """``(B, N, P)`` the selector head's unnormalised path logits (the choice's likelihood; the gain aside)."""
+        if not isinstance(self.head, SelectorGainHead):
+            raise TypeError("PathModulator.path_logits: only the selector head chooses paths")
+        h, e = self.embed(inp)
+        return self.head.logits(h, e, inp.path_mask, inp.paths)
 
     def forward(self, inp: ModulatorInput, *, greedy: bool = False, generator=None,
                 action: torch.Tensor | None = None) -> Decision:

@@ -267,6 +267,10 @@ class SearchEnv(ParallelEnv):
             return 0.0
         return -shortest_open_path(self.world.position(GROUND), todo)[1]
 
+    def observations(self) -> dict[str, np.ndarray]:
+        """Every robot's current flat observation (what ``reset`` and ``step`` return, by agent)."""
+        return self._all_observations()
+
     def _observations(self) -> dict[str, np.ndarray]:
         obs = self._all_observations()
         return {a: obs[a] for a in self.agents}

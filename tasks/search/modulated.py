@@ -148,6 +148,19 @@ class SearchModulatorEnv(CountedWorlds, GraphModulatorEnv):
     def observe(self, result) -> ModulatorInput:
         return features(result, self.names, self.config, self.velocity, self.steps, self.policy_config.ground_gain)
 
+    @property
+    def kappa_base(self) -> float:
+        """The ground robot's base gain (what AICON and the expert follow a path with)."""
+        return self.policy_config.ground_gain
+
+    def raw_observation(self) -> np.ndarray:
+        """The end-to-end baselines' observation now: both robots' flat observations, quadrotor first
+        (:class:`wtfg.tasks.search.training.SearchDirectEnv`'s)."""
+        from wtfg.tasks.search.env import GROUND, QUADROTOR
+
+        obs = self.driver.env.observations()
+        return np.concatenate([obs[QUADROTOR], obs[GROUND]])
+
     def expert(self) -> torch.Tensor:
         goal = self.expert_oracle.label(self.result)[self.names.ground_action]
         return torch.tensor([-1 if goal is None else self.names.goals.index(goal)])
