@@ -132,7 +132,7 @@ class _Built:
         for wname in sorted(seen.called):
             bname = wname[: -len("weight")] + "bias"
             if bname in named and named[bname].shape == named[wname].shape[:1]:
-                self.pairs[wname[: -len(".weight")] if wname.endswith(".weight") else wname] = (wname, bname)
+                self.pairs[wname[: -len("weight")].rstrip("._")] = (wname, bname)  # `embed`, `…self_attn.in_proj`
         owner = {n: block for block, pair in self.pairs.items() for n in pair}
         group_of = getattr(module, "prior_group", lambda name: name.split(".")[0])
         blocks, placed = [], set()
@@ -200,7 +200,10 @@ class NetworkClass(PolicyClass):
     def _get(self, data: PolicyDataset) -> _Built:
         key = _signature(data)
         if key not in self._built:
-            built = _Built(self.build(data), data, self.group)
+            with torch.random.fork_rng(devices=[]):  # the same module whatever the caller's random state
+                torch.manual_seed(0)
+                module = self.build(data)
+            built = _Built(module, data, self.group)
             self._built[key] = built
             self._by_layout[id(built.layout)] = built
         return self._built[key]
@@ -216,9 +219,10 @@ class NetworkClass(PolicyClass):
         seed = int(torch.randint(0, 2**31 - 1, (1,), generator=generator))
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
-            for m in built.module.modules():
-                if m is not built.module and hasattr(m, "reset_parameters"):
-                    m.reset_parameters()
+            for m in built.module.modules():  # attention resets its fused projections in `_reset_parameters`
+                reset = getattr(m, "reset_parameters", None) or getattr(m, "_reset_parameters", None)
+                if m is not built.module and reset is not None:
+                    reset()
         return built.flatten()
 
     def outputs(self, params, data, record=None):

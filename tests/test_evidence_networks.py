@@ -1,0 +1,165 @@
+"""Task-scale evidence classes: the project's networks as likelihoods, their curvature against the exact GGN."""
+
+import pytest
+import torch
+from torch import nn
+from wtfg.evidence import LaplaceConfig, PolicyDataset, fit_laplace
+from wtfg.evidence.curvature import curvature
+from wtfg.evidence.networks import EndToEndClass, ModulatorClass, NetworkClass
+
+from wtfg.modulator import ModulatorInput, PathModulator
+
+
+class _Tiny(nn.Module):
+    """A shared-weight layer over positions, self-attention (fused projections) with a layer norm, a head:
+    every kind of block the task networks have, small enough for the exact GGN (``need_weights`` keeps the
+    attention off the fused kernel, whose backward ``torch.func`` batches slowly)."""
+
+    def __init__(self, features=3, width=4, paths=3):
+        super().__init__()
+        self.embed = nn.Linear(features, width)
+        self.attention = nn.MultiheadAttention(width, num_heads=2, batch_first=True)
+        self.norm = nn.LayerNorm(width)
+        self.head = nn.Linear(width, paths)
+        self.unused = nn.Linear(2, 2)  # the likelihood never reads it: left out of θ
+
+    def forward(self, data):
+        x = torch.tanh(self.embed(data.raw.view(len(data), 2, -1)))
+        x = self.norm(x + self.attention(x, x, x, need_weights=True)[0])
+        return self.head(x.mean(1))
+
+
+class TinyClass(NetworkClass):
+    def __init__(self):
+        super().__init__("tiny")
+
+    def build(self, data):
+        return _Tiny()
+
+
+def _tiny_data(n=40, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return PolicyDataset(context=torch.zeros(n, 1), choices=torch.randint(0, 3, (n,), generator=g),
+                         gradients=torch.randn(n, 3, 2, generator=g), raw=torch.randn(n, 6, generator=g))
+
+
+def _block_index(layout, names):
+    return torch.cat([torch.arange(layout.slices[b].start, layout.slices[b].stop) for b in names])
+
+
+def test_affine_maps_are_kfac_blocks_norms_dense_and_unused_parameters_left_out():
+    data = _tiny_data()
+    layout = TinyClass().layout(data)
+    kinds = {b.name: b.kind for b in layout.blocks}
+    assert kinds["attention.in_proj"] == "linear"  # attention's fused projection, called inside F.mha
+    assert kinds["attention.out_proj"] == "linear"
+    assert kinds["embed"] == kinds["head"] == "linear"
+    assert kinds["norm.weight"] == kinds["norm.bias"] == "dense"
+    assert not any(b.startswith("unused") for b in kinds)
+    assert layout.groups == ("network/embed", "network/attention", "network/norm", "network/head")
+
+
+def test_the_flat_parameters_give_the_modules_own_outputs():
+    data = _tiny_data()
+    cls = TinyClass()
+    layout = cls.layout(data)
+    theta = cls.initial(layout, torch.Generator().manual_seed(1))
+    built = cls._get(data)
+    with torch.no_grad():
+        assert torch.allclose(cls.predict(theta, data), built.module(data), atol=1e-12)
+
+
+def test_layer_norm_blocks_of_kron_are_the_exact_ggn_and_kfac_is_exact_on_one_row():
+    cls, data = TinyClass(), _tiny_data()
+    layout = cls.layout(data)
+    theta = cls.initial(layout, torch.Generator().manual_seed(2))
+    exact = curvature(cls, data, theta, "ggn").dense()
+    kron = curvature(cls, data, theta, "kron")
+    norms = _block_index(layout, [b.name for b in layout.blocks if b.kind == "dense"])
+    sub = exact[norms][:, norms]
+    assert torch.allclose(kron.dense()[norms][:, norms], sub, rtol=1e-9, atol=1e-12 * float(sub.abs().max()))
+    # one row and a layer applied at one position: G ⊗ A is that row's GGN block exactly
+    one = data.head(1)
+    exact1 = curvature(cls, one, theta, "ggn").dense()
+    kron1 = curvature(cls, one, theta, "kron").dense()
+    head = _block_index(layout, ["head"])
+    assert torch.allclose(kron1[head][:, head], exact1[head][:, head], rtol=1e-9, atol=1e-14)
+    # the diagonal structure is the GGN's diagonal
+    diag = curvature(cls, data, theta, "diag").dense().diagonal()
+    assert torch.allclose(diag, exact.diagonal(), rtol=1e-9, atol=1e-14)
+
+
+def test_kron_and_diag_log_determinants_against_the_exact_one_at_the_map():
+    """The data's information ``log|C + α I| - log|α I|`` (α = 1) of the two scalable structures against the
+    exact GGN's at the MAP of a small network. Measured here: exact 147, kron 290 (+97 %), diag 437
+    (+197 %): both drop the couplings between blocks and so over-count the information (Fischer's
+    inequality, for a block-diagonal part of a positive definite matrix), K-FAC by half as much."""
+    cls, data = TinyClass(), _tiny_data(n=80)
+    fit = fit_laplace(cls, data, LaplaceConfig(structure="diag", optimize_prior=False, max_iter=300))
+    layout, theta = fit.layout, fit.theta
+    alpha = torch.ones(len(layout.groups), dtype=torch.float64)
+    gidx, one = layout.group_index(), torch.ones((), dtype=torch.float64)
+    info = {s: float(curvature(cls, data, theta, s).logdet(one, alpha, gidx)) for s in ("ggn", "kron", "diag")}
+    assert 0 < info["ggn"] < info["kron"] < info["diag"], info
+    assert (info["kron"] - info["ggn"]) / info["ggn"] < 1.5, info
+    assert (info["kron"] - info["ggn"]) < 0.75 * (info["diag"] - info["ggn"]), info
+
+
+def test_every_classs_map_fit_is_reproducible_from_its_seed():
+    data = _tiny_data(n=30)
+    config = LaplaceConfig(max_iter=50, hyper_steps=2)
+    a = fit_laplace(TinyClass(), data, config)
+    b = fit_laplace(TinyClass(), data, config)
+    c = fit_laplace(TinyClass(), data, LaplaceConfig(max_iter=50, hyper_steps=2, seed=1))
+    assert torch.equal(a.theta, b.theta) and a.report.log_evidence == b.report.log_evidence
+    assert not torch.equal(a.theta, c.theta)
+
+
+def _team_data(n=24, robots=2, paths=4, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    path_mask = torch.rand(n, robots, paths, generator=g) > 0.3
+    path_mask[:, :, 0] = True
+    robot = torch.randint(0, robots, (n,), generator=g)
+    available = path_mask[torch.arange(n), robot]
+    choices = torch.stack([torch.multinomial(available[i].float(), 1, generator=g)[0] for i in range(n)])
+    inputs = {"robots": torch.randn(n, robots, 5, generator=g), "context": torch.randn(n, 5, generator=g),
+              "paths": torch.randn(n, robots, paths, 4, generator=g), "robot_mask": torch.ones(n, robots, dtype=bool),
+              "path_mask": path_mask, "robot": robot}
+    return PolicyDataset(context=torch.zeros(n, 1), choices=choices, available=available,
+                         gradients=inputs["paths"][torch.arange(n), robot, :, :2], raw=torch.randn(n, 8 * 3, generator=g),
+                         inputs=inputs)
+
+
+def test_the_world_task_class_is_the_modulators_selector():
+    data = _team_data()
+    cls = ModulatorClass(lambda: PathModulator(5, 5, 4, steepest_prior=None))
+    layout = cls.layout(data)
+    names = {b.name: b.kind for b in layout.blocks}
+    assert names["modulator.attention.self_attn.in_proj"] == "linear"
+    assert not any(".head.gain" in b for b in names)  # the gain head does not explain a path choice
+    assert {g.split("/")[1] for g in layout.groups} == {"path_encoder", "robot_branch", "context_branch", "fusion",
+                                                         "attention", "head"}
+    theta = cls.initial(layout, torch.Generator().manual_seed(0))
+    module = cls._get(data).module.modulator
+    x = data.inputs
+    inp = ModulatorInput(x["robots"], x["context"], x["paths"], x["robot_mask"], x["path_mask"])
+    with torch.no_grad():
+        own = torch.log_softmax(module.path_logits(inp)[torch.arange(len(data)), x["robot"]], -1)
+        ours = torch.log_softmax(cls.predict(theta, data), -1)
+    assert torch.allclose(own.exp(), ours.exp(), atol=1e-10)
+    assert layout.dim > 100_000
+
+
+@pytest.mark.parametrize("kind", ["mlp", "transformer"])
+def test_end_to_end_classes_read_the_raw_window(kind):
+    data = _team_data()
+    cls = EndToEndClass(kind, window=8)
+    layout = cls.layout(data)
+    theta = cls.initial(layout, torch.Generator().manual_seed(0))
+    out = cls.predict(theta, data)
+    assert out.shape == (len(data), 4)
+    assert bool((out[~data.available] < -1e3).all())
+    c = curvature(cls, data, theta, "kron")
+    assert c.dim == layout.dim
+    with pytest.raises(ValueError, match="window of 5"):
+        EndToEndClass(kind, window=5).layout(data)
