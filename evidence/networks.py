@@ -12,8 +12,9 @@ own scale):
   each position as a row of its factors (K-FAC "expand"). Every other parameter (attention's fused
   input projection, layer norms, learned positions) is a ``dense`` block: the ``kron`` structure
   keeps their joint GGN up to :data:`wtfg.evidence.curvature.DENSE_GGN_MAX` parameters and their diagonal above it. Each
-  top-level submodule is its own prior group (one evidence-optimal prior precision each), and the
-  fit starts from the module's own (seeded) initialisation.
+  top-level submodule is its own prior group (one evidence-optimal prior precision each); the prior
+  is centred on the module's own seeded initialisation, where the fit starts
+  (:meth:`NetworkClass.prior_mean`).
 * :class:`ModulatorClass` — **world/task**: the trained task factor, a
   :class:`wtfg.modulator.PathModulator` with the selector head, as a likelihood of a robot's path
   choice; it reads the :class:`~wtfg.modulator.ModulatorInput` the policy saw (``data.inputs``,
@@ -149,6 +150,7 @@ class _Built:
             else:
                 blocks.append(Block(pname, tuple(param.shape), g, "dense"))
         self.layout = Layout(blocks)
+        self.theta0: torch.Tensor | None = None
 
     def flatten(self) -> torch.Tensor:
         """The module's current parameters as ``θ`` ``(d,)``."""
@@ -186,10 +188,11 @@ class NetworkClass(PolicyClass):
         name: the row label in reports.
         likelihood: ``"categorical"`` (path choices) or ``"gaussian"`` (actions).
         group: the prefix of the prior groups (``group/submodule``).
+        prior_seed: the seed of the initialisation the prior is centred on (:meth:`prior_mean`).
     """
 
-    def __init__(self, name: str, likelihood: str = CATEGORICAL, group: str = "network"):
-        self.name, self.likelihood, self.group = name, likelihood, group
+    def __init__(self, name: str, likelihood: str = CATEGORICAL, group: str = "network", prior_seed: int = 0):
+        self.name, self.likelihood, self.group, self.prior_seed = name, likelihood, group, int(prior_seed)
         self._built: dict[tuple, _Built] = {}
         self._by_layout: dict[int, _Built] = {}
 
@@ -211,19 +214,30 @@ class NetworkClass(PolicyClass):
     def layout(self, data):
         return self._get(data).layout
 
-    def initial(self, layout, generator):
-        """The module's own initialisation (``reset_parameters`` of every layer), seeded from ``generator``."""
+    def prior_mean(self, layout):
+        """``θ₀``: the module's own initialisation (``reset_parameters`` of every layer) from :attr:`prior_seed`.
+
+        The prior ``N(θ₀, diag(α)⁻¹)`` is centred on a fixed draw of the network's initialisation (chosen
+        before any data, so the evidence stays a proper marginal likelihood): directions the decisions
+        do not determine stay at ``θ₀`` and cost nothing, where a prior at zero would charge
+        ``½ α ‖θ_init‖²`` for the initial weights of every unused unit.
+        """
         built = self._by_layout.get(id(layout))
         if built is None:
-            raise ValueError(f"{self.name}: initial() takes a layout made by this class's layout(data)")
-        seed = int(torch.randint(0, 2**31 - 1, (1,), generator=generator))
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(seed)
-            for m in built.module.modules():  # attention resets its fused projections in `_reset_parameters`
-                reset = getattr(m, "reset_parameters", None) or getattr(m, "_reset_parameters", None)
-                if m is not built.module and reset is not None:
-                    reset()
-        return built.flatten()
+            raise ValueError(f"{self.name}: prior_mean() takes a layout made by this class's layout(data)")
+        if built.theta0 is None:
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(self.prior_seed)
+                for m in built.module.modules():  # attention resets its fused projections in `_reset_parameters`
+                    reset = getattr(m, "reset_parameters", None) or getattr(m, "_reset_parameters", None)
+                    if m is not built.module and reset is not None:
+                        reset()
+            built.theta0 = built.flatten()
+        return built.theta0.clone()
+
+    def initial(self, layout, generator):
+        """The fit starts at the prior mean (the seeded initialisation; ``generator`` is not used)."""
+        return self.prior_mean(layout)
 
     def outputs(self, params, data, record=None):
         built = self._get(data)

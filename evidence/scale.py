@@ -97,7 +97,7 @@ def evidence_study(decisions: Decisions, classes: Sequence[PolicyClass], sizes: 
 
 
 def known_policy_check(env, make_modulator: Callable, seeds: Sequence[int], sizes: Sequence[int], *,
-                       temperature: float = 0.1, end_to_end: str = "mlp", weights_seed: int = 0,
+                       temperature: float = 0.1, end_to_end: str = "mlp", weights_seed: int = 5,
                        config: LaplaceConfig | None = None, progress: bool = False) -> dict[str, EvidenceStudy]:
     """Decisions of a known world/task policy (a fresh modulator, weights from ``weights_seed``, its choices
     sampled at ``temperature``) and of a known end-to-end one (the ``end_to_end`` scorer on the raw window,
@@ -107,6 +107,9 @@ def known_policy_check(env, make_modulator: Callable, seeds: Sequence[int], size
     full-size winner is its generator's class.
     """
     classes = task_scale_classes(make_modulator, (end_to_end,))
+    if weights_seed == classes[1].prior_seed:
+        raise ValueError(f"weights_seed must differ from the classes' prior seed {classes[1].prior_seed}: the prior "
+                         "would be centred on the generator's own weights")
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(weights_seed)
         modulator = make_modulator()

@@ -126,8 +126,8 @@ def _team_data(n=24, robots=2, paths=4, seed=0):
               "paths": torch.randn(n, robots, paths, 4, generator=g), "robot_mask": torch.ones(n, robots, dtype=bool),
               "path_mask": path_mask, "robot": robot}
     return PolicyDataset(context=torch.zeros(n, 1), choices=choices, available=available,
-                         gradients=inputs["paths"][torch.arange(n), robot, :, :2], raw=torch.randn(n, 8 * 3, generator=g),
-                         inputs=inputs)
+                         gradients=inputs["paths"][torch.arange(n), robot, :, :2],
+                         raw=torch.randn(n, 8 * 3, generator=g), inputs=inputs)
 
 
 def test_the_world_task_class_is_the_modulators_selector():
@@ -163,3 +163,51 @@ def test_end_to_end_classes_read_the_raw_window(kind):
     assert c.dim == layout.dim
     with pytest.raises(ValueError, match="window of 5"):
         EndToEndClass(kind, window=5).layout(data)
+
+
+def _search_env():
+    from wtfg.tasks.search.env import SearchConfig
+    from wtfg.tasks.search.modulated import SearchModulatorEnv
+
+    return SearchModulatorEnv(targets=(2, 3), env=SearchConfig(max_steps=25))
+
+
+def test_decisions_recorded_through_the_search_graph(tmp_path):
+    import warnings
+
+    from wtfg.evidence.decisions import (
+        Decisions,
+        ExpertBehaviour,
+        ModulatorBehaviour,
+        SteepestBehaviour,
+        record_decisions,
+    )
+
+    warnings.filterwarnings("ignore", category=UserWarning)
+    env = _search_env()
+    aicon = record_decisions(env, SteepestBehaviour(), [3, 4], window=4)
+    data = aicon.dataset()
+    assert len(aicon.episodes) == 2 and len(data) == len(aicon) > 10
+    p = data.inputs["paths"].shape[2]
+    assert data.inputs["paths"].shape == (len(data), 1, p, 4) and p == 3  # padded to the largest count's targets
+    assert data.raw.shape == (len(data), 4 * 235)
+    # AICON's rows choose the steepest available path of the features the modulator saw
+    g = data.inputs["paths"][:, 0, :, :2].norm(dim=-1).masked_fill(~data.available, -1)
+    assert torch.equal(data.choices, g.argmax(-1))
+    expert = record_decisions(env, ExpertBehaviour(), [3, 4], window=4).dataset()
+    assert bool(expert.available[torch.arange(len(expert)), expert.choices].all())
+    first = record_decisions(env, ModulatorBehaviour(_same_modulator(), greedy=False, seed=5), [3])
+    again = record_decisions(env, ModulatorBehaviour(_same_modulator(), greedy=False, seed=5), [3])
+    assert (first.arrays["choices"] == again.arrays["choices"]).all()  # same weights, same seed, same rows
+    path = aicon.save(tmp_path / "aicon.npz")
+    back = Decisions.load(path)
+    assert back.window == 4 and all((back.arrays[k] == aicon.arrays[k]).all() for k in aicon.arrays)
+    replicate = aicon.resample(0)
+    assert set(replicate.arrays["episode"]) <= {0, 1}
+
+
+def _same_modulator():
+    from wtfg.tasks.search.modulated import modulator
+
+    torch.manual_seed(0)
+    return modulator(steepest_prior=None)
