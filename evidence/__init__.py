@@ -15,7 +15,13 @@ tractable factorisations of a policy. This package puts numbers on that claim:
   (JSON + Markdown);
 * :mod:`~wtfg.evidence.study` — :func:`compare` and :func:`evidence_curve` (evidence vs dataset size);
 * :mod:`~wtfg.evidence.synthetic` — :class:`SyntheticWorldTask`, a process with known world/task structure;
-* :mod:`~wtfg.evidence.reference` — closed forms and quadrature to check the approximation against.
+* :mod:`~wtfg.evidence.reference` — closed forms and quadrature to check the approximation against;
+* at the policies' own scale: :mod:`~wtfg.evidence.networks` (:class:`NetworkClass`, any torch
+  module as a likelihood with K-FAC curvature; :class:`ModulatorClass`, the trained B.1 modulator;
+  :class:`EndToEndClass`, the shipped end-to-end encoders), :mod:`~wtfg.evidence.decisions`
+  (:func:`record_decisions` through a task's own graph: expert, AICON, a shipped or a known policy)
+  and :mod:`~wtfg.evidence.scale` (:func:`task_scale_classes`, :func:`evidence_study`,
+  :func:`known_policy_check`).
 
 >>> from wtfg.evidence import SyntheticWorldTask, compare, StructureOnly, WorldTask
 >>> data = SyntheticWorldTask().sample(60, seed=0)
@@ -27,13 +33,18 @@ tractable factorisations of a policy. This package puts numbers on that claim:
 from wtfg.evidence.classes import EndToEnd, LinearContext, PolicyClass, StructureOnly, WorldTask
 from wtfg.evidence.curvature import STRUCTURES, LaplaceError
 from wtfg.evidence.dataset import DatasetError, PolicyDataset
+from wtfg.evidence.decisions import Decisions, record_decisions
 from wtfg.evidence.laplace import LaplaceConfig, LaplaceFit, fit_laplace, laplace_evidence
+from wtfg.evidence.networks import EndToEndClass, ModulatorClass, NetworkClass
 from wtfg.evidence.report import EvidenceRatio, EvidenceReport, EvidenceTable, evidence_ratio
+from wtfg.evidence.scale import EvidenceStudy, evidence_study, known_policy_check, task_scale_classes
 from wtfg.evidence.study import EvidenceCurve, compare, evidence_curve, standard_classes
 from wtfg.evidence.synthetic import SyntheticConfig, SyntheticWorldTask
 
 __all__ = [
-    "STRUCTURES", "DatasetError", "EndToEnd", "EvidenceCurve", "EvidenceRatio", "EvidenceReport", "EvidenceTable",
+    "STRUCTURES", "DatasetError", "Decisions", "EndToEnd", "EndToEndClass", "EvidenceCurve", "EvidenceStudy",
+    "ModulatorClass", "NetworkClass", "evidence_study", "known_policy_check", "record_decisions",
+    "task_scale_classes", "EvidenceRatio", "EvidenceReport", "EvidenceTable",
     "LaplaceConfig", "LaplaceError", "LaplaceFit", "LinearContext", "PolicyClass", "PolicyDataset", "StructureOnly",
     "SyntheticConfig", "SyntheticWorldTask", "WorldTask", "compare", "evidence_curve", "evidence_ratio",
     "fit_laplace", "laplace_evidence", "standard_classes",

@@ -123,35 +123,45 @@ class ModulatorBehaviour(_Sampled):
 
 class NetworkBehaviour(_Sampled):
     """Any network on a one-row :class:`PolicyDataset` (``raw`` the window, ``inputs`` the modulator's): e.g. the
-    scorer of :class:`wtfg.evidence.networks.EndToEndClass` with fixed weights (a known end-to-end policy)."""
+    scorer of :class:`wtfg.evidence.networks.EndToEndClass` with fixed weights (a known end-to-end policy).
+
+    ``paths``: the path slots the network scores (an episode with fewer has the rest unavailable).
+    """
 
     name = "network"
 
-    def __init__(self, network, *, greedy: bool = False, temperature: float = 1.0, seed: int = 0):
+    def __init__(self, network, *, paths: int, greedy: bool = False, temperature: float = 1.0, seed: int = 0):
         super().__init__(greedy, temperature, seed)
-        self.network = network
+        self.network, self.paths = network, int(paths)
 
     def choose(self, env, inp, window):
+        p = inp.path_mask.shape[2]
+        if p > self.paths:
+            raise ValueError(f"the network scores {self.paths} paths, the env offers {p}")
         rows = []
         for r in range(inp.robots.shape[1]):
             mask = inp.path_mask[0, r]
             if not bool(inp.robot_mask[0, r]) or not bool(mask.any()):
-                rows.append(torch.full((mask.shape[0],), 0.0))
+                rows.append(torch.zeros(p))
                 continue
+            available = torch.zeros(1, self.paths, dtype=torch.bool)
+            available[0, :p] = mask
+            gradients = torch.zeros(1, self.paths, 2)
+            gradients[0, :p] = inp.paths[0, r, :, :2]
             data = _rows_dataset({"robots": inp.robots, "context": inp.context, "paths": inp.paths,
                                   "robot_mask": inp.robot_mask, "path_mask": inp.path_mask,
-                                  "robot": torch.tensor([r])}, window.reshape(1, -1), mask.unsqueeze(0),
-                                 inp.paths[:, r, :, :2])
+                                  "robot": torch.tensor([r])}, window.reshape(1, -1), available, gradients)
             with torch.no_grad():
-                rows.append(self.network(data)[0].float())
+                rows.append(self.network(data)[0, :p].float())
         logits = torch.stack(rows)
         return self._pick(logits, inp.path_mask[0]), torch.full((len(rows),), _kappa(env))
 
 
-def _rows_dataset(inputs, raw, available, gradients, choices=None) -> PolicyDataset:
+def _rows_dataset(inputs, raw, available, gradients) -> PolicyDataset:
+    """Rows to score (not to explain): each row's 'choice' is a placeholder, its first available path."""
     n = len(raw)
-    return PolicyDataset(context=torch.zeros(n, 1), choices=torch.zeros(n, dtype=torch.long) if choices is None
-                         else choices, gradients=gradients, available=available, raw=raw, inputs=inputs)
+    return PolicyDataset(context=torch.zeros(n, 1), choices=available.long().argmax(-1), gradients=gradients,
+                         available=available, raw=raw, inputs=inputs)
 
 
 @dataclass

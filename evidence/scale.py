@@ -120,8 +120,8 @@ def known_policy_check(env, make_modulator: Callable, seeds: Sequence[int], size
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(weights_seed)
         scorer = classes[-1].build(probe.dataset()).double()
-    known["end-to-end data"] = NetworkBehaviour(_Standardised(scorer, probe), greedy=False, temperature=temperature,
-                                                seed=weights_seed)
+    known["end-to-end data"] = NetworkBehaviour(_Standardised(scorer, probe), paths=probe.dataset().n_paths,
+                                                greedy=False, temperature=temperature, seed=weights_seed)
     out = {}
     for name, behaviour in known.items():
         decisions = record_decisions(env, behaviour, seeds, progress=progress)

@@ -30,8 +30,8 @@ class _Tiny(nn.Module):
 
 
 class TinyClass(NetworkClass):
-    def __init__(self):
-        super().__init__("tiny")
+    def __init__(self, prior_seed=0):
+        super().__init__("tiny", prior_seed=prior_seed)
 
     def build(self, data):
         return _Tiny()
@@ -108,11 +108,27 @@ def test_kron_and_diag_log_determinants_against_the_exact_one_at_the_map():
 def test_every_classs_map_fit_is_reproducible_from_its_seed():
     data = _tiny_data(n=30)
     config = LaplaceConfig(max_iter=50, hyper_steps=2)
+    torch.manual_seed(123)  # the caller's random state does not matter
     a = fit_laplace(TinyClass(), data, config)
+    torch.manual_seed(456)
     b = fit_laplace(TinyClass(), data, config)
-    c = fit_laplace(TinyClass(), data, LaplaceConfig(max_iter=50, hyper_steps=2, seed=1))
+    c = fit_laplace(TinyClass(prior_seed=1), data, config)
     assert torch.equal(a.theta, b.theta) and a.report.log_evidence == b.report.log_evidence
     assert not torch.equal(a.theta, c.theta)
+    fresh = TinyClass()
+    assert torch.equal(a.prior_mean, fresh.prior_mean(fresh.layout(data)))
+
+
+def test_the_prior_is_centred_on_the_seeded_initialisation_where_the_fit_starts():
+    data = _tiny_data(n=30)
+    cls = TinyClass()
+    layout = cls.layout(data)
+    theta0 = cls.prior_mean(layout)
+    other = TinyClass(prior_seed=1)
+    assert not torch.equal(theta0, other.prior_mean(other.layout(data)))
+    assert torch.equal(cls.initial(layout, torch.Generator().manual_seed(9)), theta0)
+    fit = fit_laplace(cls, data, LaplaceConfig(max_iter=100, hyper_steps=3))
+    assert torch.equal(fit.prior_mean, theta0)
 
 
 def _team_data(n=24, robots=2, paths=4, seed=0):
@@ -211,3 +227,22 @@ def _same_modulator():
 
     torch.manual_seed(0)
     return modulator(steepest_prior=None)
+
+
+@pytest.mark.slow
+def test_known_policies_acting_through_the_search_graph_are_explained_by_their_own_class():
+    """The sanity check that can fail: decisions of a modulator with fixed weights are best explained by
+    world/task, those of an end-to-end scorer with fixed weights by end-to-end (small N; the full-size
+    study is results/development/evidence_scale)."""
+    import warnings
+
+    from wtfg.evidence import known_policy_check
+    from wtfg.tasks.search.modulated import modulator
+
+    warnings.filterwarnings("ignore", category=UserWarning)
+    studies = known_policy_check(_search_env(), lambda: modulator(steepest_prior=None), list(range(50, 54)), [],
+                                 config=LaplaceConfig(max_iter=100, hyper_steps=3))
+    wt, e2e = studies["world/task data"].curve.tables[-1], studies["end-to-end data"].curve.tables[-1]
+    print(wt.to_markdown(), e2e.to_markdown())
+    assert wt.ranking()[0] == "world/task", wt.to_markdown()
+    assert e2e.ranking()[0] == "end-to-end[mlp]", e2e.to_markdown()

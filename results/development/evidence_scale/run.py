@@ -74,7 +74,8 @@ def main():
                 with torch.random.fork_rng(devices=[]):
                     torch.manual_seed(GENERATOR_SEED)
                     scorer = classes[-1].build(probe.dataset()).double()
-                behaviour = NetworkBehaviour(_Standardised(scorer, probe), temperature=args.temperature, seed=0)
+                behaviour = NetworkBehaviour(_Standardised(scorer, probe), paths=probe.dataset().n_paths,
+                                             temperature=args.temperature, seed=0)
             else:
                 behaviour = behaviours[kind]()
             decisions = record_decisions(env, behaviour, seeds, progress=True)
