@@ -246,3 +246,21 @@ def test_known_policies_acting_through_the_search_graph_are_explained_by_their_o
     print(wt.to_markdown(), e2e.to_markdown())
     assert wt.ranking()[0] == "world/task", wt.to_markdown()
     assert e2e.ranking()[0] == "end-to-end[mlp]", e2e.to_markdown()
+
+
+def test_pressure_plate_decisions_give_one_row_per_deciding_robot():
+    import warnings
+
+    from wtfg.evidence.decisions import SteepestBehaviour, record_decisions
+    from wtfg.tasks.pressure_plate.config import PressurePlateConfig
+    from wtfg.tasks.pressure_plate.modulated import PressurePlateModulatorEnv
+    from wtfg.tasks.pressure_plate.training import PressurePlateDirectEnv
+
+    warnings.filterwarnings("ignore", category=UserWarning)
+    env = PressurePlateModulatorEnv(robots=(3,), env=PressurePlateConfig(max_steps=12))
+    decisions = record_decisions(env, SteepestBehaviour(), [7], window=2)
+    data = decisions.dataset()
+    assert set(decisions.arrays["robot"].tolist()) == {0, 1, 2}
+    assert data.inputs["robots"].shape[1] == 3 and data.inputs["paths"].shape[1] == 3
+    assert bool(data.available[torch.arange(len(data)), data.choices].all())
+    assert data.raw.shape[1] == 2 * PressurePlateDirectEnv(robots=(3,)).observation_size

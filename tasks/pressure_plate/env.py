@@ -298,6 +298,10 @@ class PressurePlateEnv(ParallelEnv):
         readings["lidar_plates"] = lidar
         self._readings = readings
 
+    def observations(self) -> dict[str, np.ndarray]:
+        """Every agent's current flat observation (what ``reset`` and ``step`` return, by agent)."""
+        return self._all_observations()
+
     def _observations(self) -> dict[str, np.ndarray]:
         obs = self._all_observations()
         return {a: obs[a] for a in self.agents}

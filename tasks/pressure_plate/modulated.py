@@ -198,6 +198,18 @@ class PressurePlateModulatorEnv(CountedWorlds, GraphModulatorEnv):
         return features(result, self.names, self.config, self.velocities, self.ids, self.steps,
                         self.policy_config.ground_gain)
 
+    @property
+    def kappa_base(self) -> float:
+        """The robots' base gain (what AICON and the expert follow a path with)."""
+        return self.policy_config.ground_gain
+
+    def raw_observation(self) -> np.ndarray:
+        """The end-to-end baselines' observation now (:func:`wtfg.tasks.pressure_plate.training.flat_observation`)."""
+        from wtfg.tasks.pressure_plate.training import flat_observation
+
+        env = self.driver.env
+        return flat_observation(env, env.observations())
+
     def expert(self) -> torch.Tensor:
         return torch.as_tensor(self.oracle.labels(self.result), dtype=torch.long)
 

@@ -66,6 +66,25 @@ def _ld(out, seed: int, progress: bool) -> dict:
     return train_ld(out, seed, progress)
 
 
+def flat_observation(env, obs: dict, max_robots: int = MAX_ROBOTS) -> np.ndarray:
+    """The end-to-end baselines' observation of ``env`` (a :class:`PressurePlateEnv`) from its agents' ``obs``:
+    ``max_robots`` robot slots (a robot's own observation and a 1; zeros for an empty slot), then the
+    quadrotor's with its robot positions padded to ``max_robots`` (:class:`PressurePlateDirectEnv`)."""
+    c, M = env.config, max_robots
+    robot_size = 8 + 2 * c.lidar_rays + 1
+    out = np.zeros(M * robot_size + 4 + 2 * M + 5 + c.grid * c.grid, dtype=np.float32)
+    for i, a in enumerate(env.robot_agents):
+        k = i * robot_size
+        out[k:k + robot_size - 1] = obs[a]
+        out[k + robot_size - 1] = 1.0
+    q, n = obs[QUADROTOR], len(env.robot_agents)
+    k = M * robot_size
+    out[k:k + 4] = q[:4]
+    out[k + 4:k + 4 + 2 * n] = q[4:4 + 2 * n]
+    out[k + 4 + 2 * M:] = q[4 + 2 * n:]
+    return out
+
+
 class PressurePlateDirectEnv(gymnasium.Env):
     """The pressure plate as one ``gymnasium.Env`` for the end-to-end baselines.
 
@@ -111,18 +130,7 @@ class PressurePlateDirectEnv(gymnasium.Env):
         return 2 + 2 * self.max_robots
 
     def _flat(self, obs: dict) -> np.ndarray:
-        e, M = self.env, self.max_robots
-        out = np.zeros(self.observation_size, dtype=np.float32)
-        for i, a in enumerate(e.robot_agents):
-            k = i * self.robot_size
-            out[k:k + self.robot_size - 1] = obs[a]
-            out[k + self.robot_size - 1] = 1.0
-        q, n = obs[QUADROTOR], len(e.robot_agents)
-        k = M * self.robot_size
-        out[k:k + 4] = q[:4]
-        out[k + 4:k + 4 + 2 * n] = q[4:4 + 2 * n]
-        out[k + 4 + 2 * M:] = q[4 + 2 * n:]
-        return out
+        return flat_observation(self.env, obs, self.max_robots)
 
     def reset(self, seed: int | None = None, options: dict | None = None):
         """Start an episode (team size drawn from ``robots`` by ``seed``); returns ``(observation, {})``."""
