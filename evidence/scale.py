@@ -74,8 +74,9 @@ class EvidenceStudy:
         lines.append(f"first at N = {t.reports[0].n}: **{first}** (from N = {self.curve.crossover(first)} on)")
         for other in t.ranking()[1:]:
             gap, lo, hi = self.gap_interval(first, other)
-            lines.append(f"- {first} − {other}: {gap:.1f} nats (bootstrap 90 %: [{lo:.1f}, {hi:.1f}], "
-                         f"{len(self.replicates)} replicates over episodes)")
+            interval = (f" (bootstrap 90 %: [{lo:.1f}, {hi:.1f}], {len(self.replicates)} replicates over episodes)"
+                        if self.replicates else "")
+            lines.append(f"- {first} − {other}: {gap:.1f} nats{interval}")
         return "\n".join(lines) + "\n"
 
 
