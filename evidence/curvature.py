@@ -8,8 +8,11 @@ precision of each parameter. Structures of ``C``:
 * ``ggn`` — the generalised Gauss–Newton ``Σ_n J_nᵀ Λ_n J_n`` (``J_n = ∂f_n/∂θ``), equal to the
   exact Hessian when the outputs are affine in ``θ``;
 * ``kron`` — Kronecker-factored GGN (K-FAC): per ``linear`` block ``(out, in+1)`` with inputs
-  ``a_n`` and output-gradient factors ``b_n = ∂f_n/∂s_nᵀ R_n``, ``C_block ≈ (1/N) (Σ b bᵀ) ⊗ (Σ a aᵀ)``;
-  ``dense`` blocks keep their full GGN block; blocks do not couple;
+  ``a_n`` and output-gradient factors ``b_n = ∂f_n/∂s_nᵀ R_n``, ``C_block ≈ (1/n) (Σ b bᵀ) ⊗ (Σ a aᵀ)``
+  (``n`` the rows behind ``A``: a layer shared across positions counts each, K-FAC "expand");
+  ``dense`` blocks keep their joint GGN (its diagonal above :data:`DENSE_GGN_MAX` parameters), from
+  exact per-row gradients where the forward pass recorded a layer norm's affine part, else by
+  Jacobians; blocks do not couple;
 * ``diag`` — the diagonal of the GGN.
 
 Every structure gives ``log|H|`` in closed form from eigenvalues (a Kronecker product's are the
