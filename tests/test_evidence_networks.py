@@ -232,16 +232,18 @@ def _same_modulator():
 @pytest.mark.slow
 def test_known_policies_acting_through_the_search_graph_are_explained_by_their_own_class():
     """The sanity check that can fail: decisions of a modulator with fixed weights are best explained by
-    world/task, those of an end-to-end scorer with fixed weights by end-to-end (small N; the full-size
-    study is results/development/evidence_scale)."""
+    world/task, those of an end-to-end scorer with fixed weights by end-to-end. 183 decisions each (10
+    episodes of 25 steps); measured: world/task -100.1 against structure-only -102.9 on the first,
+    end-to-end -102.9 against structure-only -103.3 on the second (the margins are small at this N; at
+    ~580 decisions they are 59 and 19 nats, results/development/evidence_scale). About 8 minutes: slow."""
     import warnings
 
     from wtfg.evidence import known_policy_check
     from wtfg.tasks.search.modulated import modulator
 
     warnings.filterwarnings("ignore", category=UserWarning)
-    studies = known_policy_check(_search_env(), lambda: modulator(steepest_prior=None), list(range(50, 54)), [],
-                                 config=LaplaceConfig(max_iter=100, hyper_steps=3))
+    studies = known_policy_check(_search_env(), lambda: modulator(steepest_prior=None), list(range(50, 60)), [],
+                                 config=None)  # NETWORK_FIT
     wt, e2e = studies["world/task data"].curve.tables[-1], studies["end-to-end data"].curve.tables[-1]
     print(wt.to_markdown(), e2e.to_markdown())
     assert wt.ranking()[0] == "world/task", wt.to_markdown()
