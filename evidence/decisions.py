@@ -117,7 +117,7 @@ class ModulatorBehaviour(_Sampled):
             h, e = self.modulator.embed(inp)
             logits = self.modulator.head.logits(h, e, inp.path_mask, inp.paths)[0]
             loc, _ = self.modulator.head.gain(h).unbind(-1)
-        gain = self.modulator.head.kappa_base + (loc[0] if self.modulator.head.has_gain else 0.0 * loc[0])
+        gain = self.modulator.head.kappa_base + (loc[0] if self.modulator.head.has_gain else torch.zeros_like(loc[0]))
         return self._pick(logits, inp.path_mask[0]), gain
 
 
@@ -190,6 +190,13 @@ class Decisions:
         rows = np.concatenate([np.flatnonzero(self.arrays["episode"] == e) for e in pick])
         return self.subset(rows)
 
+    def raw_statistics(self) -> tuple[np.ndarray, np.ndarray]:
+        """Per observation feature: the mean and the standard deviation (1 where constant) of each row's newest
+        observation (what :meth:`dataset` and a known end-to-end generator standardise with)."""
+        current = self.arrays["raw"].reshape(len(self), self.window, -1)[:, -1].astype(float)
+        std = current.std(0)
+        return current.mean(0), np.where(std > 1e-12, std, 1.0)
+
     def dataset(self) -> PolicyDataset:
         """The rows as a :class:`PolicyDataset` (raw windows standardised per observation feature, zeros kept
         where an episode had not begun; ``context`` = the deciding robot's features and the team context,
@@ -200,10 +207,7 @@ class Decisions:
             raise DatasetError("no decisions recorded: play more (or longer) episodes")
         rows = np.arange(n)
         raw = a["raw"].reshape(n, self.window, -1).astype(float)
-        present = np.abs(raw).sum(-1) > 0
-        current = raw[:, -1]
-        mean, std = current.mean(0), current.std(0)
-        scaled = np.where(present[..., None], (raw - mean) / np.where(std > 1e-12, std, 1.0), 0.0)
+        scaled = standardise_windows(raw, *self.raw_statistics())
         robot = a["robot"].astype(int)
         context = np.concatenate([a["robots"][rows, robot], a["context"]], axis=1)
         paths = a["paths"][rows, robot]
@@ -237,6 +241,12 @@ class Decisions:
             if missing:
                 raise ValueError(f"{path} lacks {missing}: not a decisions file")
             return cls({k: z[k] for k in FIELDS}, int(z["window"]), str(z["behaviour"]))
+
+
+def standardise_windows(raw, mean, std):
+    """``(N, W, F)`` raw windows (numpy or torch) standardised per feature; all-zero frames (before an episode's
+    first observation) stay zero."""
+    return ((raw - mean) / std) * (raw != 0).any(-1)[..., None]
 
 
 def record_decisions(env, behaviour: Behaviour, seeds, *, window: int | None = None, max_rows: int | None = None,

@@ -22,7 +22,13 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 from wtfg.evidence.classes import PolicyClass, StructureOnly
-from wtfg.evidence.decisions import Decisions, ModulatorBehaviour, NetworkBehaviour, record_decisions
+from wtfg.evidence.decisions import (
+    Decisions,
+    ModulatorBehaviour,
+    NetworkBehaviour,
+    record_decisions,
+    standardise_windows,
+)
 from wtfg.evidence.laplace import LaplaceConfig
 from wtfg.evidence.networks import EndToEndClass, ModulatorClass
 from wtfg.evidence.study import EvidenceCurve, compare, evidence_curve, standard_classes
@@ -135,14 +141,10 @@ class _Standardised(torch.nn.Module):
 
     def __init__(self, scorer, probe: Decisions):
         super().__init__()
-        raw = probe.arrays["raw"].reshape(len(probe), probe.window, -1)[:, -1].astype(float)
-        std = raw.std(0)
+        mean, std = probe.raw_statistics()
         self.scorer, self.window = scorer, probe.window
-        self.mean = torch.as_tensor(raw.mean(0))
-        self.std = torch.as_tensor(np.where(std > 1e-12, std, 1.0))
+        self.mean, self.std = torch.as_tensor(mean), torch.as_tensor(std)
 
     def forward(self, data):
-        w = data.raw.view(len(data), self.window, -1)
-        present = w.abs().sum(-1, keepdim=True) > 0
-        scaled = torch.where(present, (w - self.mean) / self.std, torch.zeros_like(w))
+        scaled = standardise_windows(data.raw.view(len(data), self.window, -1), self.mean, self.std)
         return self.scorer(dataclasses.replace(data, raw=scaled.reshape(len(data), -1)))
