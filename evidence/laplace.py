@@ -40,6 +40,8 @@ class LaplaceConfig:
     noise: float = option(0.1, "Gaussian action noise σ (the start when optimised)")
     optimize_noise: bool = option(True, "optimise the action noise by evidence")
     max_iter: int = option(1000, "L-BFGS iterations of one MAP fit")
+    refit_iter: int = option(0, "L-BFGS iterations of each re-fit after a hyperparameter update, which starts "
+                                "at the previous mode (0: max_iter)")
     hyper_steps: int = option(30, "alternations of MAP fit and hyperparameter update")
     inner_steps: int = option(50, "fixed-point hyperparameter updates per alternation (at fixed MAP and curvature)")
     tolerance: float = option(1e-4, "stop when no log-hyperparameter changes by more than this")
@@ -226,9 +228,10 @@ def fit_laplace(policy: PolicyClass, data: PolicyDataset, config: LaplaceConfig 
     check_targets(policy.likelihood, data)
     if config.prior_precision <= 0 or config.noise <= 0:
         raise ValueError(f"prior_precision and noise must be positive, got {config.prior_precision}, {config.noise}")
-    if config.max_iter < 1 or config.inner_steps < 1 or config.hyper_steps < 0:
-        raise ValueError("max_iter and inner_steps must be at least 1 and hyper_steps at least 0, got "
-                         f"{config.max_iter}, {config.inner_steps}, {config.hyper_steps}")
+    refit_iter = config.refit_iter or config.max_iter
+    if config.max_iter < 1 or refit_iter < 1 or config.inner_steps < 1 or config.hyper_steps < 0:
+        raise ValueError("max_iter, refit_iter and inner_steps must be at least 1 and hyper_steps at least 0, got "
+                         f"{config.max_iter}, {refit_iter}, {config.inner_steps}, {config.hyper_steps}")
     layout = policy.layout(data)
     structure = config.structure_for(layout.dim)
     prior_mean = policy.prior_mean(layout)
@@ -269,7 +272,7 @@ def fit_laplace(policy: PolicyClass, data: PolicyDataset, config: LaplaceConfig 
             change = max(change, float((new_noise - log_noise).abs()))
         log_alpha, log_noise = new_alpha, new_noise
         alpha_vec, scale = hyper()
-        theta, gnorm = _map(policy, layout, data, theta, prior_mean, alpha_vec, scale, config.max_iter)
+        theta, gnorm = _map(policy, layout, data, theta, prior_mean, alpha_vec, scale, refit_iter)
         curv = curvature(policy, data, theta, structure)
         if change < config.tolerance:
             hyper_converged = True

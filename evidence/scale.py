@@ -33,8 +33,12 @@ from wtfg.evidence.laplace import LaplaceConfig
 from wtfg.evidence.networks import EndToEndClass, ModulatorClass
 from wtfg.evidence.study import EvidenceCurve, compare, evidence_curve, standard_classes
 
-NETWORK_FIT = LaplaceConfig(max_iter=300, hyper_steps=8)
-"""The fit of the task-scale classes: L-BFGS runs of 300 iterations, 8 alternations with the prior precisions."""
+NETWORK_FIT = LaplaceConfig(max_iter=100, refit_iter=30, hyper_steps=8)
+"""The fit of the task-scale classes: a first L-BFGS run of 100 iterations, then 8 alternations of the prior
+precisions with re-fits of 30 iterations from the previous mode. On 430 search decisions this costs 23 s
+(world/task, d = 176k) and 18 s (end-to-end, 129k) on 2 threads; longer runs (300 then 50, or 300 every time)
+moved the log evidence by up to 4 nats either way, without a trend: the networks' MAP is not unique, and gaps
+under about 5 nats are not resolved by these fits."""
 
 
 def task_scale_classes(make_modulator: Callable, end_to_end: Sequence[str] = ("mlp",), *, window: int | None = None,
@@ -71,10 +75,11 @@ class EvidenceStudy:
     def to_markdown(self) -> str:
         t = self.curve.tables[-1]
         lines = [f"### {self.data} ({t.reports[0].n} decisions)", "",
-                 "| class | d | log evidence | fit ℓ* | log Occam | γ |", "|---|---:|---:|---:|---:|---:|"]
+                 "| class | d | log evidence | fit ℓ* | log Occam | log posterior volume | log prior volume | γ |",
+                 "|---|---:|---:|---:|---:|---:|---:|---:|"]
         for r in sorted(t.reports, key=lambda r: -r.log_evidence):
             lines.append(f"| {r.name} | {r.d} | {r.log_evidence:.1f} | {r.log_likelihood:.1f} | {r.log_occam:.1f} | "
-                         f"{r.effective_parameters:.1f} |")
+                         f"{r.log_posterior_volume:.1f} | {r.log_prior_volume:.1f} | {r.effective_parameters:.1f} |")
         lines += ["", self.curve.to_markdown()]
         first = t.ranking()[0]
         lines.append(f"first at N = {t.reports[0].n}: **{first}** (from N = {self.curve.crossover(first)} on)")
@@ -104,16 +109,22 @@ def evidence_study(decisions: Decisions, classes: Sequence[PolicyClass], sizes: 
 
 
 def known_policy_check(env, make_modulator: Callable, seeds: Sequence[int], sizes: Sequence[int], *,
-                       temperature: float = 0.1, end_to_end: str = "mlp", weights_seed: int = 5,
+                       temperature: float = 0.1, end_to_end: str | EndToEndClass = "mlp", weights_seed: int = 5,
                        config: LaplaceConfig | None = None, progress: bool = False) -> dict[str, EvidenceStudy]:
     """Decisions of a known world/task policy (a fresh modulator, weights from ``weights_seed``, its choices
     sampled at ``temperature``) and of a known end-to-end one (the ``end_to_end`` scorer on the raw window,
     fixed weights), each played through ``env``'s own graph, scored by :func:`task_scale_classes`.
 
+    ``end_to_end``: an encoder kind of the shipped baselines, or an :class:`EndToEndClass` (e.g. a narrower
+    one for a quick check); the decisions keep its window.
+
     Returns ``{"world/task data": study, "end-to-end data": study}``; the check holds where each study's
     full-size winner is its generator's class.
     """
-    classes = task_scale_classes(make_modulator, (end_to_end,))
+    classes = task_scale_classes(make_modulator, () if isinstance(end_to_end, EndToEndClass) else (end_to_end,))
+    if isinstance(end_to_end, EndToEndClass):
+        classes.append(end_to_end)
+    window = classes[-1].window
     if weights_seed == classes[1].prior_seed:
         raise ValueError(f"weights_seed must differ from the classes' prior seed {classes[1].prior_seed}: the prior "
                          "would be centred on the generator's own weights")
@@ -123,7 +134,7 @@ def known_policy_check(env, make_modulator: Callable, seeds: Sequence[int], size
     known = {"world/task data": ModulatorBehaviour(modulator, greedy=False, temperature=temperature,
                                                      seed=weights_seed)}
     # the end-to-end generator: the class's own network at its seeded initial weights
-    probe = record_decisions(env, known["world/task data"], seeds[:1])
+    probe = record_decisions(env, known["world/task data"], seeds[:1], window=window)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(weights_seed)
         scorer = classes[-1].build(probe.dataset()).double()
@@ -131,7 +142,7 @@ def known_policy_check(env, make_modulator: Callable, seeds: Sequence[int], size
                                                 greedy=False, temperature=temperature, seed=weights_seed)
     out = {}
     for name, behaviour in known.items():
-        decisions = record_decisions(env, behaviour, seeds, progress=progress)
+        decisions = record_decisions(env, behaviour, seeds, window=window, progress=progress)
         out[name] = evidence_study(decisions, classes, sizes, data=name, config=config, progress=progress)
     return out
 

@@ -229,6 +229,35 @@ def _same_modulator():
     return modulator(steepest_prior=None)
 
 
+def test_known_narrow_policies_acting_through_the_search_graph_are_explained_by_their_own_class():
+    """The sanity check in the fast suite: the same check as below with narrow networks (modulator width 16,
+    path embedding 8; end-to-end MLP of width 16 on a 2-frame window) on 183 decisions each (10 episodes of
+    25 steps). Measured: world/task -64.0 against structure-only -97.6 and end-to-end -103.2 on the modulator's
+    data; end-to-end -85.6 against structure-only -99.1 on the scorer's. The margin asked, 5 nats, is what
+    fits differing only in their L-BFGS iterations moved the evidence by (NETWORK_FIT's note). About 1 minute."""
+    import warnings
+
+    from wtfg.evidence import known_policy_check
+    from wtfg.evidence.networks import EndToEndClass
+    from wtfg.tasks.search.modulated import CONTEXT_FEATURES, PATH_FEATURES, ROBOT_FEATURES
+
+    from wtfg.modulator import PathModulator
+
+    warnings.filterwarnings("ignore", category=UserWarning)
+
+    def narrow():
+        return PathModulator(ROBOT_FEATURES, CONTEXT_FEATURES, PATH_FEATURES, hidden=16, path_embedding=8)
+
+    studies = known_policy_check(_search_env(), narrow, list(range(50, 60)), [],
+                                 end_to_end=EndToEndClass("mlp", window=2, hidden=16))
+    for generator, studied in (("world/task", "world/task data"), ("end-to-end[mlp]", "end-to-end data")):
+        table = studies[studied].curve.tables[-1]
+        assert table.reports[0].n > 150
+        first, second = table.ranking()[:2]
+        assert first == generator, table.to_markdown()
+        assert table[first].log_evidence - table[second].log_evidence > 5.0, table.to_markdown()
+
+
 @pytest.mark.slow
 def test_known_policies_acting_through_the_search_graph_are_explained_by_their_own_class():
     """The sanity check that can fail: decisions of a modulator with fixed weights are best explained by

@@ -1,19 +1,24 @@
-"""Evidence at the policies' own scale on the search task (issue: evidence at the policies' scale).
+"""Evidence at the policies' own scale on the 2-D tasks (issue: evidence at the policies' scale).
 
-Records decisions through the search task's own graph (``SearchModulatorEnv``, 2–5 targets, 60
-steps per episode, seeds from 2,000,000 on: disjoint from every training seed) for five kinds of
-data — a known world/task policy and a known end-to-end policy (the sanity check), the TSP expert,
-AICON, the shipped RL modulator — and scores structure-only, world/task (the B.1 modulator without
-the steepest-path prior) and end-to-end (the shipped MLP encoder on the raw window) on each, at
-growing numbers of decisions. Writes ``decisions/<kind>.npz``, ``<kind>.json`` and ``results.md``.
+For each task (search, pressure plate) records decisions through the task's own graph (its
+modulator env, the env PPO trains the task factor on; seeds from 2,000,000 on, disjoint from every
+training seed) for six kinds of data — a known world/task policy and a known end-to-end policy
+(the sanity check), the expert, AICON, the shipped RL and LD task factors — and scores
+structure-only, world/task (the task's B.1 modulator; search's without the steepest-path prior)
+and end-to-end (the shipped MLP encoder on the raw window) on each at growing numbers of
+decisions, with a bootstrap over whole episodes at the full size. Writes
+``<task>/decisions/<kind>.npz``, ``<task>/<kind>.json`` and ``<task>/results.md``.
 
-    python results/development/evidence_scale/run.py [--episodes 12] [--sizes 50 150 600]
+    python results/development/evidence_scale/run.py                       # both tasks, every kind
+    python results/development/evidence_scale/run.py --tasks search --kinds expert aicon
 
-Resumable: a kind whose ``<kind>.json`` exists is skipped.
+Resumable: a kind whose ``<kind>.json`` exists is skipped (delete it to redo it; its decisions are
+kept and reused).
 """
 
 import argparse
 import json
+import os
 import time
 import warnings
 from pathlib import Path
@@ -28,68 +33,100 @@ from wtfg.evidence.decisions import (
     record_decisions,
 )
 from wtfg.evidence.scale import NETWORK_FIT, _Standardised, evidence_study, task_scale_classes
-from wtfg.tasks.search.env import SearchConfig
-from wtfg.tasks.search.modulated import SearchModulatorEnv, modulator
 
 from wtfg.models import load_policy
 
 OUT = Path(__file__).parent
 SEED0 = 2_000_000
-GENERATOR_SEED = 5
+GENERATOR_SEED = 5  # the known generators' weights; the classes' priors use seed 0
+KINDS = ("world-task", "end-to-end", "expert", "aicon", "rl", "ld")
 
 
-def fresh():
-    return modulator(steepest_prior=None)
+def search():
+    from wtfg.tasks.search.env import SearchConfig
+    from wtfg.tasks.search.modulated import SearchModulatorEnv, modulator
+
+    return {"env": SearchModulatorEnv(targets=(2, 3, 4, 5), env=SearchConfig(max_steps=60)),
+            "fresh": lambda: modulator(steepest_prior=None), "shipped": modulator, "episodes": 12,
+            "title": "Search (2–5 targets, 60-step episodes)"}
+
+
+def pressure_plate():
+    from wtfg.tasks.pressure_plate.config import PressurePlateConfig
+    from wtfg.tasks.pressure_plate.modulated import PressurePlateModulatorEnv, modulator
+
+    return {"env": PressurePlateModulatorEnv(robots=(2, 3, 4), env=PressurePlateConfig(max_steps=60)),
+            "fresh": modulator, "shipped": modulator, "episodes": 8,
+            "title": "Pressure plate (2–4 robots, 60-step episodes)"}
+
+
+TASKS = {"search": search, "pressure-plate": pressure_plate}
+
+
+def behaviour_for(kind, task, spec, classes, out, temperature):
+    if kind == "world-task":  # a fresh modulator with fixed weights, sampled
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(GENERATOR_SEED)
+            known = spec["fresh"]()
+        return ModulatorBehaviour(known, greedy=False, temperature=temperature, seed=0)
+    if kind == "end-to-end":  # the end-to-end class's own scorer at seeded weights, on standardised raw windows
+        probe = load_or_record("world-task", task, spec, classes, out, temperature)
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(GENERATOR_SEED)
+            scorer = classes[-1].build(probe.dataset()).double()
+        return NetworkBehaviour(_Standardised(scorer, probe), paths=probe.dataset().n_paths,
+                                temperature=temperature, seed=0)
+    if kind == "expert":
+        return ExpertBehaviour()
+    if kind == "aicon":
+        return SteepestBehaviour()
+    return ModulatorBehaviour(load_policy(spec["shipped"], task, kind), greedy=True)
+
+
+def load_or_record(kind, task, spec, classes, out, temperature):
+    path = out / "decisions" / f"{kind}.npz"
+    if path.exists():
+        return Decisions.load(path)
+    behaviour = behaviour_for(kind, task, spec, classes, out, temperature)
+    seeds = range(SEED0, SEED0 + spec["episodes"])
+    decisions = record_decisions(spec["env"], behaviour, seeds, progress=True)
+    decisions.save(path)
+    return decisions
 
 
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--episodes", type=int, default=12)
-    p.add_argument("--steps", type=int, default=60)
-    p.add_argument("--sizes", type=int, nargs="+", default=[50, 150, 600])
-    p.add_argument("--kinds", nargs="+", default=["world-task", "end-to-end", "expert", "aicon", "rl"])
-    p.add_argument("--temperature", type=float, default=0.1)
+    p.add_argument("--tasks", nargs="+", default=list(TASKS), choices=list(TASKS))
+    p.add_argument("--kinds", nargs="+", default=list(KINDS), choices=list(KINDS))
+    p.add_argument("--sizes", type=int, nargs="+", default=[50, 150], help="sizes of the curve (and the full one)")
+    p.add_argument("--replicates", type=int, default=5, help="bootstrap replicates over episodes at the full size")
+    p.add_argument("--temperature", type=float, default=0.1, help="of the known generators' softmax")
     args = p.parse_args()
     warnings.filterwarnings("ignore", category=UserWarning)
-    env = SearchModulatorEnv(targets=(2, 3, 4, 5), env=SearchConfig(max_steps=args.steps))
-    seeds = range(SEED0, SEED0 + args.episodes)
-    classes = task_scale_classes(fresh)
-    torch.manual_seed(GENERATOR_SEED)  # not the classes' prior seed (0): the prior is not centred on the generator
-    known = fresh()
-    behaviours = {
-        "world-task": lambda: ModulatorBehaviour(known, greedy=False, temperature=args.temperature, seed=0),
-        "expert": ExpertBehaviour, "aicon": SteepestBehaviour,
-        "rl": lambda: ModulatorBehaviour(load_policy(modulator, "search", "rl"), greedy=True),
-    }
-    for kind in args.kinds:
-        if (OUT / f"{kind}.json").exists():
-            continue
-        t0 = time.time()
-        path = OUT / "decisions" / f"{kind}.npz"
-        if path.exists():
-            decisions = Decisions.load(path)
-        else:
-            if kind == "end-to-end":  # the end-to-end class's own scorer at seeded weights, on standardised raw
-                probe = Decisions.load(OUT / "decisions" / "world-task.npz")
-                with torch.random.fork_rng(devices=[]):
-                    torch.manual_seed(GENERATOR_SEED)
-                    scorer = classes[-1].build(probe.dataset()).double()
-                behaviour = NetworkBehaviour(_Standardised(scorer, probe), paths=probe.dataset().n_paths,
-                                             temperature=args.temperature, seed=0)
-            else:
-                behaviour = behaviours[kind]()
-            decisions = record_decisions(env, behaviour, seeds, progress=True)
-            decisions.save(path)
-        t1 = time.time()
-        study = evidence_study(decisions, classes, args.sizes, data=kind, config=NETWORK_FIT, progress=True)
-        record = {"kind": kind, "decisions": len(decisions), "episodes": len(decisions.episodes),
-                  "record_s": t1 - t0, "evidence_s": time.time() - t1, "curve": study.curve.to_dict(),
-                  "markdown": study.to_markdown()}
-        (OUT / f"{kind}.json").write_text(json.dumps(record, indent=1))
-        print(study.to_markdown(), flush=True)
-    done = [OUT / f"{k}.json" for k in args.kinds if (OUT / f"{k}.json").exists()]
-    parts = [json.loads(f.read_text())["markdown"] for f in done]
-    (OUT / "results.md").write_text("# Search: task-scale evidence by kind of data\n\n" + "\n".join(parts))
+    for task in args.tasks:
+        spec = TASKS[task]()
+        out = OUT / task
+        classes = task_scale_classes(spec["fresh"])
+        for kind in args.kinds:
+            if (out / f"{kind}.json").exists():
+                continue
+            t0 = time.time()
+            decisions = load_or_record(kind, task, spec, classes, out, args.temperature)
+            t1 = time.time()
+            study = evidence_study(decisions, classes, args.sizes, data=kind, config=NETWORK_FIT,
+                                   replicates=args.replicates, progress=True)
+            record = {"task": task, "kind": kind, "decisions": len(decisions), "episodes": len(decisions.episodes),
+                      "record_s": t1 - t0, "evidence_s": time.time() - t1, "load": os.getloadavg()[0],
+                      "torch_threads": torch.get_num_threads(), "curve": study.curve.to_dict(),
+                      "replicates": study.replicates, "markdown": study.to_markdown()}
+            part = out / f"{kind}.json.part"
+            part.write_text(json.dumps(record, indent=1))
+            os.replace(part, out / f"{kind}.json")
+            print(study.to_markdown(), flush=True)
+        done = [out / f"{k}.json" for k in KINDS if (out / f"{k}.json").exists()]
+        parts = [json.loads(f.read_text())["markdown"] for f in done]
+        title = f"# {spec['title']}: task-scale evidence by kind of data\n\n"
+        (out / "results.md").write_text(title + "\n".join(parts))
 
 
 if __name__ == "__main__":
