@@ -35,7 +35,7 @@ from wtfg.evidence.curvature import STRUCTURES, LaplaceError
 from wtfg.evidence.dataset import DatasetError, PolicyDataset
 from wtfg.evidence.decisions import Decisions, record_decisions
 from wtfg.evidence.laplace import LaplaceConfig, LaplaceFit, fit_laplace, laplace_evidence
-from wtfg.evidence.networks import EndToEndClass, ModulatorClass, NetworkClass
+from wtfg.evidence.networks import ArmSelectorClass, EndToEndClass, ModulatorClass, NetworkClass
 from wtfg.evidence.report import EvidenceRatio, EvidenceReport, EvidenceTable, evidence_ratio
 from wtfg.evidence.scale import EvidenceStudy, evidence_study, known_policy_check, task_scale_classes
 from wtfg.evidence.study import EvidenceCurve, compare, evidence_curve, standard_classes
@@ -43,7 +43,7 @@ from wtfg.evidence.synthetic import SyntheticConfig, SyntheticWorldTask
 
 __all__ = [
     "STRUCTURES", "DatasetError", "Decisions", "EndToEnd", "EndToEndClass", "EvidenceCurve", "EvidenceStudy",
-    "ModulatorClass", "NetworkClass", "evidence_study", "known_policy_check", "record_decisions",
+    "ArmSelectorClass", "ModulatorClass", "NetworkClass", "evidence_study", "known_policy_check", "record_decisions",
     "task_scale_classes", "EvidenceRatio", "EvidenceReport", "EvidenceTable",
     "LaplaceConfig", "LaplaceError", "LaplaceFit", "LinearContext", "PolicyClass", "PolicyDataset", "StructureOnly",
     "SyntheticConfig", "SyntheticWorldTask", "WorldTask", "compare", "evidence_curve", "evidence_ratio",

@@ -172,6 +172,9 @@ class Decisions:
     window: int
     behaviour: str = ""
 
+    fields = FIELDS
+    """The arrays a file of this kind must hold (a task's own decisions, e.g. the handover's, name theirs)."""
+
     def __len__(self) -> int:
         return len(self.arrays["choices"])
 
@@ -180,7 +183,7 @@ class Decisions:
         return np.unique(self.arrays["episode"])
 
     def subset(self, rows) -> Decisions:
-        return Decisions({k: v[rows] for k, v in self.arrays.items()}, self.window, self.behaviour)
+        return type(self)({k: v[rows] for k, v in self.arrays.items()}, self.window, self.behaviour)
 
     def resample(self, seed: int) -> Decisions:
         """Whole episodes drawn with replacement (a bootstrap replicate; rows of an episode stay together)."""
@@ -237,10 +240,10 @@ class Decisions:
         if not path.is_file():
             raise FileNotFoundError(f"no {path}: record decisions first (wtfg.evidence.decisions.record_decisions)")
         with np.load(path) as z:
-            missing = [k for k in FIELDS if k not in z.files]
+            missing = [k for k in cls.fields if k not in z.files]
             if missing:
-                raise ValueError(f"{path} lacks {missing}: not a decisions file")
-            return cls({k: z[k] for k in FIELDS}, int(z["window"]), str(z["behaviour"]))
+                raise ValueError(f"{path} lacks {missing}: not a {cls.__name__} file")
+            return cls({k: z[k] for k in cls.fields}, int(z["window"]), str(z["behaviour"]))
 
 
 def standardise_windows(raw, mean, std):

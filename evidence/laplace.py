@@ -5,7 +5,11 @@
 1. the MAP fit ``θ* = argmin s·L(θ) + ½ Σ_i α_i (θ_i - θ₀_i)²`` by L-BFGS (float64, full batch);
 2. the curvature ``C`` at ``θ*`` (:mod:`wtfg.evidence.curvature`);
 3. the hyperparameters — one prior precision ``α_g`` per prior group and, for Gaussian classes, the
-   action noise ``σ`` (``s = 1/σ²``) — maximising the Laplace log evidence at fixed ``θ*`` and ``C``.
+   action noise ``σ`` (``s = 1/σ²``) — maximising the Laplace log evidence at fixed ``θ*`` and ``C``;
+
+and reports the state of highest Laplace evidence among those it visited (the type-II maximum along
+the way): a network's alternation, whose re-fits start at the previous mode, need not reach the
+fixed point in ``hyper_steps``, and its last state is then not always its best.
 
 When ``C`` does not depend on ``θ`` (outputs affine in ``θ``, Gaussian likelihood: Bayesian linear
 regression), the Laplace evidence is exact and the alternation converges to the hyperparameters
@@ -263,6 +267,15 @@ def fit_laplace(policy: PolicyClass, data: PolicyDataset, config: LaplaceConfig 
     optimizing = (config.optimize_prior or (gaussian and config.optimize_noise))
     steps, hyper_converged = 0, not optimizing
     curv = curvature(policy, data, theta, structure)
+
+    def evidence_now() -> float:
+        fit_now = misfit(policy.likelihood, policy.predict(theta, data), data).detach()
+        return float(log_evidence_terms(policy, layout, data, fit_now, theta, prior_mean, log_alpha, log_noise,
+                                        curv)["log_evidence"])
+
+    # the alternation's states, the best kept: where the fixed point is not reached (networks, whose re-fits
+    # start at the previous mode), the last state need not be the best one visited
+    best = (evidence_now(), theta, log_alpha, log_noise, curv, gnorm, 0)
     while optimizing and steps < config.hyper_steps:
         steps += 1
         new_alpha, new_noise = _update_hyper(policy, layout, data, theta, prior_mean, log_alpha, log_noise, curv,
@@ -274,9 +287,15 @@ def fit_laplace(policy: PolicyClass, data: PolicyDataset, config: LaplaceConfig 
         alpha_vec, scale = hyper()
         theta, gnorm = _map(policy, layout, data, theta, prior_mean, alpha_vec, scale, refit_iter)
         curv = curvature(policy, data, theta, structure)
+        value = evidence_now()
+        if value >= best[0]:
+            best = (value, theta, log_alpha, log_noise, curv, gnorm, steps)
         if change < config.tolerance:
             hyper_converged = True
             break
+    if best[6] != steps:  # an earlier state had the higher evidence
+        _, theta, log_alpha, log_noise, curv, gnorm, _ = best
+        alpha_vec, scale = hyper()
     if isinstance(curv, DenseCurvature):
         for _ in range(3):
             theta, curv, improved = _newton_polish(policy, layout, data, theta, prior_mean, alpha_vec, scale, curv,

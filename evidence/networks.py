@@ -334,3 +334,49 @@ class EndToEndClass(NetworkClass):
             raise DatasetError(f"{self.name}: raw has {raw.shape[1]} columns, not a window of {self.window} "
                                "observations; record with the same window")
         return _EndToEndScorer(self.kind, raw.shape[1] // self.window, self.window, data.n_paths, self.hidden)
+
+
+class _SelectorScorer(nn.Module):
+    def __init__(self, selector: nn.Module):
+        super().__init__()
+        self.selector = selector
+
+    @staticmethod
+    def prior_group(name: str) -> str:  # one group per layer of the selector's MLP: layer0, layer2, layer4
+        return f"layer{name.split('.')[2]}"
+
+    def forward(self, data: PolicyDataset) -> torch.Tensor:
+        features = _need_input(data, "features", "the arm selector class")
+        return mask_logits(self.selector.net(features), data.available)
+
+
+class ArmSelectorClass(NetworkClass):
+    """**world/task** for the handover: the LD selector (:class:`wtfg.modulator.ArmSelector`, one MLP shared by
+    both arms) on its own per-arm features, as the likelihood of the arm's choice among the candidates and
+    "stay" (``data.inputs["features"]``; ``data.available`` masks the invalid candidates).
+
+    Args:
+        make_selector: a fresh selector (the handover's ``learned.selector``); its parameters are ``θ``.
+        name: the row label.
+    """
+
+    def __init__(self, make_selector, name: str = "world/task"):
+        super().__init__(name, CATEGORICAL, group="task")
+        self.make_selector = make_selector
+
+    def build(self, data):
+        features = _need_input(data.head(1), "features", self.name)
+        selector = self.make_selector()
+        width = selector.net[0].in_features
+        if features.shape[1] != width or data.n_paths != selector.net[-1].out_features:
+            raise DatasetError(f"{self.name}: the selector reads {width} features and scores "
+                               f"{selector.net[-1].out_features} choices; the data has {features.shape[1]} and "
+                               f"{data.n_paths}")
+        return _SelectorScorer(selector)
+
+
+def _need_input(data: PolicyDataset, key: str, who: str) -> torch.Tensor:
+    if data.inputs is None or key not in data.inputs:
+        raise DatasetError(f"{who} reads inputs[{key!r}], which this dataset does not have; record the decisions "
+                           "with the task's recorder (e.g. wtfg.tasks.handover.evidence.record_handover_decisions)")
+    return data.inputs[key]

@@ -33,12 +33,12 @@ from wtfg.evidence.laplace import LaplaceConfig
 from wtfg.evidence.networks import EndToEndClass, ModulatorClass
 from wtfg.evidence.study import EvidenceCurve, compare, evidence_curve, standard_classes
 
-NETWORK_FIT = LaplaceConfig(max_iter=100, refit_iter=30, hyper_steps=8)
-"""The fit of the task-scale classes: a first L-BFGS run of 100 iterations, then 8 alternations of the prior
-precisions with re-fits of 30 iterations from the previous mode. On 430 search decisions this costs 23 s
-(world/task, d = 176k) and 18 s (end-to-end, 129k) on 2 threads; longer runs (300 then 50, or 300 every time)
-moved the log evidence by up to 4 nats either way, without a trend: the networks' MAP is not unique, and gaps
-under about 5 nats are not resolved by these fits."""
+NETWORK_FIT = LaplaceConfig(max_iter=100, refit_iter=30, hyper_steps=16)
+"""The fit of the task-scale classes: a first L-BFGS run of 100 iterations, then 16 alternations of the prior
+precisions with re-fits of 30 iterations from the previous mode, the best state by evidence kept. The
+alternation converges slowly on the networks: on the 591 decisions of the known world/task policy (search)
+end-to-end[mlp] scores -389.6 after 8 alternations and -347.1 after 16 (300-iteration fits 8 times: -352.6,
+4x the iterations); about 60 s for world/task (d = 176k) and 85 s for end-to-end (129k) there, 2 threads."""
 
 
 def task_scale_classes(make_modulator: Callable, end_to_end: Sequence[str] = ("mlp",), *, window: int | None = None,

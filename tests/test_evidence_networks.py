@@ -1,5 +1,6 @@
 """Task-scale evidence classes: the project's networks as likelihoods, their curvature against the exact GGN."""
 
+import numpy as np
 import pytest
 import torch
 from torch import nn
@@ -295,3 +296,49 @@ def test_pressure_plate_decisions_give_one_row_per_deciding_robot():
     assert data.inputs["robots"].shape[1] == 3 and data.inputs["paths"].shape[1] == 3
     assert bool(data.available[torch.arange(len(data)), data.choices].all())
     assert data.raw.shape[1] == 2 * PressurePlateDirectEnv(robots=(3,)).observation_size
+
+
+def test_the_fit_reports_the_best_state_of_its_alternation():
+    """More alternations can only raise the reported evidence: each run visits the states of the shorter one
+    (same start, same updates) and reports the best of them."""
+    data = _tiny_data(n=40)
+    values = [fit_laplace(TinyClass(), data, LaplaceConfig(max_iter=40, refit_iter=5, hyper_steps=k))
+              .report.log_evidence for k in (0, 1, 3, 6)]
+    assert all(b >= a - 1e-9 for a, b in zip(values, values[1:])), values
+    assert values[-1] > values[0], values
+
+
+def test_handover_decisions_are_the_policys_choices_and_the_selector_class_reads_them(tmp_path):
+    """One short AICON episode through the handover graph: a row per arm and kept step, AICON's steepest
+    candidate as the choice, the LD selector's input; the three task-scale classes fit it, reproducibly."""
+    import warnings
+
+    from wtfg.evidence import ArmSelectorClass, StructureOnly
+    from wtfg.tasks.handover.config import EnvConfig
+    from wtfg.tasks.handover.evidence import HandoverDecisions, record_handover_decisions
+    from wtfg.tasks.handover.learned import CHOICES, FEATURES, STAY, selector
+
+    warnings.filterwarnings("ignore", category=UserWarning)
+    with pytest.raises(ValueError, match="every"):
+        record_handover_decisions("aicon", [0], every=0)
+    decisions = record_handover_decisions("aicon", [11], window=2, every=2, env=EnvConfig(horizon=20))
+    a = decisions.arrays
+    assert len(decisions) > 10 and set(a["arm"].tolist()) == {0, 1} and (a["step"] % 2 == 0).all()
+    assert a["features"].shape == (len(decisions), FEATURES) and a["mask"].shape == (len(decisions), CHOICES)
+    assert (a["choices"] < 3).all()  # AICON follows a real path, never a nullspace direction or "stay"
+    norms = np.linalg.norm(a["gradients"][:, :3], axis=2)  # the gated real path gradients, which the features
+    assert np.allclose(norms, a["features"][:, 28:31])  # end with (before the context): AICON's is the largest
+    valid = a["mask"][:, :3].astype(bool)
+    assert (a["choices"] == np.where(valid, norms, -1.0).argmax(1)).all()
+    assert not a["gradients"][:, 3:].any()  # nullspace directions and "stay" carry no gradient
+    data = decisions.dataset()
+    assert data.n_paths == STAY + 1 and bool(data.available[:, STAY].all())
+    assert data.raw.shape[1] % 2 == 0 and data.inputs["features"].shape == (len(data), FEATURES)
+    back = HandoverDecisions.load(decisions.save(tmp_path / "aicon.npz"))
+    assert all((back.arrays[k] == a[k]).all() for k in a)
+    config = LaplaceConfig(max_iter=20, refit_iter=5, hyper_steps=2)
+    for cls in (StructureOnly("selector"), ArmSelectorClass(selector), EndToEndClass("mlp", window=2, hidden=8)):
+        first, again = fit_laplace(cls, data, config), fit_laplace(cls, data, config)
+        assert torch.equal(first.theta, again.theta) and first.report.log_evidence == again.report.log_evidence
+    with pytest.raises(Exception, match="inputs"):
+        ArmSelectorClass(selector).layout(_tiny_data())

@@ -19,7 +19,9 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from wtfg.evidence.dataset import PolicyDataset
+import torch
+from wtfg.evidence.dataset import DatasetError, PolicyDataset
+from wtfg.evidence.decisions import Decisions
 from wtfg.evidence.tasks import load_demos, select_rows, selector_dataset
 
 
@@ -40,3 +42,130 @@ def handover_dataset(data: str | Path, max_rows: int | None = None) -> PolicyDat
     gradients = -directions * magnitude[:, :, None]  # directions are the unit descent directions -∇/‖∇‖
     context = np.concatenate([d["features"], d["context"]], axis=1)
     return selector_dataset(context[keep], choices[keep], gradients[keep], valid[keep], d["context"][keep])
+
+
+DECISION_FIELDS = ("features", "mask", "gradients", "raw", "choices", "episode", "step", "arm")
+"""What :class:`HandoverDecisions` holds per row (one arm at one step)."""
+
+
+class HandoverDecisions(Decisions):
+    """The handover's decisions recorded through its graph (:func:`record_handover_decisions`), per (step, arm):
+
+    * ``features`` ``(55,)``/``mask`` ``(8,)`` — the LD selector's input (:func:`~.learned.arm_inputs`: the
+      candidate features and the arm's graph-state context; the seven candidates' validity and "stay");
+    * ``gradients`` ``(8, 3)`` — the gated real path gradients for reach, carry and avoid, zero for the four
+      nullspace directions and "stay" (what structure-only reads through ``β‖∇ᵖ‖``);
+    * ``raw`` — the last ``window`` flat env observations (:meth:`~.direct.HandoverDirectEnv.flatten`, what
+      the end-to-end baselines read), oldest first, zeros before the episode's first;
+    * ``choices`` — the candidate the policy chose, :data:`~.learned.STAY` for "stay";
+    * ``episode``, ``step``, ``arm``.
+    """
+
+    fields = DECISION_FIELDS
+
+    def dataset(self) -> PolicyDataset:
+        """The rows as a :class:`PolicyDataset`: ``inputs`` the selector's (as it read them), ``raw`` standardised
+        per feature, ``context`` the standardised features (the reference classes'), gradients by their median
+        norm."""
+        from wtfg.evidence.decisions import standardise_windows
+        from wtfg.evidence.tasks import standardise, unit_median_norm
+
+        a, n = self.arrays, len(self)
+        if n == 0:
+            raise DatasetError("no handover decisions recorded: play more (or longer) episodes")
+        available = a["mask"].astype(bool)
+        raw = standardise_windows(a["raw"].reshape(n, self.window, -1).astype(float), *self.raw_statistics())
+        t = lambda x: torch.as_tensor(np.asarray(x))  # noqa: E731
+        return PolicyDataset(context=t(standardise(a["features"])), choices=t(a["choices"]).long(),
+                             gradients=t(unit_median_norm(a["gradients"].astype(float), available)),
+                             available=t(available), raw=t(raw.reshape(n, -1)),
+                             inputs={"features": t(a["features"]).double(), "mask": t(available)})
+
+
+class _Recorder:
+    """Wraps a handover action rule; after each of its steps keeps one row per arm that chose (see
+    :class:`HandoverDecisions`). The choice is the policy's own (AICON's steepest path, the selector's pick
+    or "stay"), or for the expert the argmax of its command's soft label with "stay" (:func:`~.learned.stay_label`;
+    a fast command the candidates do not explain is not kept)."""
+
+    def __init__(self, policy, driver, window: int, every: int = 1):
+        from collections import deque
+
+        from wtfg.tasks.handover.controller import ControllerConfig
+
+        self.policy, self.driver, self.window, self.every = policy, driver, window, every
+        self.speed = ControllerConfig().speed
+        self.history: deque = deque(maxlen=window)
+        self.rows: dict[str, list] = {k: [] for k in DECISION_FIELDS}
+        self.episode = -1
+
+    def reset(self, frame=None) -> None:
+        self.policy.reset(frame)
+        self.history.clear()
+        self.episode += 1
+
+    def __call__(self, graph, result, previous):
+        from wtfg.tasks.handover.direct import HandoverDirectEnv
+        from wtfg.tasks.handover.layout import ARMS
+        from wtfg.tasks.handover.learned import STAY, arm_inputs, stay_label
+
+        obs = HandoverDirectEnv.flatten(self.driver.obs)
+        self.history.append(obs)
+        frames = [np.zeros_like(obs)] * (self.window - len(self.history)) + list(self.history)
+        out = self.policy(graph, result, previous)
+        record = self.policy.records[-1]
+        if result.step % self.every:
+            return out
+        for i, arm in enumerate(ARMS):
+            cand = record.candidates[arm]
+            if not bool(cand.valid.any()):
+                continue
+            if arm in record.choice:
+                choice = STAY if record.choice[arm] is None else int(record.choice[arm])
+            else:
+                label = record.labels.get(arm)
+                y = stay_label(None if label is None else label.label, record.commands[arm], cand.gains.numpy(),
+                               self.speed)
+                if y is None:
+                    continue
+                choice = int(np.argmax(y))
+            x, mask, _ = arm_inputs(graph, result, i, cand)
+            gradients = np.zeros((STAY + 1, 3))
+            gradients[: len(cand.gradients)] = cand.gradients.numpy()
+            for k, v in (("features", x), ("mask", mask), ("gradients", gradients),
+                         ("raw", np.concatenate(frames).astype(np.float32)), ("choices", choice),
+                         ("episode", self.episode), ("step", result.step), ("arm", i)):
+                self.rows[k].append(v)
+        return out
+
+
+def record_handover_decisions(policy: str, seeds, *, window: int | None = None, every: int = 1, env=None,
+                              progress: bool = False) -> HandoverDecisions:
+    """Play one handover episode per seed with ``policy`` (``aicon``, ``expert``, or the shipped ``ld`` or
+    ``rl`` selector) through the handover graph and keep its decisions (:class:`HandoverDecisions`).
+
+    ``every``: keep the decisions of every ``every``-th step only (consecutive steps of an arm repeat the
+    same choice; the policy still acts at every step). ``env``: the :class:`~.config.EnvConfig`
+    (default: the training distribution's).
+    """
+    from tqdm import tqdm
+    from wtfg.tasks.handover.config import EnvConfig
+    from wtfg.tasks.handover.episodes import HandoverEpisodes, make_policy
+
+    from wtfg.end_to_end import WINDOW
+    from wtfg.episodes import play
+
+    if policy not in ("aicon", "expert", "ld", "rl"):
+        raise ValueError(f"policy must be one of aicon, expert, ld, rl, got {policy!r}")
+    if every < 1:
+        raise ValueError(f"every must be at least 1, got {every}")
+    episodes = HandoverEpisodes({"env": env or EnvConfig()})
+    try:
+        recorder = _Recorder(make_policy(policy, episodes.driver), episodes.driver, window or WINDOW, every)
+        for seed in tqdm(list(seeds), desc=f"recording handover {policy}", disable=not progress):
+            play(episodes, recorder, int(seed), keep=False)
+    finally:
+        episodes.close()
+    if not recorder.rows["choices"]:
+        raise DatasetError(f"{policy} made no decision in these episodes: play more or longer ones")
+    return HandoverDecisions({k: np.asarray(v) for k, v in recorder.rows.items()}, window or WINDOW, policy)

@@ -1,15 +1,19 @@
 """Evidence at the policies' own scale on the 2-D tasks (issue: evidence at the policies' scale).
 
-For each task (search, pressure plate) records decisions through the task's own graph (its
-modulator env, the env PPO trains the task factor on; seeds from 2,000,000 on, disjoint from every
-training seed) for six kinds of data — a known world/task policy and a known end-to-end policy
-(the sanity check), the expert, AICON, the shipped RL and LD task factors — and scores
-structure-only, world/task (the task's B.1 modulator; search's without the steepest-path prior)
-and end-to-end (the shipped MLP encoder on the raw window) on each at growing numbers of
-decisions, with a bootstrap over whole episodes at the full size. Writes
+For each task records decisions through the task's own graph (seeds from 2,000,000 on, disjoint
+from every training seed) and scores structure-only, world/task and end-to-end (the shipped MLP
+encoder on the raw window) on each kind of data at growing numbers of decisions, with a bootstrap
+over whole episodes at the full size:
+
+* search and pressure plate (their modulator envs, the envs PPO trains the task factor on): six
+  kinds — a known world/task policy and a known end-to-end policy (the sanity check), the expert,
+  AICON, the shipped RL and LD task factors; world/task is the task's B.1 modulator (search's
+  without the steepest-path prior);
+* handover (its graph on robosuite, every 5th step kept): the expert, AICON, the shipped LD and RL
+  selectors; world/task is the LD selector (per-arm MLP over the seven candidates and "stay"). Writes
 ``<task>/decisions/<kind>.npz``, ``<task>/<kind>.json`` and ``<task>/results.md``.
 
-    python results/development/evidence_scale/run.py                       # both tasks, every kind
+    python results/development/evidence_scale/run.py                       # every task, every kind
     python results/development/evidence_scale/run.py --tasks search --kinds expert aicon
 
 Resumable: a kind whose ``<kind>.json`` exists is skipped (delete it to redo it; its decisions are
@@ -60,7 +64,21 @@ def pressure_plate():
             "title": "Pressure plate (2–4 robots, 60-step episodes)"}
 
 
-TASKS = {"search": search, "pressure-plate": pressure_plate}
+def handover():
+    from wtfg.evidence import ArmSelectorClass, EndToEndClass, StructureOnly
+    from wtfg.tasks.handover.config import EnvConfig
+    from wtfg.tasks.handover.evidence import HandoverDecisions, record_handover_decisions
+    from wtfg.tasks.handover.learned import selector
+
+    def record(kind, seeds):  # every 5th step: consecutive steps of an arm repeat its choice
+        return record_handover_decisions(kind, seeds, every=5, env=EnvConfig(), progress=True)
+
+    return {"classes": [StructureOnly("selector"), ArmSelectorClass(selector), EndToEndClass("mlp")],
+            "record": record, "decisions": HandoverDecisions, "episodes": 10, "kinds": ("expert", "aicon", "ld", "rl"),
+            "title": "Handover (one obstacle, 500-step horizon, every 5th step)"}
+
+
+TASKS = {"search": search, "pressure-plate": pressure_plate, "handover": handover}
 
 
 def behaviour_for(kind, task, spec, classes, out, temperature):
@@ -86,10 +104,13 @@ def behaviour_for(kind, task, spec, classes, out, temperature):
 def load_or_record(kind, task, spec, classes, out, temperature):
     path = out / "decisions" / f"{kind}.npz"
     if path.exists():
-        return Decisions.load(path)
-    behaviour = behaviour_for(kind, task, spec, classes, out, temperature)
+        return spec.get("decisions", Decisions).load(path)
     seeds = range(SEED0, SEED0 + spec["episodes"])
-    decisions = record_decisions(spec["env"], behaviour, seeds, progress=True)
+    if "record" in spec:
+        decisions = spec["record"](kind, seeds)
+    else:
+        behaviour = behaviour_for(kind, task, spec, classes, out, temperature)
+        decisions = record_decisions(spec["env"], behaviour, seeds, progress=True)
     decisions.save(path)
     return decisions
 
@@ -106,8 +127,11 @@ def main():
     for task in args.tasks:
         spec = TASKS[task]()
         out = OUT / task
-        classes = task_scale_classes(spec["fresh"])
+        classes = spec.get("classes") or task_scale_classes(spec["fresh"])
         for kind in args.kinds:
+            if kind not in spec.get("kinds", KINDS):
+                print(f"{task}: no {kind} data (kinds: {', '.join(spec['kinds'])})")
+                continue
             if (out / f"{kind}.json").exists():
                 continue
             t0 = time.time()
