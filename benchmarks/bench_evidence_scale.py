@@ -3,10 +3,11 @@
 Run ``python benchmarks/bench_evidence_scale.py [--decisions FILE.npz] [--rows 430]``. Without a
 file it records decisions of the search task's AICON (seeds from 2,000,000, 60-step episodes) first.
 For world/task (the B.1 modulator, 176k parameters) and end-to-end[mlp] (the shipped MLP encoder on
-the raw window, 129k) it prints ``d``, the rows, the seconds of one MAP fit (L-BFGS, 300 iterations),
-of one K-FAC curvature, and of the whole :func:`~wtfg.evidence.laplace.fit_laplace` under
-:data:`~wtfg.evidence.scale.NETWORK_FIT` (8 alternations of fit and prior precisions), and the
-machine's load average while it ran. Torch uses every core it is given.
+the raw window, 129k) it prints ``d``, the rows, the seconds of the first MAP fit (L-BFGS,
+``NETWORK_FIT.max_iter`` iterations), of one K-FAC curvature, and of the whole
+:func:`~wtfg.evidence.laplace.fit_laplace` under :data:`~wtfg.evidence.scale.NETWORK_FIT` (16
+alternations of 30-iteration re-fits and prior precisions), its log evidence, and the machine's load
+average while it ran. ``--threads`` sets torch's threads (default: every core).
 """
 
 from __future__ import annotations
@@ -24,7 +25,9 @@ def main():
     p.add_argument("--decisions", help="a decisions .npz (wtfg.evidence.decisions); default: record AICON's")
     p.add_argument("--rows", type=int, default=430, help="decisions to fit (the first ones)")
     p.add_argument("--episodes", type=int, default=8, help="episodes to record without --decisions")
+    p.add_argument("--threads", type=int, default=os.cpu_count(), help="torch threads")
     args = p.parse_args()
+    torch.set_num_threads(args.threads)
     warnings.filterwarnings("ignore", category=UserWarning)
     from wtfg.evidence.curvature import curvature
     from wtfg.evidence.decisions import Decisions, SteepestBehaviour, record_decisions
@@ -42,23 +45,23 @@ def main():
     data = decisions.dataset()
     data = data.head(min(args.rows, len(data)))
     print(f"{len(data)} decisions, torch threads {torch.get_num_threads()}")
-    print("| class | d | N | MAP (300 it) s | K-FAC s | fit_laplace s | load |")
-    print("|---|---:|---:|---:|---:|---:|---:|")
+    print(f"| class | d | N | MAP ({NETWORK_FIT.max_iter} it) s | K-FAC s | fit_laplace s | log evidence | load |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|")
     for cls in (ModulatorClass(lambda: modulator(steepest_prior=None)), EndToEndClass("mlp")):
         layout = cls.layout(data)
         theta0 = cls.initial(layout, torch.Generator().manual_seed(0))
-        zeros, alpha = torch.zeros(layout.dim, dtype=torch.float64), torch.ones(layout.dim, dtype=torch.float64)
+        prior, alpha = cls.prior_mean(layout), torch.ones(layout.dim, dtype=torch.float64)
         t = time.perf_counter()
-        theta, _ = _map(cls, layout, data, theta0, zeros, alpha, 1.0, 300)
+        theta, _ = _map(cls, layout, data, theta0, prior, alpha, 1.0, NETWORK_FIT.max_iter)
         t_map = time.perf_counter() - t
         t = time.perf_counter()
         curvature(cls, data, theta, "kron")
         t_kron = time.perf_counter() - t
         t = time.perf_counter()
-        fit_laplace(cls, data, NETWORK_FIT)
+        report = fit_laplace(cls, data, NETWORK_FIT).report
         t_fit = time.perf_counter() - t
         print(f"| {cls.name} | {layout.dim} | {len(data)} | {t_map:.1f} | {t_kron:.2f} | {t_fit:.1f} | "
-              f"{os.getloadavg()[0]:.1f} |", flush=True)
+              f"{report.log_evidence:.1f} | {os.getloadavg()[0]:.1f} |", flush=True)
 
 
 if __name__ == "__main__":

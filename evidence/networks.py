@@ -293,13 +293,40 @@ class ModulatorClass(NetworkClass):
         return _ModulatorScorer(self.make_modulator())
 
 
+class WindowLSTM(nn.Module):
+    """The ``rnn`` baseline's recurrence (``RecurrentPPO``'s one-layer LSTM on the observations) run over a
+    ``(B, W, F)`` window from a zero state, to its last hidden state ``(B, H)``: ``torch.nn.LSTM``'s
+    equations with its gates as two affine maps, so that K-FAC sees them (one row per time step)."""
+
+    def __init__(self, features: int, hidden: int):
+        super().__init__()
+        self.hidden = hidden
+        self.input_gates = nn.Linear(features, 4 * hidden)
+        self.hidden_gates = nn.Linear(hidden, 4 * hidden)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        h = obs.new_zeros(obs.shape[0], self.hidden)
+        c = torch.zeros_like(h)
+        x = self.input_gates(obs)
+        for t in range(obs.shape[1]):
+            i, f, g, o = (x[:, t] + self.hidden_gates(h)).chunk(4, dim=-1)
+            c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
+            h = torch.sigmoid(o) * torch.tanh(c)
+        return h
+
+
+END_TO_END_KINDS = ("mlp", "mamba", "transformer", "lstm")
+"""The encoders :class:`EndToEndClass` takes: the shipped window encoders and ``lstm`` (:class:`WindowLSTM`)."""
+
+
 class _EndToEndScorer(nn.Module):
     def __init__(self, kind: str, features: int, window: int, paths: int, hidden: int):
         from wtfg.end_to_end import HistoryEncoder
 
         super().__init__()
         self.window, self.features = window, features
-        self.encoder = HistoryEncoder(kind, features, window, hidden)
+        self.encoder = (WindowLSTM(features, hidden) if kind == "lstm"
+                        else HistoryEncoder(kind, features, window, hidden))
         self.head = nn.Sequential(nn.Linear(hidden, 64), nn.Tanh(), nn.Linear(64, paths))
 
     def forward(self, data: PolicyDataset) -> torch.Tensor:
@@ -314,17 +341,18 @@ class EndToEndClass(NetworkClass):
     before an episode's first, as ``VecFrameStack`` gives the baselines).
 
     Args:
-        kind: the encoder, one of :data:`wtfg.end_to_end.ENCODERS`.
+        kind: the encoder, one of :data:`END_TO_END_KINDS` (the shipped window encoders of
+            :data:`wtfg.end_to_end.ENCODERS`, and ``lstm`` for the ``rnn`` baseline's recurrence).
         window: observations per row (the baselines' :data:`wtfg.end_to_end.WINDOW`).
         hidden: the encoder's width (the baselines' :data:`wtfg.end_to_end.HIDDEN`).
     """
 
     def __init__(self, kind: str = "mlp", window: int | None = None, hidden: int | None = None,
                  name: str | None = None):
-        from wtfg.end_to_end import ENCODERS, HIDDEN, WINDOW
+        from wtfg.end_to_end import HIDDEN, WINDOW
 
-        if kind not in ENCODERS:
-            raise ValueError(f"kind must be one of {ENCODERS}, got {kind!r}")
+        if kind not in END_TO_END_KINDS:
+            raise ValueError(f"kind must be one of {END_TO_END_KINDS}, got {kind!r}")
         super().__init__(name or f"end-to-end[{kind}]", CATEGORICAL, group="network")
         self.kind, self.window, self.hidden = kind, window or WINDOW, hidden or HIDDEN
 

@@ -167,7 +167,21 @@ def test_the_world_task_class_is_the_modulators_selector():
     assert layout.dim > 100_000
 
 
-@pytest.mark.parametrize("kind", ["mlp", "transformer"])
+def test_the_window_lstm_is_torchs_lstm_with_its_gates_as_affine_maps():
+    from wtfg.evidence.networks import WindowLSTM
+
+    torch.manual_seed(0)
+    ours, reference = WindowLSTM(5, 7).double(), nn.LSTM(5, 7, batch_first=True).double()
+    with torch.no_grad():
+        ours.input_gates.weight.copy_(reference.weight_ih_l0)
+        ours.input_gates.bias.copy_(reference.bias_ih_l0)
+        ours.hidden_gates.weight.copy_(reference.weight_hh_l0)
+        ours.hidden_gates.bias.copy_(reference.bias_hh_l0)
+    x = torch.randn(4, 6, 5, dtype=torch.float64)
+    assert torch.allclose(ours(x), reference(x)[0][:, -1], atol=1e-12, rtol=0)
+
+
+@pytest.mark.parametrize("kind", ["mlp", "transformer", "lstm"])
 def test_end_to_end_classes_read_the_raw_window(kind):
     data = _team_data()
     cls = EndToEndClass(kind, window=8)
@@ -178,6 +192,8 @@ def test_end_to_end_classes_read_the_raw_window(kind):
     assert bool((out[~data.available] < -1e3).all())
     c = curvature(cls, data, theta, "kron")
     assert c.dim == layout.dim
+    if kind == "lstm":  # every parameter sits in an affine map: all K-FAC blocks
+        assert {b.kind for b in layout.blocks} == {"linear"}
     with pytest.raises(ValueError, match="window of 5"):
         EndToEndClass(kind, window=5).layout(data)
 
