@@ -43,31 +43,35 @@ def main():
     args = ap.parse_args()
     torch.set_num_threads(1)
     g = torch.Generator().manual_seed(0)
-    print("task factor timings (best of %d, 1 torch thread; shared 2-core machine: ±30 %%)" % args.repeat)
+    print(f"task factor timings (best of {args.repeat}, 1 torch thread; shared 2-core machine: ±30 %)")
     print(f"{'N':>3} {'P':>3} {'decide 1 team [ms]':>19} {'decide 400 [ms]':>16} {'PPO minibatch [ms]':>19}")
     for N in args.robots:
         for P in args.paths:
-            torch.manual_seed(0)
-            policy, critic = PathModulator(8, 11, 2), CentralCritic(8, 11, 2)
-            ppo = PPO(policy, critic, PPOConfig())
-            one, many = batch(1, N, P, g), batch(400, N, P, g)
-            with torch.no_grad():
-                t1 = best(lambda: policy(one, greedy=True), args.repeat * 10)
-                t400 = best(lambda: policy(many, greedy=True), args.repeat)
-                action = policy(many, generator=g).action
-
-            def update():
-                d = policy(many, action=action)
-                loss = -(d.log_prob.mean()) + ((critic(many) - 1.0) ** 2).mean()
-                ppo.policy_opt.zero_grad()
-                ppo.critic_opt.zero_grad()
-                loss.backward()
-                ppo.policy_opt.step()
-                ppo.critic_opt.step()
-
-            tu = best(update, args.repeat)
+            t1, t400, tu = time_case(N, P, g, args.repeat)
             print(f"{N:>3} {P:>3} {1e3 * t1:>19.2f} {1e3 * t400:>16.1f} {1e3 * tu:>19.1f}")
 
+
+def time_case(N: int, P: int, g: torch.Generator, repeat: int) -> tuple[float, float, float]:
+    """Seconds of one greedy decision for one team and for 400, and of one PPO minibatch update of 400."""
+    torch.manual_seed(0)
+    policy, critic = PathModulator(8, 11, 2), CentralCritic(8, 11, 2)
+    ppo = PPO(policy, critic, PPOConfig())
+    one, many = batch(1, N, P, g), batch(400, N, P, g)
+    with torch.no_grad():
+        t1 = best(lambda: policy(one, greedy=True), repeat * 10)
+        t400 = best(lambda: policy(many, greedy=True), repeat)
+        action = policy(many, generator=g).action
+
+    def update():
+        d = policy(many, action=action)
+        loss = -(d.log_prob.mean()) + ((critic(many) - 1.0) ** 2).mean()
+        ppo.policy_opt.zero_grad()
+        ppo.critic_opt.zero_grad()
+        loss.backward()
+        ppo.policy_opt.step()
+        ppo.critic_opt.step()
+
+    return t1, t400, best(update, repeat)
 
 if __name__ == "__main__":
     main()
