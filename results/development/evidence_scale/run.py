@@ -122,7 +122,15 @@ def main():
     p.add_argument("--sizes", type=int, nargs="+", default=[50, 150], help="sizes of the curve (and the full one)")
     p.add_argument("--replicates", type=int, default=5, help="bootstrap replicates over episodes at the full size")
     p.add_argument("--temperature", type=float, default=0.1, help="of the known generators' softmax")
+    p.add_argument("--architectures", nargs="*", default=[], metavar="KIND",
+                   help="instead: score these end-to-end encoders (e.g. mlp transformer lstm) beside world/task on "
+                        "the full size of each kind's recorded decisions (<kind>-architectures.json)")
+    p.add_argument("--summary", action="store_true", help="instead: write summary.md from the studies run so far")
     args = p.parse_args()
+    if args.architectures:
+        return architectures(args)
+    if args.summary:
+        return summary()
     warnings.filterwarnings("ignore", category=UserWarning)
     for task in args.tasks:
         spec = TASKS[task]()
@@ -151,6 +159,68 @@ def main():
         parts = [json.loads(f.read_text())["markdown"] for f in done]
         title = f"# {spec['title']}: task-scale evidence by kind of data\n\n"
         (out / "results.md").write_text(title + "\n".join(parts))
+
+
+def architectures(args):
+    """World/task beside several end-to-end encoders on each kind's recorded decisions (full size only)."""
+    from wtfg.evidence import EndToEndClass, compare
+
+    warnings.filterwarnings("ignore", category=UserWarning)
+    for task in args.tasks:
+        spec = TASKS[task]()
+        out = OUT / task
+        base = spec.get("classes") or task_scale_classes(spec["fresh"])
+        classes = base[:2] + [EndToEndClass(k) for k in args.architectures]
+        for kind in args.kinds:
+            path, target = out / "decisions" / f"{kind}.npz", out / f"{kind}-architectures.json"
+            if not path.exists() or target.exists():
+                continue
+            t0 = time.time()
+            table = compare(classes, spec.get("decisions", Decisions).load(path).dataset(), NETWORK_FIT)
+            rows = [{"class": r.name, "d": r.d, "log_evidence": r.log_evidence, "fit": r.log_likelihood,
+                     "log_occam": r.log_occam, "gamma": r.effective_parameters} for r in table.reports]
+            record = {"task": task, "kind": kind, "decisions": table.reports[0].n, "rows": rows,
+                      "seconds": time.time() - t0, "markdown": table.to_markdown()}
+            part = target.with_name(target.name + ".part")
+            part.write_text(json.dumps(record, indent=1))
+            os.replace(part, target)
+            print(task, kind, table.to_markdown(), flush=True)
+
+
+def summary():
+    """One table over every task and kind of data: the full-size log evidence of the three classes, the first
+    class and from which N on, and world/task over end-to-end as prior volume + fit + posterior volume."""
+    import numpy as np
+
+    lines = ["| task | data | N | first (from N =) | structure-only | world/task | end-to-end | world/task − "
+             "end-to-end (bootstrap range) | = fit + Occam | Occam = posterior volume − prior volume |",
+             "|---|---|---:|---|---:|---:|---:|---:|---|---|"]
+    for task in TASKS:
+        for kind in KINDS:
+            path = OUT / task / f"{kind}.json"
+            if not path.exists():
+                continue
+            r = json.loads(path.read_text())
+            curve = r["curve"]
+            reports = {x["name"]: x for x in curve["tables"][-1]["reports"]}
+            e2e = next(n for n in reports if n.startswith("end-to-end"))
+            first = curve["winners"][-1]
+            start = len(curve["winners"]) - 1
+            while start > 0 and curve["winners"][start - 1] == first:
+                start -= 1
+            a, b = reports["world/task"], reports[e2e]
+            gap = a["log_evidence"] - b["log_evidence"]
+            reps = [x["world/task"] - x[e2e] for x in r.get("replicates", [])]
+            spread = f" [{min(reps):.0f}, {max(reps):.0f}]" if reps else ""
+            terms = (b["log_prior_volume"] - a["log_prior_volume"], a["log_likelihood"] - b["log_likelihood"],
+                     a["log_posterior_volume"] - b["log_posterior_volume"])
+            assert np.isclose(sum(terms), gap, atol=1e-3 * max(1.0, abs(gap)) + 1e-3 * max(map(abs, terms)))
+            lines.append(f"| {task} | {kind} | {r['decisions']} | {first} ({curve['sizes'][start]}) | "
+                         f"{reports['structure-only']['log_evidence']:.1f} | {a['log_evidence']:.1f} | "
+                         f"{b['log_evidence']:.1f} | {gap:+.1f}{spread} | "
+                         f"{terms[1]:+.1f} {terms[0] + terms[2]:+.1f} | {terms[2]:+.0f} − ({-terms[0]:+.0f}) |")
+    (OUT / "summary.md").write_text("# Task-scale evidence: every task and kind of data\n\n" + "\n".join(lines) + "\n")
+    print("\n".join(lines))
 
 
 if __name__ == "__main__":
