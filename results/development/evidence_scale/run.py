@@ -103,8 +103,10 @@ def behaviour_for(kind, task, spec, classes, out, temperature):
 
 def load_or_record(kind, task, spec, classes, out, temperature):
     path = out / "decisions" / f"{kind}.npz"
-    if path.exists():
-        return spec.get("decisions", Decisions).load(path)
+    if path.exists():  # recorded before, perhaps with more episodes: the first ones
+        decisions = spec.get("decisions", Decisions).load(path)
+        episode = decisions.arrays["episode"]
+        return decisions.subset(episode < sorted(set(episode.tolist()))[: spec["episodes"]][-1] + 1)
     seeds = range(SEED0, SEED0 + spec["episodes"])
     if "record" in spec:
         decisions = spec["record"](kind, seeds)
@@ -122,6 +124,8 @@ def main():
     p.add_argument("--sizes", type=int, nargs="+", default=[50, 150], help="sizes of the curve (and the full one)")
     p.add_argument("--replicates", type=int, default=5, help="bootstrap replicates over episodes at the full size")
     p.add_argument("--temperature", type=float, default=0.1, help="of the known generators' softmax")
+    p.add_argument("--episodes", type=int, help="episodes per kind of data (default: the task's; fewer than a "
+                                               "recording holds take its first ones)")
     p.add_argument("--architectures", nargs="*", default=[], metavar="KIND",
                    help="instead: score these end-to-end encoders (e.g. mlp transformer lstm) beside world/task on "
                         "the full size of each kind's recorded decisions (<kind>-architectures.json)")
@@ -134,6 +138,7 @@ def main():
     warnings.filterwarnings("ignore", category=UserWarning)
     for task in args.tasks:
         spec = TASKS[task]()
+        spec["episodes"] = args.episodes or spec["episodes"]
         out = OUT / task
         classes = spec.get("classes") or task_scale_classes(spec["fresh"])
         for kind in args.kinds:
