@@ -165,6 +165,12 @@ def test_the_world_task_class_is_the_modulators_selector():
         ours = torch.log_softmax(cls.predict(theta, data), -1)
     assert torch.allclose(own.exp(), ours.exp(), atol=1e-10)
     assert layout.dim > 100_000
+    config = LaplaceConfig(max_iter=5, refit_iter=2, hyper_steps=1)  # its fit reproducible whatever the random state
+    torch.manual_seed(1)
+    first = fit_laplace(cls, data, config)
+    torch.manual_seed(2)
+    again = fit_laplace(ModulatorClass(lambda: PathModulator(5, 5, 4, steepest_prior=None)), data, config)
+    assert torch.equal(first.theta, again.theta) and first.report.log_evidence == again.report.log_evidence
 
 
 def test_the_window_lstm_is_torchs_lstm_with_its_gates_as_affine_maps():

@@ -130,11 +130,15 @@ def main():
                    help="instead: score these end-to-end encoders (e.g. mlp transformer lstm) beside world/task on "
                         "the full size of each kind's recorded decisions (<kind>-architectures.json)")
     p.add_argument("--summary", action="store_true", help="instead: write summary.md from the studies run so far")
+    p.add_argument("--add-replicates", action="store_true",
+                   help="instead: add --replicates bootstrap replicates to kinds already scored without them")
     args = p.parse_args()
     if args.architectures:
         return architectures(args)
     if args.summary:
         return summary()
+    if args.add_replicates:
+        return add_replicates(args)
     warnings.filterwarnings("ignore", category=UserWarning)
     for task in args.tasks:
         spec = TASKS[task]()
@@ -190,6 +194,33 @@ def architectures(args):
             part.write_text(json.dumps(record, indent=1))
             os.replace(part, target)
             print(task, kind, table.to_markdown(), flush=True)
+
+
+def add_replicates(args):
+    """Bootstrap replicates (whole episodes, the study's seeds) for kinds whose record has none."""
+    from wtfg.evidence import compare
+
+    warnings.filterwarnings("ignore", category=UserWarning)
+    for task in args.tasks:
+        spec = TASKS[task]()
+        spec["episodes"] = args.episodes or spec["episodes"]
+        out = OUT / task
+        classes = spec.get("classes") or task_scale_classes(spec["fresh"])
+        for kind in args.kinds:
+            path = out / f"{kind}.json"
+            if not path.exists() or json.loads(path.read_text()).get("replicates"):
+                continue
+            record = json.loads(path.read_text())
+            decisions = load_or_record(kind, task, spec, classes, out, args.temperature)
+            t0, reps = time.time(), []
+            for r in range(args.replicates):  # the seeds evidence_study uses (seed 0)
+                table = compare(classes, decisions.resample(r).dataset(), NETWORK_FIT)
+                reps.append({rep.name: rep.log_evidence for rep in table.reports})
+            record["replicates"], record["replicates_s"] = reps, time.time() - t0
+            part = path.with_name(path.name + ".part")
+            part.write_text(json.dumps(record, indent=1))
+            os.replace(part, path)
+            print(task, kind, reps, flush=True)
 
 
 def summary():
