@@ -200,6 +200,11 @@ class Decisions:
         std = current.std(0)
         return current.mean(0), np.where(std > 1e-12, std, 1.0)
 
+    def standardised_raw(self) -> np.ndarray:
+        """``(N, W·F)`` the raw windows standardised by :meth:`raw_statistics` (zero frames kept zero)."""
+        raw = self.arrays["raw"].reshape(len(self), self.window, -1).astype(float)
+        return standardise_windows(raw, *self.raw_statistics()).reshape(len(self), -1)
+
     def dataset(self) -> PolicyDataset:
         """The rows as a :class:`PolicyDataset` (raw windows standardised per observation feature, zeros kept
         where an episode had not begun; ``context`` = the deciding robot's features and the team context,
@@ -209,8 +214,6 @@ class Decisions:
         if n == 0:
             raise DatasetError("no decisions recorded: play more (or longer) episodes")
         rows = np.arange(n)
-        raw = a["raw"].reshape(n, self.window, -1).astype(float)
-        scaled = standardise_windows(raw, *self.raw_statistics())
         robot = a["robot"].astype(int)
         context = np.concatenate([a["robots"][rows, robot], a["context"]], axis=1)
         paths = a["paths"][rows, robot]
@@ -220,7 +223,7 @@ class Decisions:
         inputs = {"robots": t(a["robots"]), "context": t(a["context"]), "paths": t(a["paths"]),
                   "robot_mask": t(a["robot_mask"]).bool(), "path_mask": t(a["path_mask"]).bool(), "robot": t(robot)}
         return PolicyDataset(context=t(standardise(context)), choices=t(a["choices"]).long(), gradients=t(gradients),
-                             available=t(available), raw=t(scaled.reshape(n, -1)), inputs=inputs)
+                             available=t(available), raw=t(self.standardised_raw()), inputs=inputs)
 
     def save(self, path: str | Path) -> Path:
         """Write ``path`` (``.npz``) atomically."""

@@ -101,11 +101,19 @@ def evidence_study(decisions: Decisions, classes: Sequence[PolicyClass], sizes: 
     n = len(dataset)
     sizes = sorted({int(s) for s in sizes if s < n} | {n})
     curve = evidence_curve(classes, dataset, sizes, config, progress=progress)
+    return EvidenceStudy(data or decisions.behaviour, curve,
+                         bootstrap_replicates(decisions, classes, replicates, config=config, seed=seed))
+
+
+def bootstrap_replicates(decisions: Decisions, classes: Sequence[PolicyClass], replicates: int, *,
+                         config: LaplaceConfig | None = None, seed: int = 0) -> list[dict[str, float]]:
+    """The log evidence of every class (``{name: value}``) on ``replicates`` resamples of whole episodes."""
+    config = config or NETWORK_FIT
     reps = []
     for r in range(replicates):
         table = compare(classes, decisions.resample(1_000_003 * seed + r).dataset(), config)
         reps.append({rep.name: rep.log_evidence for rep in table.reports})
-    return EvidenceStudy(data or decisions.behaviour, curve, reps)
+    return reps
 
 
 def known_policy_check(env, make_modulator: Callable, seeds: Sequence[int], sizes: Sequence[int], *,

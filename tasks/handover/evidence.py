@@ -67,18 +67,16 @@ class HandoverDecisions(Decisions):
         """The rows as a :class:`PolicyDataset`: ``inputs`` the selector's (as it read them), ``raw`` standardised
         per feature, ``context`` the standardised features (the reference classes'), gradients by their median
         norm."""
-        from wtfg.evidence.decisions import standardise_windows
         from wtfg.evidence.tasks import standardise, unit_median_norm
 
         a, n = self.arrays, len(self)
         if n == 0:
             raise DatasetError("no handover decisions recorded: play more (or longer) episodes")
         available = a["mask"].astype(bool)
-        raw = standardise_windows(a["raw"].reshape(n, self.window, -1).astype(float), *self.raw_statistics())
         t = lambda x: torch.as_tensor(np.asarray(x))  # noqa: E731
         return PolicyDataset(context=t(standardise(a["features"])), choices=t(a["choices"]).long(),
                              gradients=t(unit_median_norm(a["gradients"].astype(float), available)),
-                             available=t(available), raw=t(raw.reshape(n, -1)),
+                             available=t(available), raw=t(self.standardised_raw()),
                              inputs={"features": t(a["features"]).double(), "mask": t(available)})
 
 

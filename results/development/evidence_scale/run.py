@@ -36,7 +36,14 @@ from wtfg.evidence.decisions import (
     SteepestBehaviour,
     record_decisions,
 )
-from wtfg.evidence.scale import NETWORK_FIT, _Standardised, evidence_study, task_scale_classes
+from wtfg.evidence.report import write_text_atomic
+from wtfg.evidence.scale import (
+    NETWORK_FIT,
+    _Standardised,
+    bootstrap_replicates,
+    evidence_study,
+    task_scale_classes,
+)
 
 from wtfg.models import load_policy
 
@@ -105,8 +112,7 @@ def load_or_record(kind, task, spec, classes, out, temperature):
     path = out / "decisions" / f"{kind}.npz"
     if path.exists():  # recorded before, perhaps with more episodes: the first ones
         decisions = spec.get("decisions", Decisions).load(path)
-        episode = decisions.arrays["episode"]
-        return decisions.subset(episode < sorted(set(episode.tolist()))[: spec["episodes"]][-1] + 1)
+        return decisions.subset(decisions.arrays["episode"] < spec["episodes"])  # episodes are numbered from 0
     seeds = range(SEED0, SEED0 + spec["episodes"])
     if "record" in spec:
         decisions = spec["record"](kind, seeds)
@@ -115,6 +121,17 @@ def load_or_record(kind, task, spec, classes, out, temperature):
         decisions = record_decisions(spec["env"], behaviour, seeds, progress=True)
     decisions.save(path)
     return decisions
+
+
+def task_setup(task, args):
+    """``(spec, out, classes)`` of one task, its episodes from ``--episodes`` where given."""
+    spec = TASKS[task]()
+    spec["episodes"] = args.episodes or spec["episodes"]
+    return spec, OUT / task, spec.get("classes") or task_scale_classes(spec["fresh"])
+
+
+def write_json(path, record):
+    write_text_atomic(path, json.dumps(record, indent=1))
 
 
 def main():
@@ -141,10 +158,7 @@ def main():
         return add_replicates(args)
     warnings.filterwarnings("ignore", category=UserWarning)
     for task in args.tasks:
-        spec = TASKS[task]()
-        spec["episodes"] = args.episodes or spec["episodes"]
-        out = OUT / task
-        classes = spec.get("classes") or task_scale_classes(spec["fresh"])
+        spec, out, classes = task_setup(task, args)
         for kind in args.kinds:
             if kind not in spec.get("kinds", KINDS):
                 print(f"{task}: no {kind} data (kinds: {', '.join(spec['kinds'])})")
@@ -160,9 +174,7 @@ def main():
                       "record_s": t1 - t0, "evidence_s": time.time() - t1, "load": os.getloadavg()[0],
                       "torch_threads": torch.get_num_threads(), "curve": study.curve.to_dict(),
                       "replicates": study.replicates, "markdown": study.to_markdown()}
-            part = out / f"{kind}.json.part"
-            part.write_text(json.dumps(record, indent=1))
-            os.replace(part, out / f"{kind}.json")
+            write_json(out / f"{kind}.json", record)
             print(study.to_markdown(), flush=True)
         done = [out / f"{k}.json" for k in KINDS if (out / f"{k}.json").exists()]
         parts = [json.loads(f.read_text())["markdown"] for f in done]
@@ -176,50 +188,38 @@ def architectures(args):
 
     warnings.filterwarnings("ignore", category=UserWarning)
     for task in args.tasks:
-        spec = TASKS[task]()
-        out = OUT / task
-        base = spec.get("classes") or task_scale_classes(spec["fresh"])
+        spec, out, base = task_setup(task, args)
         classes = base[:2] + [EndToEndClass(k) for k in args.architectures]
         for kind in args.kinds:
-            path, target = out / "decisions" / f"{kind}.npz", out / f"{kind}-architectures.json"
-            if not path.exists() or target.exists():
+            target = out / f"{kind}-architectures.json"
+            if not (out / "decisions" / f"{kind}.npz").exists() or target.exists():
                 continue
             t0 = time.time()
-            table = compare(classes, spec.get("decisions", Decisions).load(path).dataset(), NETWORK_FIT)
+            decisions = load_or_record(kind, task, spec, base, out, args.temperature)
+            table = compare(classes, decisions.dataset(), NETWORK_FIT)
             rows = [{"class": r.name, "d": r.d, "log_evidence": r.log_evidence, "fit": r.log_likelihood,
                      "log_occam": r.log_occam, "gamma": r.effective_parameters} for r in table.reports]
             record = {"task": task, "kind": kind, "decisions": table.reports[0].n, "rows": rows,
                       "seconds": time.time() - t0, "markdown": table.to_markdown()}
-            part = target.with_name(target.name + ".part")
-            part.write_text(json.dumps(record, indent=1))
-            os.replace(part, target)
+            write_json(target, record)
             print(task, kind, table.to_markdown(), flush=True)
 
 
 def add_replicates(args):
     """Bootstrap replicates (whole episodes, the study's seeds) for kinds whose record has none."""
-    from wtfg.evidence import compare
-
     warnings.filterwarnings("ignore", category=UserWarning)
     for task in args.tasks:
-        spec = TASKS[task]()
-        spec["episodes"] = args.episodes or spec["episodes"]
-        out = OUT / task
-        classes = spec.get("classes") or task_scale_classes(spec["fresh"])
+        spec, out, classes = task_setup(task, args)
         for kind in args.kinds:
             path = out / f"{kind}.json"
             if not path.exists() or json.loads(path.read_text()).get("replicates"):
                 continue
             record = json.loads(path.read_text())
             decisions = load_or_record(kind, task, spec, classes, out, args.temperature)
-            t0, reps = time.time(), []
-            for r in range(args.replicates):  # the seeds evidence_study uses (seed 0)
-                table = compare(classes, decisions.resample(r).dataset(), NETWORK_FIT)
-                reps.append({rep.name: rep.log_evidence for rep in table.reports})
+            t0 = time.time()
+            reps = bootstrap_replicates(decisions, classes, args.replicates, config=NETWORK_FIT)  # the study's seeds
             record["replicates"], record["replicates_s"] = reps, time.time() - t0
-            part = path.with_name(path.name + ".part")
-            part.write_text(json.dumps(record, indent=1))
-            os.replace(part, path)
+            write_json(path, record)
             print(task, kind, reps, flush=True)
 
 
