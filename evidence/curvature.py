@@ -22,6 +22,8 @@ hyperparameters need.
 
 from __future__ import annotations
 
+import math
+import warnings
 from abc import ABC, abstractmethod
 
 import torch
@@ -178,25 +180,52 @@ class KroneckerCurvature(Curvature):
         return c
 
 
-def _chunks(n: int, k: int, d: int, budget: int = 4_000_000):
-    """Row ranges whose Jacobians ``(rows, K, d)`` stay within ``budget`` numbers."""
-    step = max(1, budget // max(1, k * d))
+JACOBIAN_BUDGET = 4_000_000
+"""Numbers one chunk of rows may hold in its Jacobians ``(rows, K, d)``."""
+BACKWARD_BUDGET = 20_000_000
+"""Numbers one chunk's batched backward may hold: ``jacrev`` pulls back the ``rows·K`` output directions at
+once, each through the whole chunk's activations, so its memory grows with ``rows² · K · (activations per row)``."""
+
+
+def _chunks(n: int, k: int, d: int, per_row: int = 0):
+    """Row ranges whose Jacobians ``(rows, K, d)`` stay within :data:`JACOBIAN_BUDGET` numbers and whose batched
+    backward (``rows·K`` directions through ``rows · per_row`` saved activations) within :data:`BACKWARD_BUDGET`."""
+    step = max(1, JACOBIAN_BUDGET // max(1, k * d))
+    if per_row:
+        step = min(step, max(1, math.isqrt(BACKWARD_BUDGET // max(1, k * per_row))))
     for start in range(0, n, step):
         yield slice(start, min(n, start + step))
+
+
+def _activations_per_row(policy, data, theta) -> int:
+    """The numbers the forward pass saves for its backward, per row (measured on a few rows)."""
+    part = data.head(min(len(data), 4))
+    saved = [0]
+
+    def pack(t):
+        saved[0] += t.numel()
+        return t
+
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+        policy.predict(theta.detach().clone().requires_grad_(True), part)
+    return -(-saved[0] // len(part))
 
 
 def _ggn_pieces(policy, data, theta, index=None):
     """Yield ``R_nᵀ J_n`` ``(rows, K, d')`` chunk by chunk (``J`` w.r.t. ``theta[index]`` if given)."""
     k = policy.predict(theta.detach(), data.head(1)).shape[1]
     sub_dim = theta.numel() if index is None else len(index)
-    for rows in _chunks(len(data), k, sub_dim):
+    per_row = _activations_per_row(policy, data, theta)
+    for rows in _chunks(len(data), k, sub_dim, per_row):
         part = data.subset(rows)
-        if index is None:
-            jac = jacrev(lambda t, part=part: policy.predict(t, part))(theta)
-        else:
-            def f(sub, part=part):
-                return policy.predict(theta.index_put((index,), sub), part)
-            jac = jacrev(f)(theta[index])
+        with warnings.catch_warnings():  # attention's fused backward has no batching rule: torch loops, and says so
+            warnings.filterwarnings("ignore", message="There is a performance drop")
+            if index is None:
+                jac = jacrev(lambda t, part=part: policy.predict(t, part))(theta)
+            else:
+                def f(sub, part=part):
+                    return policy.predict(theta.index_put((index,), sub), part)
+                jac = jacrev(f)(theta[index])
         root = output_hessian_root(policy.likelihood, policy.predict(theta.detach(), part))
         yield torch.einsum("nkj,nkd->njd", root, jac)
 

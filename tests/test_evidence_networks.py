@@ -204,6 +204,29 @@ def test_end_to_end_classes_read_the_raw_window(kind):
         EndToEndClass(kind, window=5).layout(data)
 
 
+def test_jacobian_chunks_bound_the_batched_backward_and_leave_the_curvature_unchanged(monkeypatch):
+    """``jacrev`` pulls all ``rows·K`` directions back through a chunk at once (memory ∝ rows²): the chunks
+    shrink with the activations the forward pass saves per row, and the curvature does not depend on them."""
+    import wtfg.evidence.curvature as curv
+
+    data = _team_data()
+    cls = EndToEndClass("transformer", window=8)  # its learned positions: a dense block by Jacobians
+    layout = cls.layout(data)
+    theta = cls.initial(layout, torch.Generator().manual_seed(0))
+    per_row = curv._activations_per_row(cls, data, theta)
+    assert per_row > 8 * 16  # at least its window of embedded observations
+    sizes = [s.stop - s.start for s in curv._chunks(568, 8, 512, per_row=16_880)]
+    assert max(sizes) == 12 and sum(sizes) == 568  # the handover transformer's: 12 rows, not all 568
+    whole = curvature(cls, data, theta, "kron")
+    monkeypatch.setattr(curv, "BACKWARD_BUDGET", 1)  # one row per chunk
+    assert [s.stop - s.start for s in curv._chunks(len(data), 4, 512, per_row)] == [1] * len(data)
+    chunked = curvature(cls, data, theta, "kron")
+    position = _block_index(layout, ["encoder.position"])
+    a, b = whole.dense()[position][:, position], chunked.dense()[position][:, position]
+    assert float(a.abs().max()) > 0
+    assert torch.allclose(a, b, rtol=1e-10, atol=1e-14 * float(a.abs().max()))
+
+
 def _search_env():
     from wtfg.tasks.search.env import SearchConfig
     from wtfg.tasks.search.modulated import SearchModulatorEnv
