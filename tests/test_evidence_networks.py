@@ -388,3 +388,42 @@ def test_handover_decisions_are_the_policys_choices_and_the_selector_class_reads
         assert torch.equal(first.theta, again.theta) and first.report.log_evidence == again.report.log_evidence
     with pytest.raises(Exception, match="inputs"):
         ArmSelectorClass(selector).layout(_tiny_data())
+
+
+def test_a_known_handover_policy_samples_its_networks_choices_reproducibly():
+    """The handover's known generators (the sanity check's data): a fixed network scores each arm's candidates and
+    "stay" and the choice is sampled at a temperature. Near zero temperature the recorded choice is the network's
+    own argmax over the valid choices, for a selector on the features and for an end-to-end MLP on the window;
+    the same seed gives the same decisions, another seed others."""
+    import warnings
+
+    from wtfg.evidence import ArmSelectorClass
+    from wtfg.tasks.handover.config import EnvConfig
+    from wtfg.tasks.handover.evidence import SampledSelectorPolicy, record_handover_decisions
+    from wtfg.tasks.handover.learned import selector
+
+    warnings.filterwarnings("ignore", category=UserWarning)
+    env = EnvConfig(horizon=16)
+    with pytest.raises(TypeError, match="callable"):
+        record_handover_decisions(3, [0])
+    probe = record_handover_decisions("aicon", [11], window=2, every=2, env=env).dataset()
+    torch.manual_seed(5)
+    scorers = {"world-task": ArmSelectorClass(selector).build(probe),
+               "end-to-end": EndToEndClass("mlp", window=2, hidden=8).build(probe)}
+    for kind, scorer in scorers.items():
+        def known(driver, temperature=1e-6, seed=0, scorer=scorer):
+            return SampledSelectorPolicy(scorer, driver, temperature=temperature, seed=seed, window=2)
+
+        decisions = record_handover_decisions(known, [11], window=2, every=2, env=env, name=kind)
+        a = decisions.arrays
+        assert decisions.behaviour == kind and len(decisions) > 5
+        rows = PolicyDataset(context=torch.zeros(len(decisions), 1), choices=torch.as_tensor(a["choices"]),
+                             gradients=torch.zeros(len(decisions), a["mask"].shape[1], 3),
+                             available=torch.as_tensor(a["mask"]).bool(), raw=torch.as_tensor(a["raw"]),
+                             inputs={"features": torch.as_tensor(a["features"])})
+        with torch.no_grad():
+            own = scorer(rows).argmax(1)
+        assert (own.numpy() == a["choices"]).all(), kind
+        warm = [record_handover_decisions(lambda d, s=s: known(d, temperature=1.0, seed=s), [11], window=2,
+                                          every=2, env=env).arrays["choices"] for s in (0, 0, 1)]
+        assert np.array_equal(warm[0], warm[1]) and not np.array_equal(warm[0], warm[2]), kind

@@ -80,6 +80,87 @@ class HandoverDecisions(Decisions):
                              inputs={"features": t(a["features"]).double(), "mask": t(available)})
 
 
+class ObservationWindow:
+    """The last ``window`` flat env observations (:meth:`~.direct.HandoverDirectEnv.flatten`), oldest first, zeros
+    before an episode's first: what the end-to-end baselines read (``VecFrameStack``)."""
+
+    def __init__(self, driver, window: int):
+        from collections import deque
+
+        self.driver, self.window = driver, int(window)
+        self.history: deque = deque(maxlen=self.window)
+
+    def clear(self) -> None:
+        self.history.clear()
+
+    def push(self) -> np.ndarray:
+        """Add the driver's current observation; the window ``(window · F,)`` float32."""
+        from wtfg.tasks.handover.direct import HandoverDirectEnv
+
+        obs = HandoverDirectEnv.flatten(self.driver.obs)
+        self.history.append(obs)
+        frames = [np.zeros_like(obs)] * (self.window - len(self.history)) + list(self.history)
+        return np.concatenate(frames).astype(np.float32)
+
+
+class SampledSelectorPolicy:
+    """A known handover policy for the evidence's sanity check: a fixed network scores each arm's seven candidates
+    and "stay", and the arm's choice is sampled from ``softmax(logits / temperature)`` over the valid ones.
+
+    ``scorer`` maps a one-row :class:`PolicyDataset` to ``(1, 8)`` logits, as the evidence classes' own networks
+    do: it reads ``inputs["features"]`` (the LD selector's 55 inputs, for a known world/task policy) or ``raw``
+    (the observation window, for a known end-to-end one), and ``available``. The chosen candidate is executed
+    by the LD selector's controller (:class:`~.learned.SelectorPolicy`). The scorer runs in float64 (its
+    parameters are converted, as the classes fit them). Episode ``e`` samples with the seed
+    ``1_000_003 · seed + e``: the same seeds give the same decisions.
+    """
+
+    def __init__(self, scorer, driver, *, temperature: float, seed: int = 0, window: int | None = None):
+        from wtfg.tasks.handover.learned import SelectorPolicy
+
+        from wtfg.end_to_end import WINDOW
+
+        if not temperature > 0:
+            raise ValueError(f"temperature must be positive, got {temperature}")
+        self.scorer, self.temperature, self.seed = scorer.double().eval(), float(temperature), int(seed)
+        self.frames = ObservationWindow(driver, window or WINDOW)
+        self.generator = torch.Generator()
+        self.episodes = -1
+        self._act = SelectorPolicy(scorer)  # its controller and step records; `choose` is this class's
+        self._act.choose = self.choose
+
+    @property
+    def records(self):
+        return self._act.records
+
+    def reset(self, frame=None) -> None:
+        self._act.reset(frame)
+        self.frames.clear()
+        self.episodes += 1
+        self.generator.manual_seed(1_000_003 * self.seed + self.episodes)
+
+    def choose(self, graph, result, arm_index: int):
+        from wtfg.tasks.handover.learned import STAY, arm_inputs
+
+        x, mask, cand = arm_inputs(graph, result, arm_index)
+        if not bool(cand.valid.any()):
+            return None, cand
+        available = torch.as_tensor(mask).view(1, -1)
+        row = PolicyDataset(context=torch.zeros(1, 1), choices=torch.tensor([STAY]),
+                            gradients=torch.zeros(1, STAY + 1, 3), available=available,
+                            raw=torch.as_tensor(self._window).view(1, -1),
+                            inputs={"features": torch.as_tensor(x).view(1, -1), "mask": available})
+        with torch.no_grad():
+            logits = self.scorer(row)[0].double() / self.temperature
+        probs = torch.softmax(logits.masked_fill(~available[0], -torch.inf), -1)
+        pick = int(torch.multinomial(probs, 1, generator=self.generator))
+        return (None if pick == STAY else pick), cand
+
+    def __call__(self, graph, result, previous):
+        self._window = self.frames.push()
+        return self._act(graph, result, previous)
+
+
 class _Recorder:
     """Wraps a handover action rule; after each of its steps keeps one row per arm that chose (see
     :class:`HandoverDecisions`). The choice is the policy's own (AICON's steepest path, the selector's pick
@@ -87,29 +168,24 @@ class _Recorder:
     a fast command the candidates do not explain is not kept)."""
 
     def __init__(self, policy, driver, window: int, every: int = 1):
-        from collections import deque
-
         from wtfg.tasks.handover.controller import ControllerConfig
 
         self.policy, self.driver, self.window, self.every = policy, driver, window, every
         self.speed = ControllerConfig().speed
-        self.history: deque = deque(maxlen=window)
+        self.frames = ObservationWindow(driver, window)
         self.rows: dict[str, list] = {k: [] for k in DECISION_FIELDS}
         self.episode = -1
 
     def reset(self, frame=None) -> None:
         self.policy.reset(frame)
-        self.history.clear()
+        self.frames.clear()
         self.episode += 1
 
     def __call__(self, graph, result, previous):
-        from wtfg.tasks.handover.direct import HandoverDirectEnv
         from wtfg.tasks.handover.layout import ARMS
         from wtfg.tasks.handover.learned import STAY, arm_inputs, stay_label
 
-        obs = HandoverDirectEnv.flatten(self.driver.obs)
-        self.history.append(obs)
-        frames = [np.zeros_like(obs)] * (self.window - len(self.history)) + list(self.history)
+        window = self.frames.push()
         out = self.policy(graph, result, previous)
         record = self.policy.records[-1]
         if result.step % self.every:
@@ -131,20 +207,22 @@ class _Recorder:
             gradients = np.zeros((STAY + 1, 3))
             gradients[: len(cand.gradients)] = cand.gradients.numpy()
             for k, v in (("features", x), ("mask", mask), ("gradients", gradients),
-                         ("raw", np.concatenate(frames).astype(np.float32)), ("choices", choice),
+                         ("raw", window), ("choices", choice),
                          ("episode", self.episode), ("step", result.step), ("arm", i)):
                 self.rows[k].append(v)
         return out
 
 
-def record_handover_decisions(policy: str, seeds, *, window: int | None = None, every: int = 1, env=None,
-                              progress: bool = False) -> HandoverDecisions:
-    """Play one handover episode per seed with ``policy`` (``aicon``, ``expert``, or the shipped ``ld`` or
-    ``rl`` selector) through the handover graph and keep its decisions (:class:`HandoverDecisions`).
+def record_handover_decisions(policy, seeds, *, window: int | None = None, every: int = 1, env=None,
+                              name: str | None = None, progress: bool = False) -> HandoverDecisions:
+    """Play one handover episode per seed with ``policy`` through the handover graph and keep its decisions
+    (:class:`HandoverDecisions`).
 
-    ``every``: keep the decisions of every ``every``-th step only (consecutive steps of an arm repeat the
-    same choice; the policy still acts at every step). ``env``: the :class:`~.config.EnvConfig`
-    (default: the training distribution's).
+    ``policy``: ``aicon``, ``expert``, the shipped ``ld`` or ``rl`` selector, or a callable ``driver -> action
+    rule`` whose rule keeps :class:`~.policies.StepRecord` s in ``records`` (e.g. a :class:`SampledSelectorPolicy`);
+    ``name`` labels such a recording (default ``"known"``). ``every``: keep the decisions of every ``every``-th
+    step only (consecutive steps of an arm repeat the same choice; the policy still acts at every step).
+    ``env``: the :class:`~.config.EnvConfig` (default: the training distribution's).
     """
     from tqdm import tqdm
     from wtfg.tasks.handover.config import EnvConfig
@@ -153,17 +231,24 @@ def record_handover_decisions(policy: str, seeds, *, window: int | None = None, 
     from wtfg.end_to_end import WINDOW
     from wtfg.episodes import play
 
-    if policy not in ("aicon", "expert", "ld", "rl"):
-        raise ValueError(f"policy must be one of aicon, expert, ld, rl, got {policy!r}")
+    if isinstance(policy, str):
+        if policy not in ("aicon", "expert", "ld", "rl"):
+            raise ValueError(f"policy must be one of aicon, expert, ld, rl or a callable driver -> action rule, "
+                             f"got {policy!r}")
+        name = name or policy
+    elif not callable(policy):
+        raise TypeError(f"policy must be a name or a callable driver -> action rule, got {type(policy).__name__}")
+    name = name or "known"
     if every < 1:
         raise ValueError(f"every must be at least 1, got {every}")
     episodes = HandoverEpisodes({"env": env or EnvConfig()})
     try:
-        recorder = _Recorder(make_policy(policy, episodes.driver), episodes.driver, window or WINDOW, every)
-        for seed in tqdm(list(seeds), desc=f"recording handover {policy}", disable=not progress):
+        rule = make_policy(policy, episodes.driver) if isinstance(policy, str) else policy(episodes.driver)
+        recorder = _Recorder(rule, episodes.driver, window or WINDOW, every)
+        for seed in tqdm(list(seeds), desc=f"recording handover {name}", disable=not progress):
             play(episodes, recorder, int(seed), keep=False)
     finally:
         episodes.close()
     if not recorder.rows["choices"]:
-        raise DatasetError(f"{policy} made no decision in these episodes: play more or longer ones")
-    return HandoverDecisions({k: np.asarray(v) for k, v in recorder.rows.items()}, window or WINDOW, policy)
+        raise DatasetError(f"{name} made no decision in these episodes: play more or longer ones")
+    return HandoverDecisions({k: np.asarray(v) for k, v in recorder.rows.items()}, window or WINDOW, name)

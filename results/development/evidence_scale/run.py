@@ -1,4 +1,4 @@
-"""Evidence at the policies' own scale on the 2-D tasks (issue: evidence at the policies' scale).
+"""Evidence at the policies' own scale on search, pressure plate and the handover (issue 24).
 
 For each task records decisions through the task's own graph (seeds from 2,000,000 on, disjoint
 from every training seed) and scores structure-only, world/task and end-to-end (the shipped MLP
@@ -9,8 +9,9 @@ over whole episodes at the full size:
   kinds — a known world/task policy and a known end-to-end policy (the sanity check), the expert,
   AICON, the shipped RL and LD task factors; world/task is the task's B.1 modulator (search's
   without the steepest-path prior);
-* handover (its graph on robosuite, every 5th step kept): the expert, AICON, the shipped LD and RL
-  selectors; world/task is the LD selector (per-arm MLP over the seven candidates and "stay"). Writes
+* handover (its graph on robosuite, every 5th step kept): the same six kinds, the known policies sampling
+  each arm's choice among the seven candidates and "stay" (``SampledSelectorPolicy``); world/task is the
+  LD selector (per-arm MLP over the seven candidates and "stay"). Writes
 ``<task>/decisions/<kind>.npz``, ``<task>/<kind>.json`` and ``<task>/results.md``.
 
     python results/development/evidence_scale/run.py                       # every task, every kind
@@ -50,7 +51,9 @@ from wtfg.models import load_policy
 OUT = Path(__file__).parent
 SEED0 = 2_000_000
 GENERATOR_SEED = 5  # the known generators' weights; the classes' priors use seed 0
+DEFAULT_TEMPERATURE = 0.1  # of the known generators' softmax, where the task sets none
 KINDS = ("world-task", "end-to-end", "expert", "aicon", "rl", "ld")
+KNOWN = ("world-task", "end-to-end")  # the sanity check's generators: fixed weights, sampled
 
 
 def search():
@@ -66,22 +69,32 @@ def pressure_plate():
     from wtfg.tasks.pressure_plate.config import PressurePlateConfig
     from wtfg.tasks.pressure_plate.modulated import PressurePlateModulatorEnv, modulator
 
+    # the known generators' temperature: a fresh pressure-plate modulator's logits spread less than search's; at
+    # 0.1 its choices keep 0.87 nats of entropy (uniform: 0.91) on the recorded states, too close to chance for
+    # 495 decisions to tell its weights from any other network's; at 0.02 about 0.45 (search at 0.1: 0.47 of 0.61)
     return {"env": PressurePlateModulatorEnv(robots=(2, 3, 4), env=PressurePlateConfig(max_steps=60)),
-            "fresh": modulator, "shipped": modulator, "episodes": 8,
+            "fresh": modulator, "shipped": modulator, "episodes": 8, "temperature": 0.02,
             "title": "Pressure plate (2–4 robots, 60-step episodes)"}
 
 
 def handover():
     from wtfg.evidence import ArmSelectorClass, EndToEndClass, StructureOnly
     from wtfg.tasks.handover.config import EnvConfig
-    from wtfg.tasks.handover.evidence import HandoverDecisions, record_handover_decisions
+    from wtfg.tasks.handover.evidence import HandoverDecisions, SampledSelectorPolicy, record_handover_decisions
     from wtfg.tasks.handover.learned import selector
 
-    def record(kind, seeds):  # every 5th step: consecutive steps of an arm repeat its choice
-        return record_handover_decisions(kind, seeds, every=5, env=EnvConfig(), progress=True)
+    def record(kind, seeds, known=None, temperature=None):  # every 5th step: an arm's next steps repeat its choice
+        if known is None:
+            return record_handover_decisions(kind, seeds, every=5, env=EnvConfig(), progress=True)
+        return record_handover_decisions(
+            lambda driver: SampledSelectorPolicy(known, driver, temperature=temperature), seeds, every=5,
+            env=EnvConfig(), name=kind, progress=True)
 
+    # the known generators' temperature: at 0.05 a fresh selector's choices keep 0.86 nats of entropy on the
+    # expert's states and the end-to-end MLP's 0.64, against 1.86 for uniform (at 0.1: 1.47 and 1.22)
     return {"classes": [StructureOnly("selector"), ArmSelectorClass(selector), EndToEndClass("mlp")],
-            "record": record, "decisions": HandoverDecisions, "episodes": 10, "kinds": ("expert", "aicon", "ld", "rl"),
+            "record": record, "decisions": HandoverDecisions, "episodes": 10, "temperature": 0.05,
+            "kinds": ("world-task", "end-to-end", "expert", "aicon", "ld", "rl"),
             "title": "Handover (one obstacle, 500-step horizon, every 5th step)"}
 
 
@@ -108,6 +121,17 @@ def behaviour_for(kind, task, spec, classes, out, temperature):
     return ModulatorBehaviour(load_policy(spec["shipped"], task, kind), greedy=True)
 
 
+def known_scorer(kind, task, spec, classes, out, temperature):
+    """A task with its own recorder (the handover): the known generator's network, the world/task class's
+    (``classes[1]``) or the end-to-end class's (``classes[-1]``, on raw windows standardised as the expert's
+    recording gives them) at the weights of :data:`GENERATOR_SEED`."""
+    probe = load_or_record("expert", task, spec, classes, out, temperature)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(GENERATOR_SEED)
+        scorer = classes[1 if kind == "world-task" else -1].build(probe.dataset()).double()
+    return scorer if kind == "world-task" else _Standardised(scorer, probe)
+
+
 def load_or_record(kind, task, spec, classes, out, temperature):
     path = out / "decisions" / f"{kind}.npz"
     if path.exists():  # recorded before, perhaps with more episodes: the first ones
@@ -115,7 +139,8 @@ def load_or_record(kind, task, spec, classes, out, temperature):
         return decisions.subset(decisions.arrays["episode"] < spec["episodes"])  # episodes are numbered from 0
     seeds = range(SEED0, SEED0 + spec["episodes"])
     if "record" in spec:
-        decisions = spec["record"](kind, seeds)
+        known = known_scorer(kind, task, spec, classes, out, temperature) if kind in KNOWN else None
+        decisions = spec["record"](kind, seeds, known, temperature)
     else:
         behaviour = behaviour_for(kind, task, spec, classes, out, temperature)
         decisions = record_decisions(spec["env"], behaviour, seeds, progress=True)
@@ -127,6 +152,7 @@ def task_setup(task, args):
     """``(spec, out, classes)`` of one task, its episodes from ``--episodes`` where given."""
     spec = TASKS[task]()
     spec["episodes"] = args.episodes or spec["episodes"]
+    spec["temperature"] = args.temperature or spec.get("temperature", DEFAULT_TEMPERATURE)
     return spec, OUT / task, spec.get("classes") or task_scale_classes(spec["fresh"])
 
 
@@ -140,7 +166,8 @@ def main():
     p.add_argument("--kinds", nargs="+", default=list(KINDS), choices=list(KINDS))
     p.add_argument("--sizes", type=int, nargs="+", default=[50, 150], help="sizes of the curve (and the full one)")
     p.add_argument("--replicates", type=int, default=5, help="bootstrap replicates over episodes at the full size")
-    p.add_argument("--temperature", type=float, default=0.1, help="of the known generators' softmax")
+    p.add_argument("--temperature", type=float, help="of the known generators' softmax (default: the task's; "
+                                                     f"{DEFAULT_TEMPERATURE} on search, 0.02 on pressure plate)")
     p.add_argument("--episodes", type=int, help="episodes per kind of data (default: the task's; fewer than a "
                                                "recording holds take its first ones)")
     p.add_argument("--architectures", nargs="*", default=[], metavar="KIND",
@@ -166,13 +193,14 @@ def main():
             if (out / f"{kind}.json").exists():
                 continue
             t0 = time.time()
-            decisions = load_or_record(kind, task, spec, classes, out, args.temperature)
+            decisions = load_or_record(kind, task, spec, classes, out, spec["temperature"])
             t1 = time.time()
             study = evidence_study(decisions, classes, args.sizes, data=kind, config=NETWORK_FIT,
                                    replicates=args.replicates, progress=True)
             record = {"task": task, "kind": kind, "decisions": len(decisions), "episodes": len(decisions.episodes),
                       "record_s": t1 - t0, "evidence_s": time.time() - t1, "load": os.getloadavg()[0],
                       "torch_threads": torch.get_num_threads(), "curve": study.curve.to_dict(),
+                      "temperature": spec["temperature"] if kind in ("world-task", "end-to-end") else None,
                       "replicates": study.replicates, "markdown": study.to_markdown()}
             write_json(out / f"{kind}.json", record)
             print(study.to_markdown(), flush=True)
@@ -195,7 +223,7 @@ def architectures(args):
             if not (out / "decisions" / f"{kind}.npz").exists() or target.exists():
                 continue
             t0 = time.time()
-            decisions = load_or_record(kind, task, spec, base, out, args.temperature)
+            decisions = load_or_record(kind, task, spec, base, out, spec["temperature"])
             table = compare(classes, decisions.dataset(), NETWORK_FIT)
             rows = [{"class": r.name, "d": r.d, "log_evidence": r.log_evidence, "fit": r.log_likelihood,
                      "log_occam": r.log_occam, "gamma": r.effective_parameters} for r in table.reports]
@@ -215,7 +243,7 @@ def add_replicates(args):
             if not path.exists() or json.loads(path.read_text()).get("replicates"):
                 continue
             record = json.loads(path.read_text())
-            decisions = load_or_record(kind, task, spec, classes, out, args.temperature)
+            decisions = load_or_record(kind, task, spec, classes, out, spec["temperature"])
             t0 = time.time()
             reps = bootstrap_replicates(decisions, classes, args.replicates, config=NETWORK_FIT)  # the study's seeds
             record["replicates"], record["replicates_s"] = reps, time.time() - t0
