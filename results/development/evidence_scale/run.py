@@ -108,7 +108,7 @@ def behaviour_for(kind, task, spec, classes, out, temperature):
             known = spec["fresh"]()
         return ModulatorBehaviour(known, greedy=False, temperature=temperature, seed=0)
     if kind == "end-to-end":  # the end-to-end class's own scorer at seeded weights, on standardised raw windows
-        probe = load_or_record("world-task", task, spec, classes, out, temperature)
+        probe = load_or_record("world-task", task, probe_spec(spec), classes, out, temperature)
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(GENERATOR_SEED)
             scorer = classes[-1].build(probe.dataset()).double()
@@ -121,11 +121,17 @@ def behaviour_for(kind, task, spec, classes, out, temperature):
     return ModulatorBehaviour(load_policy(spec["shipped"], task, kind), greedy=True)
 
 
+def probe_spec(spec):
+    """The task's spec at its own number of episodes: a known end-to-end generator standardises its raw windows
+    with that recording's statistics, whatever ``--episodes`` asks of the data kinds."""
+    return dict(spec, episodes=spec["default_episodes"])
+
+
 def known_scorer(kind, task, spec, classes, out, temperature):
     """A task with its own recorder (the handover): the known generator's network, the world/task class's
     (``classes[1]``) or the end-to-end class's (``classes[-1]``, on raw windows standardised as the expert's
     recording gives them) at the weights of :data:`GENERATOR_SEED`."""
-    probe = load_or_record("expert", task, spec, classes, out, temperature)
+    probe = load_or_record("expert", task, probe_spec(spec), classes, out, temperature)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(GENERATOR_SEED)
         scorer = classes[1 if kind == "world-task" else -1].build(probe.dataset()).double()
@@ -136,7 +142,10 @@ def load_or_record(kind, task, spec, classes, out, temperature):
     path = out / "decisions" / f"{kind}.npz"
     if path.exists():  # recorded before, perhaps with more episodes: the first ones
         decisions = spec.get("decisions", Decisions).load(path)
-        return decisions.subset(decisions.arrays["episode"] < spec["episodes"])  # episodes are numbered from 0
+        if len(decisions.episodes) >= spec["episodes"]:
+            return decisions.subset(decisions.arrays["episode"] < spec["episodes"])  # episodes numbered from 0
+        print(f"{path} holds {len(decisions.episodes)} episodes, {spec['episodes']} asked: recording them all "
+              "again (the same seeds give the same first episodes)")
     seeds = range(SEED0, SEED0 + spec["episodes"])
     if "record" in spec:
         known = known_scorer(kind, task, spec, classes, out, temperature) if kind in KNOWN else None
@@ -151,6 +160,7 @@ def load_or_record(kind, task, spec, classes, out, temperature):
 def task_setup(task, args):
     """``(spec, out, classes)`` of one task, its episodes from ``--episodes`` where given."""
     spec = TASKS[task]()
+    spec["default_episodes"] = spec["episodes"]
     spec["episodes"] = args.episodes or spec["episodes"]
     spec["temperature"] = args.temperature or spec.get("temperature", DEFAULT_TEMPERATURE)
     return spec, OUT / task, spec.get("classes") or task_scale_classes(spec["fresh"])
@@ -170,6 +180,8 @@ def main():
                                                      f"{DEFAULT_TEMPERATURE} on search, 0.02 on pressure plate)")
     p.add_argument("--episodes", type=int, help="episodes per kind of data (default: the task's; fewer than a "
                                                "recording holds take its first ones)")
+    p.add_argument("--label", default="", help="write <kind><label>.json, a variant of a kind's study (e.g. more "
+                                               "episodes) that results.md and --summary leave out")
     p.add_argument("--architectures", nargs="*", default=[], metavar="KIND",
                    help="instead: score these end-to-end encoders (e.g. mlp transformer lstm) beside world/task on "
                         "the full size of each kind's recorded decisions (<kind>-architectures.json)")
@@ -190,7 +202,8 @@ def main():
             if kind not in spec.get("kinds", KINDS):
                 print(f"{task}: no {kind} data (kinds: {', '.join(spec['kinds'])})")
                 continue
-            if (out / f"{kind}.json").exists():
+            target = out / f"{kind}{args.label}.json"
+            if target.exists():
                 continue
             t0 = time.time()
             decisions = load_or_record(kind, task, spec, classes, out, spec["temperature"])
@@ -202,7 +215,7 @@ def main():
                       "torch_threads": torch.get_num_threads(), "curve": study.curve.to_dict(),
                       "temperature": spec["temperature"] if kind in ("world-task", "end-to-end") else None,
                       "replicates": study.replicates, "markdown": study.to_markdown()}
-            write_json(out / f"{kind}.json", record)
+            write_json(target, record)
             print(study.to_markdown(), flush=True)
         done = [out / f"{k}.json" for k in KINDS if (out / f"{k}.json").exists()]
         parts = [json.loads(f.read_text())["markdown"] for f in done]
