@@ -22,6 +22,7 @@ kept and reused).
 """
 
 import argparse
+import dataclasses
 import json
 import os
 import time
@@ -166,6 +167,11 @@ def task_setup(task, args):
     return spec, OUT / task, spec.get("classes") or task_scale_classes(spec["fresh"])
 
 
+def fit_config(args):
+    """``NETWORK_FIT``, its curvature structure replaced by ``--structure`` where given."""
+    return NETWORK_FIT if args.structure is None else dataclasses.replace(NETWORK_FIT, structure=args.structure)
+
+
 def write_json(path, record):
     write_text_atomic(path, json.dumps(record, indent=1))
 
@@ -182,6 +188,8 @@ def main():
                                                "recording holds take its first ones)")
     p.add_argument("--label", default="", help="write <kind><label>.json, a variant of a kind's study (e.g. more "
                                                "episodes) that results.md and --summary leave out")
+    p.add_argument("--structure", choices=("kron", "diag"), help="the networks' curvature (default: NETWORK_FIT's "
+                                                                 "kron); with --label, a variant of a kind's study")
     p.add_argument("--architectures", nargs="*", default=[], metavar="KIND",
                    help="instead: score these end-to-end encoders (e.g. mlp transformer lstm) beside world/task on "
                         "the full size of each kind's recorded decisions (<kind>-architectures.json)")
@@ -208,12 +216,13 @@ def main():
             t0 = time.time()
             decisions = load_or_record(kind, task, spec, classes, out, spec["temperature"])
             t1 = time.time()
-            study = evidence_study(decisions, classes, args.sizes, data=kind, config=NETWORK_FIT,
+            study = evidence_study(decisions, classes, args.sizes, data=kind, config=fit_config(args),
                                    replicates=args.replicates, progress=True)
             record = {"task": task, "kind": kind, "decisions": len(decisions), "episodes": len(decisions.episodes),
                       "record_s": t1 - t0, "evidence_s": time.time() - t1, "load": os.getloadavg()[0],
                       "torch_threads": torch.get_num_threads(), "curve": study.curve.to_dict(),
                       "temperature": spec["temperature"] if kind in ("world-task", "end-to-end") else None,
+                      "structure": fit_config(args).structure,
                       "replicates": study.replicates, "markdown": study.to_markdown()}
             write_json(target, record)
             print(study.to_markdown(), flush=True)
@@ -237,7 +246,7 @@ def architectures(args):
                 continue
             t0 = time.time()
             decisions = load_or_record(kind, task, spec, base, out, spec["temperature"])
-            table = compare(classes, decisions.dataset(), NETWORK_FIT)
+            table = compare(classes, decisions.dataset(), fit_config(args))
             rows = [{"class": r.name, "d": r.d, "log_evidence": r.log_evidence, "fit": r.log_likelihood,
                      "log_occam": r.log_occam, "gamma": r.effective_parameters} for r in table.reports]
             record = {"task": task, "kind": kind, "decisions": table.reports[0].n, "rows": rows,
@@ -258,7 +267,8 @@ def add_replicates(args):
             record = json.loads(path.read_text())
             decisions = load_or_record(kind, task, spec, classes, out, spec["temperature"])
             t0 = time.time()
-            reps = bootstrap_replicates(decisions, classes, args.replicates, config=NETWORK_FIT)  # the study's seeds
+            # the study's seeds
+            reps = bootstrap_replicates(decisions, classes, args.replicates, config=fit_config(args))
             record["replicates"], record["replicates_s"] = reps, time.time() - t0
             write_json(path, record)
             print(task, kind, reps, flush=True)
