@@ -308,10 +308,10 @@ def test_known_narrow_policies_acting_through_the_search_graph_are_explained_by_
 def test_known_policies_acting_through_the_search_graph_are_explained_by_their_own_class():
     """The sanity check that can fail: decisions of a modulator with fixed weights are best explained by
     world/task, those of an end-to-end scorer with fixed weights by end-to-end. 183 decisions each (10
-    episodes of 25 steps); measured with the earlier fit (8 alternations of 300 iterations): world/task -100.1
-    against structure-only -102.9 on the first, end-to-end -102.9 against structure-only -103.3 on the second
-    (the margins are small at this N; at ~580 decisions they are 53 and 21 nats with NETWORK_FIT,
-    results/development/evidence_scale/search). Not re-run with NETWORK_FIT's 16 alternations. Slow."""
+    episodes of 25 steps); measured with NETWORK_FIT (3 min, 1 thread): world/task -100.0 against structure-only
+    -102.9 and end-to-end -105.3 on the first, end-to-end -98.9 against world/task -101.0 and structure-only
+    -103.3 on the second (the margins are small at this N; at ~580 decisions they are 53 and 30 nats,
+    results/development/evidence_scale/search). Slow."""
     import warnings
 
     from wtfg.evidence import known_policy_check
