@@ -80,7 +80,10 @@ class SteepestBehaviour(Behaviour):
         return selection, torch.full(selection.shape, _kappa(env))
 
 
-class _Sampled(Behaviour):
+class SampledBehaviour(Behaviour):
+    """A behaviour that picks greedily or samples ``softmax(logits / temperature)``; ``reset(e)`` seeds its
+    generator with ``1_000_003 · seed + e`` for episode ``e``."""
+
     def __init__(self, greedy: bool, temperature: float, seed: int):
         if not temperature > 0:
             raise ValueError(f"temperature must be positive, got {temperature}")
@@ -90,7 +93,7 @@ class _Sampled(Behaviour):
     def reset(self, seed):
         self.generator.manual_seed(1_000_003 * self.seed + int(seed))
 
-    def _pick(self, logits: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    def pick(self, logits: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """``(R, P)`` logits → ``(R,)`` choices (``-1`` where nothing is available)."""
         logits = (logits / self.temperature).masked_fill(~mask, -torch.inf)
         acting = mask.any(-1)
@@ -102,7 +105,7 @@ class _Sampled(Behaviour):
         return torch.where(acting, pick, -1)
 
 
-class ModulatorBehaviour(_Sampled):
+class ModulatorBehaviour(SampledBehaviour):
     """A :class:`wtfg.modulator.PathModulator`'s selector: greedy (how the trained policies act) or sampled
     from ``softmax(logits / temperature)`` (a known world/task policy); its gain head's mean gain."""
 
@@ -118,10 +121,10 @@ class ModulatorBehaviour(_Sampled):
             logits = self.modulator.head.logits(h, e, inp.path_mask, inp.paths)[0]
             loc, _ = self.modulator.head.gain(h).unbind(-1)
         gain = self.modulator.head.kappa_base + (loc[0] if self.modulator.head.has_gain else torch.zeros_like(loc[0]))
-        return self._pick(logits, inp.path_mask[0]), gain
+        return self.pick(logits, inp.path_mask[0]), gain
 
 
-class NetworkBehaviour(_Sampled):
+class NetworkBehaviour(SampledBehaviour):
     """Any network on a one-row :class:`PolicyDataset` (``raw`` the window, ``inputs`` the modulator's): e.g. the
     scorer of :class:`wtfg.evidence.networks.EndToEndClass` with fixed weights (a known end-to-end policy).
 
@@ -154,7 +157,7 @@ class NetworkBehaviour(_Sampled):
             with torch.no_grad():
                 rows.append(self.network(data)[0, :p].float())
         logits = torch.stack(rows)
-        return self._pick(logits, inp.path_mask[0]), torch.full((len(rows),), _kappa(env))
+        return self.pick(logits, inp.path_mask[0]), torch.full((len(rows),), _kappa(env))
 
 
 def _rows_dataset(inputs, raw, available, gradients) -> PolicyDataset:

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from wtfg.evidence.dataset import DatasetError, PolicyDataset
-from wtfg.evidence.decisions import Decisions
+from wtfg.evidence.decisions import Decisions, SampledBehaviour
 from wtfg.evidence.tasks import load_demos, select_rows, selector_dataset
 
 
@@ -120,11 +120,9 @@ class SampledSelectorPolicy:
 
         from wtfg.end_to_end import WINDOW
 
-        if not temperature > 0:
-            raise ValueError(f"temperature must be positive, got {temperature}")
-        self.scorer, self.temperature, self.seed = scorer.double().eval(), float(temperature), int(seed)
+        self.scorer = scorer.double().eval()
+        self.sampler = SampledBehaviour(greedy=False, temperature=temperature, seed=seed)
         self.frames = ObservationWindow(driver, window or WINDOW)
-        self.generator = torch.Generator()
         self.episodes = -1
         self._act = SelectorPolicy(scorer)  # its controller and step records; `choose` is this class's
         self._act.choose = self.choose
@@ -137,7 +135,7 @@ class SampledSelectorPolicy:
         self._act.reset(frame)
         self.frames.clear()
         self.episodes += 1
-        self.generator.manual_seed(1_000_003 * self.seed + self.episodes)
+        self.sampler.reset(self.episodes)
 
     def choose(self, graph, result, arm_index: int):
         from wtfg.tasks.handover.learned import STAY, arm_inputs
@@ -151,9 +149,7 @@ class SampledSelectorPolicy:
                             raw=torch.as_tensor(self._window).view(1, -1),
                             inputs={"features": torch.as_tensor(x).view(1, -1), "mask": available})
         with torch.no_grad():
-            logits = self.scorer(row)[0].double() / self.temperature
-        probs = torch.softmax(logits.masked_fill(~available[0], -torch.inf), -1)
-        pick = int(torch.multinomial(probs, 1, generator=self.generator))
+            pick = int(self.sampler.pick(self.scorer(row), available)[0])
         return (None if pick == STAY else pick), cand
 
     def __call__(self, graph, result, previous):

@@ -221,7 +221,7 @@ def main():
             record = {"task": task, "kind": kind, "decisions": len(decisions), "episodes": len(decisions.episodes),
                       "record_s": t1 - t0, "evidence_s": time.time() - t1, "load": os.getloadavg()[0],
                       "torch_threads": torch.get_num_threads(), "curve": study.curve.to_dict(),
-                      "temperature": spec["temperature"] if kind in ("world-task", "end-to-end") else None,
+                      "temperature": spec["temperature"] if kind in KNOWN else None,
                       "structure": fit_config(args).structure,
                       "replicates": study.replicates, "markdown": study.to_markdown()}
             write_json(target, record)
