@@ -16,12 +16,21 @@ class Velocity(ProcessModel):
         gain: scalar or ``(n, c)`` matrix ``S`` mapping the command into the state (default
             identity, requiring ``c = n``); a negative gain gives the robot-frame view of a
             world point (``x_rel`` moves against the robot's velocity).
+        bounds: ``(low, high)``: the state stops there, ``x_t = clip(x_{t-1} + dt S u, low, high)``
+            (a robot at a wall of its arena, as a simulator clamps it). A clipped component no
+            longer depends on ``x_{t-1}`` or ``u`` (its Jacobian rows are zero). Default: unbounded.
     """
 
-    def __init__(self, action: str, dt: float, *, gain=1.0):
+    def __init__(self, action: str, dt: float, *, gain=1.0, bounds: tuple[float, float] | None = None):
         super().__init__((action,))
         self.dt = float(dt)
         self.gain = torch.as_tensor(gain, dtype=torch.float64)
+        if bounds is not None:
+            low, high = (float(b) for b in bounds)
+            if not high > low:
+                raise ValueError(f"Velocity: bounds must be (low, high) with high > low, got {bounds}")
+            bounds = (low, high)
+        self.bounds = bounds
 
     def _S(self, n: int, c: int) -> torch.Tensor:
         """``dt · S`` as an ``(n, c)`` matrix (cached per shape)."""
@@ -37,15 +46,23 @@ class Velocity(ProcessModel):
         return cache[(n, c)][0]
 
     def predict(self, x, u):
-        return x + u @ self._S(x.shape[1], u.shape[1]).T
+        moved = x + u @ self._S(x.shape[1], u.shape[1]).T
+        return moved if self.bounds is None else torch.clamp(moved, *self.bounds)
 
     def jacobians(self, x, u):
         B, n = x.shape
         dtS = self._S(n, u.shape[1])
-        return self._dtS[(n, u.shape[1])][1].expand(B, n, n), dtS.expand(B, *dtS.shape)
+        F, G = self._dtS[(n, u.shape[1])][1].expand(B, n, n), dtS.expand(B, *dtS.shape)
+        if self.bounds is None:
+            return F, G
+        moved = x + u @ dtS.T
+        free = ((moved >= self.bounds[0]) & (moved <= self.bounds[1])).to(x.dtype).unsqueeze(-1)  # as torch.clamp
+        return F * free, G * free
 
     def gtsam_factor(self, prev_key, key, controls, noise):
-        """Linear motion: ``x_t - x_{t-1} - dt S u`` is GTSAM's ``BetweenFactorVector``."""
+        """Linear motion: ``x_t - x_{t-1} - dt S u`` is GTSAM's ``BetweenFactorVector`` (unbounded only)."""
+        if self.bounds is not None:
+            return None
         import gtsam
 
         (u,) = controls

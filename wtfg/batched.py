@@ -234,6 +234,11 @@ class BatchedGraph:
         if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 1:
             raise ValueError(f"BatchedGraph: iterations is the number of Gauss–Newton steps per update, a positive "
                              f"integer (1: the EKF, GTSAM's filter); got {iterations!r}")
+        tracked = [n for n, e in structure.estimators.items() if e.cross_covariances]
+        if tracked:
+            raise ValueError(f"BatchedGraph: the estimators {tracked} track cross-covariances "
+                             "(RecursiveEstimator(cross_covariances=True)), which only the GTSAM backend does; "
+                             "build with backend='gtsam' or turn the option off")
         self.structure = structure
         self.batch = batch
         self.iterations = iterations

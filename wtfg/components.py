@@ -199,6 +199,10 @@ class RecursiveEstimator:
         reanchor_every: a smoother restarts from the marginal of its latest state every this
             many steps, so memory and per-step work stay bounded on any run length (at least
             ``lag``; unused by a filter).
+        cross_covariances: track this estimator's error cross-covariances with the other estimators
+            that track theirs, and fold those of them it reads by the consider update instead of
+            as independent (:mod:`wtfg.correlations`): consistent where estimates are read again
+            and again. Off by default (AICON's fold, the paper's); GTSAM backend only.
     """
 
     name: str
@@ -208,6 +212,7 @@ class RecursiveEstimator:
     process_noise: object = 1e-6
     lag: int | None = 5
     reanchor_every: int = 200
+    cross_covariances: bool = False
     Q: torch.Tensor = field(init=False, repr=False, compare=False)
 
     def __post_init__(self):

@@ -44,6 +44,25 @@ class BoundFactor:
     linearized: tuple[torch.Tensor, torch.Tensor] | None = None
     """Optional ``(residual (1, m), Jacobian w.r.t. the state (1, m, n))`` at ``values``: GTSAM's
     first linearisation, at the predicted state, reuses it instead of calling back into torch."""
+    frozen: bool = False
+    """The factor is the linear one ``r + H (x - x_lin)`` of ``linearized`` (a consider factor,
+    :mod:`wtfg.correlations`: its Jacobian and noise are not the interconnection's own)."""
+
+
+def gaussian_covariance(cov: np.ndarray):
+    """GTSAM's Gaussian noise model of the covariance ``cov``, exactly.
+
+    ``gtsam.noiseModel.Gaussian.Covariance(cov)`` is "smart" by default: a matrix whose off-diagonal
+    entries are below 1e-9 *in absolute value* becomes a diagonal (or isotropic) model, which drops
+    every correlation of a small covariance (positions known to a millimetre have variances of 1e-6,
+    and correlations of 1e-3 vanish). Here a diagonal model is used only where ``cov`` is diagonal.
+    """
+    import gtsam
+
+    cov = np.asarray(cov, dtype=float)
+    if not np.any(cov - np.diag(np.diag(cov))):
+        return gtsam.noiseModel.Diagonal.Variances(np.diag(cov).copy())
+    return gtsam.noiseModel.Gaussian.Covariance(cov, False)
 
 
 def _unary_error(ic: Interconnection, slot: int, values: list, this, v, H, cached=None):
@@ -61,6 +80,12 @@ def _unary_error(ic: Interconnection, slot: int, values: list, this, v, H, cache
         r, jac = ic.linearize(*args)
         H[0] = jac[slot][0].numpy()
     return r[0].numpy()
+
+
+def _linear_error(x_lin: np.ndarray, r: np.ndarray, J: np.ndarray, this, v, H):
+    if H is not None:
+        H[0] = J
+    return r + J @ (v.atVector(this.keys()[0]) - x_lin)
 
 
 def _process_error(spec: RecursiveEstimator, controls: list, this, v, H):
@@ -111,7 +136,7 @@ class GtsamEstimator:
         # QR, not Cholesky: a broad prior next to a tiny process noise (a static quantity not yet
         # measured, prior variance / process noise >= ~1e7) is indefinite for Cholesky.
         self._params.setFactorization("QR")
-        self._q_noise = gtsam.noiseModel.Gaussian.Covariance(spec.Q.numpy())
+        self._q_noise = gaussian_covariance(spec.Q.numpy())
         self._noise_cache: dict[str, tuple[bytes, object]] = {}
         self.reset()
 
@@ -137,7 +162,7 @@ class GtsamEstimator:
         self._smoother = gtsam.IncrementalFixedLagSmoother(float(self.spec.lag or 1), self._params)
         graph, values, stamps = gtsam.NonlinearFactorGraph(), gtsam.Values(), gtsam.FixedLagSmootherKeyTimestampMap()
         mean, cov = belief.numpy()
-        graph.add(gtsam.PriorFactorVector(self._key, mean, gtsam.noiseModel.Gaussian.Covariance(cov)))
+        graph.add(gtsam.PriorFactorVector(self._key, mean, gaussian_covariance(cov)))
         values.insert(self._key, mean)
         stamps.insert((self._key, float(self.step)))
         self._smoother.update(graph, values, stamps)
@@ -182,6 +207,11 @@ class GtsamEstimator:
         graph.add(native)
         for f in factors:
             noise = self._noise_model(f)
+            if f.frozen:
+                r, J = f.linearized
+                graph.add(gtsam.CustomFactor(noise, [key], partial(_linear_error, f.values[f.slot][0].numpy(),
+                                                                   r[0].numpy(), J[0].numpy())))
+                continue
             native = f.interconnection.gtsam_factor(key, f.slot, f.values, noise)
             if native is None:
                 cached = None
@@ -243,7 +273,7 @@ class GtsamEstimator:
             raise EstimationError(
                 f"estimator '{self.name}': {what} is not positive definite (eigenvalues {np.linalg.eigvalsh(S)}). {fix}"
             ) from None
-        return self._gtsam.noiseModel.Gaussian.Covariance(S)
+        return gaussian_covariance(S)
 
     def _noise_model(self, f: BoundFactor):
         """The factor's GTSAM noise model (the last one per interconnection is kept: a sensor's constant

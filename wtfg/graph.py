@@ -36,6 +36,7 @@ import torch
 
 from wtfg.belief import Belief, as_tensor
 from wtfg.components import Action, Goal, RecursiveEstimator, Sensor
+from wtfg.correlations import CrossCovariances
 from wtfg.estimation import BoundFactor, GtsamEstimator
 from wtfg.interconnection import Interconnection
 from wtfg.surrogate import TwinFactor, action_leaves, correct, linearize, predict
@@ -149,6 +150,9 @@ class AiconGraph:
         self.paths = enumerate_paths(structure)
         self._on_path = {n for p in self.paths for n in p.trace[1:-1]}
         self._gated = gated_interconnections(structure)
+        tracked = {n: e.dim for n, e in structure.estimators.items() if e.cross_covariances}
+        self.correlations = CrossCovariances(tracked) if tracked else None
+        """The cross-covariance ledger of the estimators that track theirs (:mod:`wtfg.correlations`), or ``None``."""
         self.reset()
 
     @property
@@ -168,6 +172,8 @@ class AiconGraph:
         priors = priors or {}
         for n, e in self.estimators.items():
             e.reset(priors.get(n))
+        if self.correlations is not None:
+            self.correlations.reset({n: self.estimators[n].belief.cov for n in self.correlations.names})
         self.step_count = 0
         self._last = None
         self.rejections: dict[str, int] = dict.fromkeys(self._gated, 0)
@@ -205,6 +211,7 @@ class AiconGraph:
         z = self._measurements(measurements)
         u = self._actions(actions or {})
         records, last, count, gate = {}, self._last, self.step_count, _GateLog(dict(self._in_row))
+        joint = None if self.correlations is None else self.correlations.snapshot()
         fused = gradients and bool(self.paths)  # the twin is built inside each update, the goals evaluated once
         try:
             for n in self.order:
@@ -224,6 +231,8 @@ class AiconGraph:
         except Exception:
             for n, r in records.items():  # all or nothing: the estimators already updated go back
                 self.estimators[n].restore(r.prior)
+            if joint is not None:
+                self.correlations.restore(joint)
             self._last, self.step_count = last, count
             raise
         self._in_row = gate.in_row
@@ -287,24 +296,42 @@ class AiconGraph:
         feeds = [(ic, slot) for ic, slot in self.structure.feeds[name]
                  if not any(n in self.sensors and n not in z for n in ic.inputs)]
         twin = twins is not None and name in self._on_path
+        ledger = self.correlations if self.correlations is not None and name in self.correlations else None
         with torch.set_grad_enabled(twin):
             act, leaves = action_leaves(u, self.structure.drives[name]) if twin else (u, {})
             controls = [act[a] for a in spec.process.controls]
             gated = any(ic.name in self._gated for ic, _ in feeds)
-            mean_pred, cov_pred = predict(spec, prior, controls, cov=twin or gated)
+            mean_pred, cov_pred = predict(spec, prior, controls, cov=twin or gated or ledger is not None)
+            if ledger is not None:
+                with torch.no_grad():
+                    F = spec.process.jacobians(prior.mean.unsqueeze(0), *(c.reshape(1, -1) for c in controls))[0][0]
+                ledger.predict(name, F, cov_pred)
             x_lin = mean_pred.unsqueeze(0)  # GTSAM's first linearisation point, the gate's and the twin's
-            bound, used, linearized = [], [], []
+            bound, used, linearized, considered = [], [], [], []
             for ic, slot in feeds:
                 factor = TwinFactor(ic, slot, *self._inputs(ic, z, act, twins if twin else None, leaves))
-                r, H, R = linearize(factor, x_lin)
-                if ic.name in self._gated and not gate.admit(ic, r.detach(), H.detach(), cov_pred.detach(),
-                                                             R.detach(), self._gated[ic.name]):
+                if ledger is None:
+                    r, H, R = linearize(factor, x_lin)
+                    H_used, R_used, frozen = H, R, False
+                else:
+                    r, H, R, jac = linearize(factor, x_lin, every_input=True)
+                    at = tuple(x_lin if k == slot else v for k, v in enumerate(factor.values))
+                    folded = ledger.consider(name, ic, slot, at, jac, H, R, factor.covs)
+                    H_used, R_used, R_rest = (H, R, R) if folded is None else folded
+                    frozen = folded is not None
+                if ic.name in self._gated and not gate.admit(ic, r.detach(), H_used.detach(), cov_pred.detach(),
+                                                             R_used.detach(), self._gated[ic.name]):
                     continue
                 values = tuple(x_lin.detach() if k == slot else v.detach() for k, v in enumerate(factor.values))
-                bound.append(BoundFactor(ic, slot, values, R.detach(), (r.detach()[None], H.detach()[None])))
+                bound.append(BoundFactor(ic, slot, values, R_used.detach(), (r.detach()[None], H_used.detach()[None]),
+                                         frozen=frozen))
                 used.append((ic, slot))
-                linearized.append((r, H, R))
-            est.update([c.detach() for c in controls], bound, predicted=mean_pred.detach())
+                linearized.append((r, H_used, R_used))
+                if ledger is not None:
+                    considered.append((ic, slot, jac, H_used, R_used, R_rest, H))
+            posterior = est.update([c.detach() for c in controls], bound, predicted=mean_pred.detach())
+            if ledger is not None:
+                ledger.update(name, posterior.cov, considered)
             belief = correct(mean_pred, cov_pred, linearized) if twin else None
         return _Record(prior, tuple(used), belief, leaves)
 

@@ -104,7 +104,7 @@ def predict(spec: RecursiveEstimator, prior: Belief, controls: Sequence[torch.Te
     return mean_pred, (F if batched else F[0]) @ prior.cov @ (F.mT if batched else F[0].T) + Q
 
 
-def linearize(factor: TwinFactor, x_lin: torch.Tensor, *, batched: bool = False):
+def linearize(factor: TwinFactor, x_lin: torch.Tensor, *, batched: bool = False, every_input: bool = False):
     """One factor linearised with the updated state at ``x_lin``: ``(r, H, R)``.
 
     ``R`` is the factor's noise with the other inputs' uncertainty folded in there. This one
@@ -113,6 +113,7 @@ def linearize(factor: TwinFactor, x_lin: torch.Tensor, *, batched: bool = False)
     One copy: ``x_lin`` ``(1, n)``; returns ``r (m,)``, ``H (m, n)``, ``R (m, m)``. With ``batched``
     (``B`` copies, the factor's values ``(B, n_k)``): ``x_lin`` ``(B, n)``; returns ``(B, m)``,
     ``(B, m, n)``, ``(B, m, m)`` — the factor API is batched, so this is the same call.
+    ``every_input`` (one copy): also the ``(m, n_k)`` Jacobian w.r.t. every input, a fourth item.
     """
     ic = factor.interconnection
     at = list(factor.values)
@@ -121,6 +122,8 @@ def linearize(factor: TwinFactor, x_lin: torch.Tensor, *, batched: bool = False)
     R = folded_noise(ic, factor.slot, at, factor.covs, jac, batched=batched)
     if batched:
         return res, jac[factor.slot], R
+    if every_input:
+        return res[0], jac[factor.slot][0], R, [J[0] for J in jac]
     return res[0], jac[factor.slot][0], R
 
 

@@ -29,6 +29,8 @@ import numpy as np
 import torch
 from wtfg.tasks.plaza.driver import ACTION, PlazaDriver
 
+from wtfg.estimation import gaussian_covariance
+
 _T = torch.float64
 KNOWN_BEACON_STD = 1e-6  # [m] prior std that pins a known beacon
 
@@ -101,7 +103,7 @@ class _Problem:
         beacons = [n for n in estimators if n.startswith("beacon_")]
         keys = self.keys = {n: gtsam.symbol("b", i) for i, n in enumerate(beacons)}
         fixed, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-        gauss = gtsam.noiseModel.Gaussian.Covariance
+        gauss = gaussian_covariance
         for n in beacons:
             mean, cov = estimators[n].prior.numpy()
             fixed.add(gtsam.PriorFactorPoint2(keys[n], mean, gauss(cov)))
