@@ -1,6 +1,7 @@
 """The interconnection library shared by the tasks (imported as ``wtfg.factors``)."""
 
 from wtfg.factors.action_state import Displacement, Velocity
+from wtfg.factors.bias import BiasedMeasurement, GaussMarkov
 from wtfg.factors.direct import DirectMeasurement
 from wtfg.factors.distance import Distance, RangeBearing2D
 from wtfg.factors.frames import Abs2Rel2D, Abs2Rel3D
@@ -22,9 +23,11 @@ __all__ = [
     "Abs2Rel2D",
     "Abs2Rel3D",
     "BeaconRange",
+    "BiasedMeasurement",
     "DirectMeasurement",
     "Displacement",
     "Distance",
+    "GaussMarkov",
     "GraspLikelihood",
     "GraspPointDistance",
     "GridCell",

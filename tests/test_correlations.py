@@ -220,3 +220,40 @@ def test_a_bounded_velocity_stops_at_the_walls_and_its_jacobians_match_finite_di
     assert v.gtsam_factor(0, 1, [u], None) is None  # not the native between factor
     with pytest.raises(ValueError, match="bounds"):
         Velocity("u", 0.1, bounds=(1.0, -1.0))
+
+
+def test_a_considered_bias_counts_a_repeated_error_once():
+    """A static point fixed 20 times by a sensor whose error is one bias per run plus a little white noise:
+    folded as white noise the estimate claims ~1/20 of the error's variance; with the bias considered its
+    covariance stays at the bias's, and the Monte-Carlo NEES is 2."""
+    from wtfg.factors import BiasedMeasurement, GaussMarkov
+
+    bias_std, white_std = 0.02, 0.005
+
+    def world(bias: bool):
+        g = Graph().add(Sensor("fix", 2, white_std**2 if bias else bias_std**2 + white_std**2),
+                        RecursiveEstimator("x", 2, ([0.0, 0.0], [1.0, 1.0]), process_noise=1e-12,
+                                           cross_covariances=bias))
+        if bias:
+            process = GaussMarkov(1000.0)
+            g.add(RecursiveEstimator("b", 2, ([0.0, 0.0], [bias_std**2] * 2), process,
+                                     process_noise=process.stationary_noise(bias_std), cross_covariances=True),
+                  BiasedMeasurement("read", "x", "b", "fix", 2, gate=None))
+        else:
+            g.add(DirectMeasurement("read", "x", "fix", 2, gate=None))
+        return g.build()
+
+    out = {}
+    for bias in (False, True):
+        w, values = world(bias), []
+        for seed in range(200):
+            rng = np.random.default_rng(seed)
+            x, b = rng.uniform(-0.5, 0.5, 2), rng.normal(size=2) * bias_std
+            w.reset()
+            for _ in range(20):
+                belief = w.step({"fix": torch.tensor(x + b + rng.normal(size=2) * white_std)}).beliefs["x"]
+            e = belief.mean.numpy() - x
+            values.append(float(e @ np.linalg.solve(belief.cov.numpy(), e)))
+        out[bias] = (float(np.mean(values)), float(belief.cov[0, 0]) ** 0.5)
+    assert out[False][0] > 10.0 and out[False][1] < 0.3 * bias_std, out
+    assert 1.6 < out[True][0] < 2.4 and out[True][1] > 0.9 * bias_std, out
