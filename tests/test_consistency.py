@@ -17,6 +17,7 @@ from wtfg.consistency import (
     nees,
     nees_stats,
     perturb_frames,
+    run_level_nees,
     scaled_sensor_noise,
 )
 from wtfg.drivers import Frame
@@ -126,6 +127,35 @@ def test_perturbation_scales_the_noise_with_common_random_numbers():
     assert b < a  # a higher dropout drops a superset
     with pytest.raises(ValueError, match="noise_scale must be >= 1"):
         Setting(0.5)
+
+
+def _ideal(frame: Frame) -> dict:
+    return {"position": H @ frame.ground_truth["x"]}
+
+
+def test_fresh_noise_replicates_draw_new_readings_around_the_truth():
+    frames = simulate(2, 400)
+    recorded = np.array([f.measurements["position"] - _ideal(f)["position"] for f in frames])
+    draws = []
+    for seed in (1, 2):
+        fresh = perturb_frames(frames, {"position": SIGMA_Z}, Setting(2.0), seed=seed, ideal=_ideal)
+        draws.append(np.array([f.measurements["position"] - _ideal(f)["position"] for f in fresh]))
+    assert np.std(draws[0]) == pytest.approx(2.0 * SIGMA_Z, rel=0.1)  # k σ, not on top of the recorded noise
+    assert abs(np.corrcoef(draws[0].ravel(), recorded.ravel())[0, 1]) < 0.1
+    assert abs(np.corrcoef(draws[0].ravel(), draws[1].ravel())[0, 1]) < 0.1
+    with pytest.raises(ValueError, match="replicates > 1 needs ideal"):
+        consistency_table(linear_graph(), [frames], truth, {"position": SIGMA_Z}, [Setting()], replicates=2)
+
+
+def test_run_level_nees_interval_holds_for_the_true_noise_and_rejects_understated_noise():
+    """Runs are the independent units: the interval of the mean NEES over 40 Monte-Carlo runs contains 4 (the
+    state's dimension) for the true noise, and not when the graph assumes half the sensor noise std."""
+    frames = [simulate(100 + k, 80) for k in range(40)]
+    for scale, inside in ((1.0, True), (0.5, False)):
+        world = scaled_sensor_noise(linear_graph(), {"position": scale}).build()
+        row = run_level_nees([evaluate_run(world, f, truth) for f in frames], "x")
+        assert row["nees_mc_runs"] == 40 and row["nees_mc_low"] < 4.0 < row["nees_mc_high"]
+        assert row["nees_mc_inside"] is inside, (scale, row)
 
 
 def test_chi_square_check_interval_is_that_of_the_sum():
@@ -292,3 +322,19 @@ def test_cli_estimate_search_prints_the_table_and_names_a_missing_folder(search_
     assert "4 rows" in printed and "nees_mean" in printed and (out / "consistency.csv").is_file()
     assert main(["estimate", "search", "--data", str(tmp_path / "missing"), "--out", str(out), "--quiet"]) == 2
     assert "record runs first" in capsys.readouterr().err
+
+
+def test_search_estimators_in_their_consistent_configuration_pass_the_drone_check(search_logs):
+    """The fast suite's check of one group (the full table is the slow test in test_search_consistency.py):
+    with fresh noise on the recorded trajectory, the drone's mean NEES lies in its run-level interval and its
+    NIS in its chi-square interval."""
+    from wtfg.tasks.search.config import CONSISTENT_ESTIMATION
+    from wtfg.tasks.search.consistency import search_consistency
+
+    rows = {r["group"]: r for r in search_consistency(search_logs, by="group", replicates=12, seed=3,
+                                                      graph_options=CONSISTENT_ESTIMATION)}
+    drone = rows["drone"]
+    assert drone["replicates"] == 12 and drone["fresh_noise"] and drone["nees_mc_runs"] == 12
+    assert drone["nees_mc_inside"] and drone["nis_inside"], drone
+    with pytest.raises(ValueError, match="not search graph options"):
+        search_consistency(search_logs, graph_options={"drone_noise": 1.0})

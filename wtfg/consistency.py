@@ -356,20 +356,29 @@ def estimation_subgraph(graph: Graph, estimators: Iterable[str]) -> Graph:
     return out
 
 
+IdealFn = Callable[[Frame], Mapping[str, np.ndarray]]
+"""``frame -> {sensor: noiseless reading}`` for the sensors whose true reading the frame's ground truth gives."""
+
+
 def perturb_frames(frames: Sequence[Frame], noise: Mapping[str, float], setting: Setting, *,
-                   seed: int | Sequence[int] = 0) -> list[Frame]:
+                   seed: int | Sequence[int] = 0, ideal: IdealFn | None = None) -> list[Frame]:
     """The frames with the sensors in ``noise`` made noisier and thinned as ``setting`` says.
 
     A reading of sensor ``s`` (recorded noise std ``noise[s]``) gets ``N(0, (k² - 1) σ_s² I)``
     added, ``k`` the noise scale, and is dropped with probability ``setting.dropout``. The random
     numbers depend on ``seed`` only, not on the setting (common random numbers: a higher dropout
     drops a superset of the readings, a higher scale scales the same draws).
+
+    ``ideal``: fresh noise instead — a reading whose noiseless value ``ideal(frame)`` gives becomes
+    that value plus ``N(0, k² σ_s² I)``, so every seed is an independent Monte-Carlo replicate of the
+    recorded trajectory (the estimators do not act on the world, so the trajectory stays valid).
     """
     rng = np.random.default_rng(seed)
     extra = float(np.sqrt(setting.noise_scale**2 - 1.0))
     out = []
     for f in frames:
         z = dict(f.measurements)
+        true = ideal(f) if ideal is not None else {}
         for s in sorted(noise):
             if s not in z:
                 continue
@@ -377,6 +386,8 @@ def perturb_frames(frames: Sequence[Frame], noise: Mapping[str, float], setting:
             xi, u = rng.standard_normal(v.shape), rng.random()
             if u < setting.dropout:
                 del z[s]
+            elif s in true:
+                z[s] = np.asarray(true[s], dtype=float).reshape(v.shape) + setting.noise_scale * float(noise[s]) * xi
             else:
                 z[s] = v + extra * float(noise[s]) * xi
         out.append(Frame(f.step, f.time, z, f.actions, f.ground_truth))
@@ -506,13 +517,45 @@ def summarise(traces: Sequence[RunTrace], estimators: str | Sequence[str], *, al
                     f"{key}_high": check.bounds[1], f"{key}_inside": check.inside,
                     f"{key}_fraction_95": check.fraction_inside_95})
     row["nees_runs_fraction_95"] = run_averaged_nees(traces, names)[2]
+    row.update(run_level_nees(traces, names, alpha=alpha))
     return row
+
+
+def run_level_nees(traces: Sequence[RunTrace], estimators: str | Sequence[str], *, alpha: float = 0.05) -> dict:
+    """The mean NEES judged with runs as the independent units (``nees_mc_*``).
+
+    Successive errors of one run are correlated (a slowly converging estimate stays off for many
+    steps), so the interval of :func:`chi_square_check`, which takes every step as independent, is
+    too narrow for a time average. Independent runs (Monte-Carlo replicates) are independent: with
+    ``m_r`` the mean NEES of run ``r`` (over its steps and the ``estimators``), the mean of the
+    ``m_r`` is judged against ``d ± z_{1-α/2} s / √R`` (``s`` their standard deviation), which
+    contains ``d`` with probability about ``1 - α`` for a consistent estimator. Needs two runs with steps.
+
+    Returns ``nees_mc_mean``, ``nees_mc_low``, ``nees_mc_high``, ``nees_mc_inside`` and ``nees_mc_runs``.
+    """
+    from scipy.stats import norm
+
+    names = _names(estimators)
+    means, dims = [], set()
+    for t in traces:
+        values = np.concatenate([t.nees[n] for n in names])
+        dims |= {t.errors[n].shape[1] for n in names if len(t.errors[n])}
+        if values.size:
+            means.append(float(values.mean()))
+    nan = float("nan")
+    if len(means) < 2 or len(dims) != 1:
+        return {"nees_mc_mean": nan, "nees_mc_low": nan, "nees_mc_high": nan, "nees_mc_inside": False,
+                "nees_mc_runs": len(means)}
+    d, m = float(dims.pop()), np.asarray(means)
+    half = float(norm.ppf(1 - alpha / 2) * m.std(ddof=1) / np.sqrt(m.size))
+    return {"nees_mc_mean": float(m.mean()), "nees_mc_low": d - half, "nees_mc_high": d + half,
+            "nees_mc_inside": bool(d - half <= m.mean() <= d + half), "nees_mc_runs": int(m.size)}
 
 
 def consistency_table(graph: Graph, runs: Sequence[Sequence[Frame]], truth: TruthFn, noise: Mapping[str, float],
                       settings: Sequence[Setting], *, estimators: Sequence[str] | None = None,
                       groups: Mapping[str, Sequence[str]] | None = None, seed: int = 0, alpha: float = 0.05,
-                      progress: bool = False) -> list[dict]:
+                      ideal: IdealFn | None = None, replicates: int = 1, progress: bool = False) -> list[dict]:
     """Re-run the estimators of ``graph`` on recorded ``runs`` under each setting; one row per
     (setting, estimator) or (setting, group).
 
@@ -527,8 +570,12 @@ def consistency_table(graph: Graph, runs: Sequence[Sequence[Frame]], truth: Trut
             the estimators they read are run (:func:`estimation_subgraph`).
         groups: ``{label: estimators}`` to pool estimators of one dimension into one row each
             (default: one row per estimator, labelled by its name).
-        seed: run ``k`` is perturbed with the seed ``(seed, k)`` under every setting.
+        seed: run ``k`` is perturbed with the seed ``(seed, k)`` under every setting (replicate ``j``:
+            ``(seed, k, j)``).
         alpha: the acceptance intervals cover ``1 - alpha``.
+        ideal: the noiseless readings of the ``noise`` sensors at a frame: each replicate then draws
+            fresh sensor noise (:func:`perturb_frames`), a Monte-Carlo run of the recorded trajectory.
+        replicates: Monte-Carlo replicates of every recorded run (more than one needs ``ideal``).
 
     Returns:
         rows with ``estimator`` (the estimator or the group label), ``noise_scale``,
@@ -538,6 +585,11 @@ def consistency_table(graph: Graph, runs: Sequence[Sequence[Frame]], truth: Trut
         raise ValueError("consistency_table: no runs given; record some first")
     if not settings:
         raise ValueError("consistency_table: no settings given (e.g. settings_grid((1, 2), (0, 0.5)))")
+    if isinstance(replicates, bool) or not isinstance(replicates, int) or replicates < 1:
+        raise ValueError(f"consistency_table: replicates must be a positive integer, got {replicates!r}")
+    if replicates > 1 and ideal is None:
+        raise ValueError("consistency_table: replicates > 1 needs ideal (the noiseless readings), or every replicate "
+                         "would be the recorded run again; give the task's ideal readings")
     names = list(truth(runs[0][0])) if estimators is None else list(estimators)
     if groups is None:
         groups = {n: [n] for n in names}
@@ -547,7 +599,7 @@ def consistency_table(graph: Graph, runs: Sequence[Sequence[Frame]], truth: Trut
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=len(settings) * len(runs), unit="run", desc="consistency")
+        bar = tqdm(total=len(settings) * len(runs) * replicates, unit="run", desc="consistency")
     worlds: dict[float, AiconGraph] = {}
     for s in settings:
         if s.assumed not in worlds:
@@ -555,13 +607,16 @@ def consistency_table(graph: Graph, runs: Sequence[Sequence[Frame]], truth: Trut
             worlds[s.assumed] = estimation_subgraph(scaled, names).build()
         traces = []
         for k, frames in enumerate(runs):
-            traces.append(evaluate_run(worlds[s.assumed], perturb_frames(frames, noise, s, seed=(seed, k)), truth,
-                                       names))
-            if bar is not None:
-                bar.update(1)
+            for j in range(replicates):
+                key = (seed, k) if replicates == 1 else (seed, k, j)
+                perturbed = perturb_frames(frames, noise, s, seed=key, ideal=ideal)
+                traces.append(evaluate_run(worlds[s.assumed], perturbed, truth, names))
+                if bar is not None:
+                    bar.update(1)
         for label, members in groups.items():
             rows.append({"estimator": label, "noise_scale": s.noise_scale, "assumed_scale": s.assumed,
-                         "dropout": s.dropout, "runs": len(runs), **summarise(traces, members, alpha=alpha)})
+                         "dropout": s.dropout, "runs": len(runs), "replicates": replicates,
+                         "fresh_noise": ideal is not None, **summarise(traces, members, alpha=alpha)})
     if bar is not None:
         bar.close()
     return rows

@@ -27,7 +27,7 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 
 import torch
-from wtfg.factors import Abs2Rel2D, DirectMeasurement, Velocity
+from wtfg.factors import Abs2Rel2D, BiasedMeasurement, DirectMeasurement, GaussMarkov, Velocity
 from wtfg.factors.occupancy import GridCell, MaskedGridObservation, cell_centres, expected_map_entropy
 
 from wtfg.components import Action, Goal, RecursiveEstimator, Sensor
@@ -36,19 +36,21 @@ from wtfg.graph import Graph
 
 def add_localisation(graph: Graph, robot: str, *, action: str, sensor: str, dt: float, speed: float,
                      sensor_std: float, start=(0.0, 0.0), start_std: float = 1.0,
-                     process_std: float = 0.01) -> dict[str, str]:
+                     process_std: float = 0.01, cross_covariances: bool = False,
+                     bounds: tuple[float, float] | None = None) -> dict[str, str]:
     """A robot's velocity action, position sensor and position estimator.
 
     Adds ``Action(action, 2, ±speed)`` (unless present), ``Sensor(sensor, 2)``, the estimator
     ``robot`` (2-D position, :class:`wtfg.factors.Velocity` process: the action & state
-    connection) and the position connection ``{robot}_position_fix``.
+    connection; ``bounds``: it stops at the arena's walls) and the position connection
+    ``{robot}_position_fix``.
     """
     if action not in graph:
         graph.add(Action(action, 2, low=-speed, high=speed))
     graph.add(
         Sensor(sensor, 2, sensor_std**2),
-        RecursiveEstimator(robot, 2, (list(start), [start_std**2] * 2), Velocity(action, dt),
-                           process_noise=process_std**2),
+        RecursiveEstimator(robot, 2, (list(start), [start_std**2] * 2), Velocity(action, dt, bounds=bounds),
+                           process_noise=process_std**2, cross_covariances=cross_covariances),
         DirectMeasurement(f"{robot}_position_fix", robot, sensor, 2),
     )
     return {"estimator": robot, "action": action, "sensor": sensor}
@@ -110,7 +112,8 @@ def add_occupancy_mapping(graph: Graph, *, position: str, action: str, dt: float
 
 
 def add_cross_robot_targets(graph: Graph, entities: Sequence[str], *, observer: str, sighting_std: float,
-                            centre=(0.0, 0.0), prior_std: float = 1.0, process_std: float = 1e-4) -> dict[str, str]:
+                            centre=(0.0, 0.0), prior_std: float = 1.0, process_std: float = 1e-4,
+                            cross_covariances: bool = False) -> dict[str, str]:
     """A world-frame estimator per entity, fed by the observer's sighting ``z = p_entity - p_observer``.
 
     For each name ``e``: estimator ``e`` (prior ``centre`` ± ``prior_std``), sensor
@@ -122,14 +125,16 @@ def add_cross_robot_targets(graph: Graph, entities: Sequence[str], *, observer: 
         sensors[e] = f"{e}_sighting"
         graph.add(
             Sensor(sensors[e], 2, sighting_std**2),
-            RecursiveEstimator(e, 2, (list(centre), [prior_std**2] * 2), process_noise=process_std**2),
+            RecursiveEstimator(e, 2, (list(centre), [prior_std**2] * 2), process_noise=process_std**2,
+                               cross_covariances=cross_covariances),
             Abs2Rel2D(f"{e}_sighted", sensors[e], observer, e, updates=(e,)),
         )
     return sensors
 
 
 def add_abs2rel_framing(graph: Graph, entities: Sequence[str], *, robot: str, action: str, dt: float,
-                        prefix: str, prior_std: float = 2.0, process_std: float = 0.01) -> dict[str, str]:
+                        prefix: str, prior_std: float = 2.0, process_std: float = 0.01,
+                        cross_covariances: bool = False) -> dict[str, str]:
     """A robot-frame estimate ``{prefix}_{e}`` of each world entity ``e``.
 
     The relative point moves against the robot's velocity (``Velocity(action, dt, gain=-1)``,
@@ -142,19 +147,35 @@ def add_abs2rel_framing(graph: Graph, entities: Sequence[str], *, robot: str, ac
         rel[e] = f"{prefix}_{e}"
         graph.add(
             RecursiveEstimator(rel[e], 2, ([0.0, 0.0], [prior_std**2] * 2), Velocity(action, dt, gain=-1.0),
-                               process_noise=process_std**2),
+                               process_noise=process_std**2, cross_covariances=cross_covariances),
             Abs2Rel2D(f"{rel[e]}_frame", rel[e], robot, e),
         )
     return rel
 
 
-def add_lidar_fixes(graph: Graph, relatives: dict[str, str], *, std: float, prefix: str) -> dict[str, str]:
+def add_lidar_fixes(graph: Graph, relatives: dict[str, str], *, std: float, prefix: str, bias_std: float = 0.0,
+                    bias_steps: float = 100.0, cross_covariances: bool = False) -> dict[str, str]:
     """A sensor ``{prefix}_{e}`` per entity (its robot-frame position from a LiDAR hit) read into
-    the relative estimate. Returns ``{entity: sensor}``."""
+    the relative estimate. Returns ``{entity: sensor}``.
+
+    ``bias_std > 0``: the fix also carries an error that repeats from fix to fix (the angular bin
+    of a ray-cast), a :class:`wtfg.factors.GaussMarkov` bias estimator ``{prefix}_{e}_bias`` of that
+    std and time constant ``bias_steps``, read through :class:`wtfg.factors.BiasedMeasurement` and
+    considered, not estimated; ``std`` is then the white part of the fix's error.
+    """
     sensors = {}
     for e, r in relatives.items():
         sensors[e] = f"{prefix}_{e}"
-        graph.add(Sensor(sensors[e], 2, std**2), DirectMeasurement(f"{sensors[e]}_fix", r, sensors[e], 2))
+        graph.add(Sensor(sensors[e], 2, std**2))
+        if bias_std > 0:
+            process = GaussMarkov(bias_steps)
+            bias = f"{sensors[e]}_bias"
+            graph.add(RecursiveEstimator(bias, 2, ([0.0, 0.0], [bias_std**2] * 2), process,
+                                         process_noise=process.stationary_noise(bias_std),
+                                         cross_covariances=cross_covariances),
+                      BiasedMeasurement(f"{sensors[e]}_fix", r, bias, sensors[e], 2))
+        else:
+            graph.add(DirectMeasurement(f"{sensors[e]}_fix", r, sensors[e], 2))
     return sensors
 
 

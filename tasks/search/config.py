@@ -74,9 +74,17 @@ class GraphConfig:
     goal_eps: float = option(0.05, "smoothing of the fixed-distance cost [m]")
     seen_std: float = option(0.1, "a target's goal turns available once its drone-side std is below this [m]")
     lidar_std: float = option(0.05, "std of a LiDAR fix of a target (12 rays: 30 degree bins) [m]")
+    lidar_bias_std: float = option(0.0, "std of the part of a LiDAR fix's error that repeats while the robot "
+                                        "approaches along one bearing (0: none; --lidar-std is then all of it) [m]")
     drone_process_std: float = option(0.01, "std of the quadrotor's position process noise per step [m]")
     ground_process_std: float = option(0.01, "std of the ground robot's position process noise per step [m]")
     relative_process_std: float = option(0.01, "std of a ground-frame target's process noise per step [m]")
+    target_process_std: float = option(1e-4, "std of a world-frame target's process noise per step [m]")
+    cross_covariances: bool = option(False, "track the position estimators' cross-covariances and fold re-used "
+                                            "estimates by the consider update (consistent; off: AICON's fold)")
+    walls: bool = option(False, "the robots' motion models stop at the arena's walls, as the simulator's robots do")
+    layout_priors: bool = option(False, "priors of the positions moment-matched to the layout distribution "
+                                        "(off: broad priors, std 1 m; 2 m in the ground frame)")
     clearance: float = option(0.25, "keep-clear distance from an obstacle's centre [m]")
 
 
@@ -87,3 +95,22 @@ class PolicyConfig:
     drone_gain: float = option(2000.0, "gain w on the quadrotor's gradient [m/s per unit gradient]")
     ground_gain: float = option(50.0, "gain w on the ground robot's gradient")
     clearance_gain: float = option(50.0, "gain on the obstacles' keep-clear gradients")
+
+
+CONSISTENT_ESTIMATION = {
+    "cross_covariances": True,
+    "walls": True,
+    "layout_priors": True,
+    "drone_process_std": 1e-5,
+    "ground_process_std": 1e-5,
+    "relative_process_std": 1e-5,
+    "target_process_std": 1e-5,
+    "lidar_std": 0.005,
+    "lidar_bias_std": 0.023,
+}
+"""The :class:`GraphConfig` options of consistent search estimators (``wtfg estimate search --consistent``;
+measured in results/README.md): re-used estimates folded by the consider update, motion as the
+simulator moves the robots (exactly as commanded, stopping at the walls: the process noise is a
+numerical floor), priors of the layout distribution and the LiDAR fixes' measured error: on
+recorded runs it repeats from fix to fix (lag-1 correlation 0.99), a bias of 0.023 m per axis
+per approach plus 0.005 m of white noise, against the nominal 0.05 m taken as white."""

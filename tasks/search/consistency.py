@@ -15,7 +15,7 @@ sensor are fed as recorded.
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -65,6 +65,22 @@ def sensor_noise(env: SearchConfig, names: SearchNames) -> dict[str, float]:
     return noise
 
 
+def ideal_readings(names: SearchNames):
+    """The noiseless value of each Gaussian-noise sensor at a frame (from its ground truth): the
+    positions of the quadrotor and the ground robot, and each sighted target's offset from the
+    quadrotor (``wtfg.consistency.IdealFn``, for Monte-Carlo replicates with fresh noise)."""
+
+    def ideal(frame: Frame) -> dict[str, np.ndarray]:
+        g = frame.ground_truth
+        quad = np.asarray(g["quadrotor"], dtype=float)
+        targets = np.asarray(g["targets"], dtype=float)
+        out = {"drone_position": quad, "ground_position": np.asarray(g["ground_robot"], dtype=float)}
+        out.update({f"{t}_sighting": targets[i] - quad for i, t in enumerate(names.targets)})
+        return out
+
+    return ideal
+
+
 def record_runs(out: str | Path, *, episodes: int = 3, seed: int = 0, policy: str = "aicon",
                 env: SearchConfig | None = None, progress: bool = False) -> list[Path]:
     """Run ``episodes`` seeded episodes (``wtfg run search``) and return their MCAP logs."""
@@ -78,12 +94,15 @@ def record_runs(out: str | Path, *, episodes: int = 3, seed: int = 0, policy: st
     return [Path(p) for p in s["outputs"]["logs"]]
 
 
-def load_runs(logs: str | Path | Sequence[str | Path]) -> tuple[Graph, SearchNames, SearchConfig, list[list[Frame]]]:
+def load_runs(logs: str | Path | Sequence[str | Path], graph_options: Mapping[str, object] | None = None
+              ) -> tuple[Graph, SearchNames, SearchConfig, list[list[Frame]]]:
     """The graph builder, names, environment and recorded frames of search run logs.
 
     Args:
         logs: a folder of ``*.mcap`` logs (as ``wtfg run search --out`` writes) or the log files.
             All must come from the same environment and graph options.
+        graph_options: :class:`GraphConfig` fields to change from the recorded ones (e.g. the process
+            noise, ``cross_covariances``): the estimators re-run on the recorded readings and actions.
     """
     from wtfg.drivers import ReplayDriver
     from wtfg.runlog import RunLogReader
@@ -109,13 +128,18 @@ def load_runs(logs: str | Path | Sequence[str | Path]) -> tuple[Graph, SearchNam
                          "options; check them one group at a time")
     options = json.loads(configs.pop())
     env = SearchConfig(**options["env"])
-    graph, names = build_search_graph(env, GraphConfig(**options["graph"]))
+    unknown = sorted(set(graph_options or {}) - set(GraphConfig.__dataclass_fields__))
+    if unknown:
+        raise ValueError(f"load_runs: {unknown} are not search graph options; they are "
+                         f"{sorted(GraphConfig.__dataclass_fields__)}")
+    graph, names = build_search_graph(env, GraphConfig(**{**options["graph"], **(graph_options or {})}))
     return graph, names, env, [list(ReplayDriver(p).frames()) for p in paths]
 
 
 def search_consistency(logs, *, noise_scales: Sequence[float] = (1.0,), dropouts: Sequence[float] = (0.0,),
                        assumed_scales: Sequence[float | None] = (None,), settings: Sequence[Setting] | None = None,
                        by: str = "estimator", discovered_only: bool = False, seed: int = 0,
+                       replicates: int = 1, graph_options: Mapping[str, object] | None = None,
                        progress: bool = False) -> list[dict]:
     """Accuracy, NEES and NIS of the search graph's position estimators on recorded runs.
 
@@ -128,13 +152,17 @@ def search_consistency(logs, *, noise_scales: Sequence[float] = (1.0,), dropouts
         discovered_only: judge the target estimates only once the target was sighted
             (:func:`search_truth`; the NIS still counts every innovation).
         seed: seeds the extra noise and the dropout.
+        replicates: with more than one, each recorded run is re-run that many times with fresh sensor
+            noise on its true readings (:func:`ideal_readings`): Monte-Carlo runs, whose run-level
+            NEES interval (``nees_mc_*``) is the one that holds for time-averaged NEES.
+        graph_options: see :func:`load_runs`.
 
     Returns:
         the rows of :func:`wtfg.consistency.consistency_table`, each with its ``group``.
     """
     if by not in ("estimator", "group"):
         raise ValueError(f"search_consistency: by must be 'estimator' or 'group', got {by!r}")
-    graph, names, env, runs = load_runs(logs)
+    graph, names, env, runs = load_runs(logs, graph_options)
     settings = settings_grid(noise_scales, dropouts, assumed_scales) if settings is None else list(settings)
     groups = estimator_groups(names)
     pooled = None
@@ -142,13 +170,15 @@ def search_consistency(logs, *, noise_scales: Sequence[float] = (1.0,), dropouts
         pooled = {g: [n for n, k in groups.items() if k == g] for g in dict.fromkeys(groups.values())}
     rows = consistency_table(graph, runs, search_truth(names, discovered_only=discovered_only),
                              sensor_noise(env, names), settings,
-                             estimators=list(groups), groups=pooled, seed=seed, progress=progress)
+                             estimators=list(groups), groups=pooled, seed=seed, progress=progress,
+                             ideal=ideal_readings(names) if replicates > 1 else None, replicates=replicates)
     return [{"group": groups.get(r["estimator"], r["estimator"]), **r} for r in rows]
 
 
 def estimate_search(logs, out: str | Path, *, noise_scales: Sequence[float] = (1.0, 2.0, 4.0),
                     dropouts: Sequence[float] = (0.0, 0.5, 0.8), assumed_scales: Sequence[float | None] = (None, 1.0),
-                    by: str = "group", discovered_only: bool = False, seed: int = 0, progress: bool = False) -> dict:
+                    by: str = "group", discovered_only: bool = False, seed: int = 0, replicates: int = 1,
+                    graph_options: Mapping[str, object] | None = None, progress: bool = False) -> dict:
     """The consistency sweep of :func:`search_consistency`, written to ``out``.
 
     Writes ``consistency.json`` (the options and the rows), ``consistency.csv`` (the rows) and
@@ -163,13 +193,14 @@ def estimate_search(logs, out: str | Path, *, noise_scales: Sequence[float] = (1
     from wtfg.evaluation import write_table
 
     rows = search_consistency(logs, noise_scales=noise_scales, dropouts=dropouts, assumed_scales=assumed_scales,
-                              by=by, discovered_only=discovered_only, seed=seed, progress=progress)
+                              by=by, discovered_only=discovered_only, seed=seed, replicates=replicates,
+                              graph_options=graph_options, progress=progress)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     summary = {"task": "search", "logs": str(logs) if isinstance(logs, (str, Path)) else [str(p) for p in logs],
                "options": {"noise_scales": list(noise_scales), "dropouts": list(dropouts),
                            "assumed_scales": list(assumed_scales), "by": by, "discovered_only": discovered_only,
-                           "seed": seed},
+                           "seed": seed, "replicates": replicates, "graph_options": dict(graph_options or {})},
                "rows": rows,
                "outputs": {k: str(out / f"consistency.{k}") for k in ("json", "csv", "png")}}
     (out / "consistency.json").write_text(json.dumps(summary, indent=2))

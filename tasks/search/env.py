@@ -26,7 +26,7 @@ from wtfg.tasks.planar.grid import GridSpec, grid_reading, occupancy_of
 from wtfg.tasks.planar.lidar import Lidar
 from wtfg.tasks.planar.world import Arena, PlanarWorld, checked_velocities
 from wtfg.tasks.search.config import SearchConfig  # noqa: F401  (re-exported: the env's options)
-from wtfg.tasks.search.layout import place_points
+from wtfg.tasks.search.layout import place_points, placement_boxes
 
 QUADROTOR, GROUND = "quadrotor", "ground_robot"
 
@@ -49,8 +49,8 @@ def sample_layout(config: SearchConfig, rng: np.random.Generator) -> Layout:
     """
     c = config
     arena = Arena()
-    edge = max(c.target_radius, c.ground_radius) + 0.02
-    pts = place_points(rng, c.targets + 1, arena.low + edge, arena.high - edge, max(c.separation, c.collect_distance
+    (low, high), quad_box = placement_boxes(c)
+    pts = place_points(rng, c.targets + 1, low, high, max(c.separation, c.collect_distance
                        + 0.03), what=f"points (--targets {c.targets} and the ground robot)")
     ground, targets = pts[0], pts[1:]
     gap = 2 * c.ground_radius + 0.02
@@ -59,8 +59,9 @@ def sample_layout(config: SearchConfig, rng: np.random.Generator) -> Layout:
     wall = c.obstacle_radius + gap
     obstacles = place_points(rng, c.obstacles, arena.low + wall, arena.high - wall, 2 * c.obstacle_radius + gap,
                              clear, what="obstacles")
-    quad = rng.uniform(arena.low + 0.1, arena.high - 0.1, size=2)
+    quad = rng.uniform(*quad_box, size=2)
     return Layout(targets, obstacles, ground, quad)
+
 
 
 class SearchEnv(ParallelEnv):

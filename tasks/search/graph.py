@@ -19,6 +19,7 @@ import torch
 from wtfg.factors import DirectMeasurement
 from wtfg.tasks.planar import builders
 from wtfg.tasks.search.config import GraphConfig, SearchConfig  # noqa: F401  (GraphConfig re-exported)
+from wtfg.tasks.search.layout import layout_std
 
 from wtfg.components import Goal, RecursiveEstimator, Sensor
 from wtfg.graph import Graph
@@ -56,18 +57,28 @@ def build_search_graph(env: SearchConfig | None = None, config: GraphConfig | No
     env.check()
     g = Graph()
     targets = [f"target_{i}" for i in range(env.targets)]
+    cc = config.cross_covariances
+    spread = layout_std(env) if config.layout_priors else {"quadrotor": 1.0, "ground": 1.0, "target": 1.0,
+                                                           "relative": 2.0}
+    walls = {"drone": (-1.0, 1.0), "ground": (-1.0 + env.ground_radius, 1.0 - env.ground_radius)}
+    if not config.walls:
+        walls = {"drone": None, "ground": None}
     builders.add_localisation(g, "drone", action=DRONE_ACTION, sensor="drone_position", dt=env.dt,
-                              speed=env.drone_speed, sensor_std=env.sensor_noise, start_std=1.0,
-                              process_std=config.drone_process_std)
+                              speed=env.drone_speed, sensor_std=env.sensor_noise, start_std=spread["quadrotor"],
+                              process_std=config.drone_process_std, cross_covariances=cc, bounds=walls["drone"])
     mapping = builders.add_occupancy_mapping(g, position="drone", action=DRONE_ACTION, dt=env.dt, low=-1.0, high=1.0,
                                    size=env.grid, reach=env.drone_radius, goal=MAP_GOAL)
-    builders.add_cross_robot_targets(g, targets, observer="drone", sighting_std=env.sensor_noise)
+    builders.add_cross_robot_targets(g, targets, observer="drone", sighting_std=env.sensor_noise,
+                                     prior_std=spread["target"], process_std=config.target_process_std,
+                                     cross_covariances=cc)
     builders.add_localisation(g, "ground", action=GROUND_ACTION, sensor="ground_position", dt=env.dt,
-                              speed=env.ground_speed, sensor_std=env.ground_noise, start_std=1.0,
-                              process_std=config.ground_process_std)
+                              speed=env.ground_speed, sensor_std=env.ground_noise, start_std=spread["ground"],
+                              process_std=config.ground_process_std, cross_covariances=cc, bounds=walls["ground"])
     rel = builders.add_abs2rel_framing(g, targets, robot="ground", action=GROUND_ACTION, dt=env.dt, prefix="rel",
-                                       process_std=config.relative_process_std)
-    builders.add_lidar_fixes(g, rel, std=config.lidar_std, prefix="lidar")
+                                       prior_std=spread["relative"], process_std=config.relative_process_std,
+                                       cross_covariances=cc)
+    builders.add_lidar_fixes(g, rel, std=config.lidar_std, prefix="lidar", bias_std=config.lidar_bias_std,
+                             cross_covariances=cc)
     M = env.targets
     g.add(
         Sensor("collected", M, 1e-4),

@@ -59,3 +59,24 @@ def place_points(rng: np.random.Generator, count: int, low: float, high: float, 
         f"could not place {count} {what} {separation} m apart in [{low:.2f}, {high:.2f}]² after {restarts} "
         "attempts: ask for fewer (or fewer obstacles) or lower the separation"
     )
+
+
+def placement_boxes(config) -> tuple[tuple[float, float], tuple[float, float]]:
+    """``((low, high), (low, high))``: the square ``[low, high]²`` in which
+    :func:`wtfg.tasks.search.env.sample_layout` places the targets and the ground robot (uniformly, kept
+    apart), and the one of the quadrotor's start."""
+    from wtfg.tasks.planar.world import Arena
+
+    arena = Arena()
+    edge = max(config.target_radius, config.ground_radius) + 0.02
+    return (arena.low + edge, arena.high - edge), (arena.low + 0.1, arena.high - 0.1)
+
+
+def layout_std(config) -> dict[str, float]:
+    """Per-axis std [m] of the start positions :func:`wtfg.tasks.search.env.sample_layout` draws, uniform in their boxes
+    (``width / √12``; the separation is neglected): ``target``, ``ground``, ``quadrotor`` and
+    ``relative`` (a target's offset from the ground robot, ``√2 ·`` that of a target)."""
+    (low, high), (qlow, qhigh) = placement_boxes(config)
+    s = (high - low) / np.sqrt(12.0)
+    return {"target": float(s), "ground": float(s), "quadrotor": float((qhigh - qlow) / np.sqrt(12.0)),
+            "relative": float(np.sqrt(2.0) * s)}

@@ -60,21 +60,44 @@ def _estimate_arguments(p) -> None:
                    help="one row per estimator or per group of estimators (default: %(default)s)")
     p.add_argument("--discovered-only", action="store_true", help="judge targets only once sighted")
     p.add_argument("--seed", type=int, default=0, help="seed of the dropout (default: %(default)s)")
+    p.add_argument("--replicates", type=int, default=1,
+                   help="Monte-Carlo replicates of each run, each with fresh sensor noise on the true readings; "
+                        "with more than one the table adds the run-level NEES interval (nees_mc_*), the one that "
+                        "holds for a time-averaged NEES (default: %(default)s: the recorded readings)")
+    p.add_argument("--consistent", action="store_true",
+                   help="re-run the estimators in their consistent configuration (graph options "
+                        "CONSISTENT_ESTIMATION: cross-covariances tracked, exact motion stopping at the walls, layout "
+                        "priors, the measured LiDAR noise) instead of the one they were recorded with")
+    p.add_argument("--process-std", type=float, default=None,
+                   help="re-run with this process noise std [m per step] for the drone, the ground robot and the "
+                        "ground-frame targets (default: as recorded, or as --consistent sets it)")
 
 
 def _estimate(args, out, progress):
     from wtfg.tasks.search.consistency import estimate_search
 
     assumed = [None if a == "matched" else float(a) for a in args.assumed]
+    if args.replicates < 1:
+        raise ValueError(f"--replicates must be >= 1, got {args.replicates}")
+    from wtfg.tasks.search.config import CONSISTENT_ESTIMATION
+
+    options = dict(CONSISTENT_ESTIMATION) if args.consistent else {}
+    if args.process_std is not None:
+        if not args.process_std > 0:
+            raise ValueError(f"--process-std must be > 0, got {args.process_std}")
+        options.update({k: args.process_std for k in ("drone_process_std", "ground_process_std",
+                                                        "relative_process_std")})
     return estimate_search(args.data, out, noise_scales=args.noise_scales, dropouts=args.dropouts,
                            assumed_scales=assumed, by=args.by, discovered_only=args.discovered_only, seed=args.seed,
-                           progress=progress)
+                           replicates=args.replicates, graph_options=options, progress=progress)
 
 
 def _estimate_report(s, args) -> list[str]:
     rows = s["rows"]
+    mc = rows[0].get("replicates", 1) > 1
     keys = [k for k in ("group", "estimator", "noise_scale", "dropout", "assumed_scale", "rmse", "nees_mean",
-                        "nis_mean") if k in rows[0]]
+                        *(("nees_mc_low", "nees_mc_high") if mc else ()), "nis_mean", "nis_low", "nis_high")
+            if k in rows[0]]
     lines = [f"wtfg estimate search: {len(rows)} rows from the runs in {args.data}",
              "  " + "  ".join(f"{k:>13}" for k in keys)]
     lines += ["  " + "  ".join(f"{r[k]:>13.4g}" if isinstance(r[k], float) else f"{str(r[k]):>13}" for k in keys)
