@@ -17,11 +17,17 @@ class Velocity(ProcessModel):
             identity, requiring ``c = n``); a negative gain gives the robot-frame view of a
             world point (``x_rel`` moves against the robot's velocity).
         bounds: ``(low, high)``: the state stops there, ``x_t = clip(x_{t-1} + dt S u, low, high)``
-            (a robot at a wall of its arena, as a simulator clamps it). A clipped component no
-            longer depends on ``x_{t-1}`` or ``u`` (its Jacobian rows are zero). Default: unbounded.
+            (a robot at a wall of its arena, as a simulator clamps it). A component clipped by more
+            than ``margin`` no longer depends on ``x_{t-1}`` or ``u`` (its Jacobian rows are zero, so
+            its predicted variance is the process noise alone: the robot is at the wall). Default: unbounded.
+        margin: a component whose unclipped move ends less than this beyond a bound keeps the
+            Jacobian rows of the free motion (its variance), although its mean is clipped: from an
+            estimate that close to the wall the robot may or may not have reached it. Give a few
+            stds of the position estimate; 0 (the default): the exact derivative of the clip.
     """
 
-    def __init__(self, action: str, dt: float, *, gain=1.0, bounds: tuple[float, float] | None = None):
+    def __init__(self, action: str, dt: float, *, gain=1.0, bounds: tuple[float, float] | None = None,
+                 margin: float = 0.0):
         super().__init__((action,))
         self.dt = float(dt)
         self.gain = torch.as_tensor(gain, dtype=torch.float64)
@@ -31,6 +37,9 @@ class Velocity(ProcessModel):
                 raise ValueError(f"Velocity: bounds must be (low, high) with high > low, got {bounds}")
             bounds = (low, high)
         self.bounds = bounds
+        if not margin >= 0:
+            raise ValueError(f"Velocity: margin must be >= 0, got {margin}")
+        self.margin = float(margin)
 
     def _S(self, n: int, c: int) -> torch.Tensor:
         """``dt · S`` as an ``(n, c)`` matrix (cached per shape)."""
@@ -56,7 +65,8 @@ class Velocity(ProcessModel):
         if self.bounds is None:
             return F, G
         moved = x + u @ dtS.T
-        free = ((moved >= self.bounds[0]) & (moved <= self.bounds[1])).to(x.dtype).unsqueeze(-1)  # as torch.clamp
+        low, high = self.bounds[0] - self.margin, self.bounds[1] + self.margin
+        free = ((moved >= low) & (moved <= high)).to(x.dtype).unsqueeze(-1)  # margin 0: as torch.clamp
         return F * free, G * free
 
     def gtsam_factor(self, prev_key, key, controls, noise):

@@ -32,6 +32,10 @@ C_nj``. Sensors' noise is taken as independent of every estimate, and untracked 
 independent of everything (AICON's assumption). The consider factors are linear at the
 predicted mean (GTSAM does not relinearise them), which is what one Gauss–Newton step does.
 
+Gradient paths: the torch twin differentiates the same update with ``A`` and ``Σ_o|n`` held fixed
+(they are functions of covariances only), which is the exact derivative wherever the covariances do not
+depend on the actions (linear-Gaussian graphs, such as the search graph's positions).
+
 What it neglects: two factors of one update that read correlated estimates are folded as
 independent of each other (exact when at most one factor of an update reads tracked estimates,
 as in the task graphs), and one reading that feeds two estimators in a step is taken as two

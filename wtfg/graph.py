@@ -21,6 +21,10 @@ interconnection. Two rules keep the gate from starving an estimator that is far 
 includes the prior, so an estimator that starts broad accepts what it has not yet learnt; and
 after :data:`REACQUIRE` consecutive rejections an interconnection's next reading is accepted
 (with a warning), as a tracker re-acquires a lost target.
+
+**Re-used estimates.** An interconnection folds the other inputs' uncertainty as independent at
+every step (AICON's fold). Estimators built with ``cross_covariances=True`` keep their joint error
+covariance instead and fold each other by the consider update (:mod:`wtfg.correlations`).
 """
 
 from __future__ import annotations

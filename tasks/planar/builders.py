@@ -37,19 +37,20 @@ from wtfg.graph import Graph
 def add_localisation(graph: Graph, robot: str, *, action: str, sensor: str, dt: float, speed: float,
                      sensor_std: float, start=(0.0, 0.0), start_std: float = 1.0,
                      process_std: float = 0.01, cross_covariances: bool = False,
-                     bounds: tuple[float, float] | None = None) -> dict[str, str]:
+                     bounds: tuple[float, float] | None = None, margin: float = 0.0) -> dict[str, str]:
     """A robot's velocity action, position sensor and position estimator.
 
     Adds ``Action(action, 2, ±speed)`` (unless present), ``Sensor(sensor, 2)``, the estimator
     ``robot`` (2-D position, :class:`wtfg.factors.Velocity` process: the action & state
-    connection; ``bounds``: it stops at the arena's walls) and the position connection
+    connection; ``bounds``, ``margin``: it stops at the arena's walls) and the position connection
     ``{robot}_position_fix``.
     """
     if action not in graph:
         graph.add(Action(action, 2, low=-speed, high=speed))
     graph.add(
         Sensor(sensor, 2, sensor_std**2),
-        RecursiveEstimator(robot, 2, (list(start), [start_std**2] * 2), Velocity(action, dt, bounds=bounds),
+        RecursiveEstimator(robot, 2, (list(start), [start_std**2] * 2),
+                           Velocity(action, dt, bounds=bounds, margin=margin),
                            process_noise=process_std**2, cross_covariances=cross_covariances),
         DirectMeasurement(f"{robot}_position_fix", robot, sensor, 2),
     )

@@ -26,6 +26,10 @@ from wtfg.graph import Graph
 
 DRONE_ACTION, GROUND_ACTION = "drone_velocity", "ground_velocity"
 MAP_GOAL = "minimise_map_uncertainty"
+WALL_MARGIN = 0.02
+"""[m] With ``GraphConfig.walls``: a move that ends less than this beyond a wall keeps its variance
+(several stds of the position estimates, 3 mm with half the readings dropped): from an estimate that
+close the robot may not have reached the wall (``wtfg.factors.Velocity``'s ``margin``)."""
 
 
 @dataclass(frozen=True)
@@ -65,7 +69,8 @@ def build_search_graph(env: SearchConfig | None = None, config: GraphConfig | No
         walls = {"drone": None, "ground": None}
     builders.add_localisation(g, "drone", action=DRONE_ACTION, sensor="drone_position", dt=env.dt,
                               speed=env.drone_speed, sensor_std=env.sensor_noise, start_std=spread["quadrotor"],
-                              process_std=config.drone_process_std, cross_covariances=cc, bounds=walls["drone"])
+                              process_std=config.drone_process_std, cross_covariances=cc, bounds=walls["drone"],
+                              margin=WALL_MARGIN)
     mapping = builders.add_occupancy_mapping(g, position="drone", action=DRONE_ACTION, dt=env.dt, low=-1.0, high=1.0,
                                    size=env.grid, reach=env.drone_radius, goal=MAP_GOAL)
     builders.add_cross_robot_targets(g, targets, observer="drone", sighting_std=env.sensor_noise,
@@ -73,7 +78,8 @@ def build_search_graph(env: SearchConfig | None = None, config: GraphConfig | No
                                      cross_covariances=cc)
     builders.add_localisation(g, "ground", action=GROUND_ACTION, sensor="ground_position", dt=env.dt,
                               speed=env.ground_speed, sensor_std=env.ground_noise, start_std=spread["ground"],
-                              process_std=config.ground_process_std, cross_covariances=cc, bounds=walls["ground"])
+                              process_std=config.ground_process_std, cross_covariances=cc, bounds=walls["ground"],
+                              margin=WALL_MARGIN)
     rel = builders.add_abs2rel_framing(g, targets, robot="ground", action=GROUND_ACTION, dt=env.dt, prefix="rel",
                                        prior_std=spread["relative"], process_std=config.relative_process_std,
                                        cross_covariances=cc)

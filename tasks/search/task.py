@@ -134,7 +134,9 @@ TASK = Task(
         description="Re-runs the search graph's estimators on the MCAP logs of `wtfg run search --out DIR` with the "
         "sensor noise scaled and readings dropped (seeded), and reports RMSE, median error, NEES and NIS against "
         "their chi-square bounds. 'assumed' is the noise the graph assumes: matched (the scaled one) or a fixed "
-        "scale (1: the graph keeps its nominal noise). Writes consistency.json, .csv and .png to --out."),
+        "scale (1: the graph keeps its nominal noise). --replicates R re-runs each log R times with fresh noise "
+        "(Monte-Carlo runs); --consistent re-runs the estimators with their cross-covariances tracked and the "
+        "motion, priors and LiDAR error measured on recorded runs. Writes consistency.json, .csv and .png to --out."),
     models=Path(__file__).parent / "models",
     replay_graph=lazy("wtfg.tasks.search.episodes:graph_from_metadata"),
     smoke={"env": {"targets": 2, "max_steps": 40}},
