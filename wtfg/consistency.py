@@ -529,7 +529,7 @@ def run_level_nees(traces: Sequence[RunTrace], estimators: str | Sequence[str], 
     too narrow for a time average. Independent runs (Monte-Carlo replicates) are independent: with
     ``m_r`` the mean NEES of run ``r`` (over its steps and the ``estimators``), the mean of the
     ``m_r`` is judged against ``d ± z_{1-α/2} s / √R`` (``s`` their standard deviation), which
-    contains ``d`` with probability about ``1 - α`` for a consistent estimator. Needs two runs with steps.
+    contains ``d`` with probability about ``1 - α`` for a consistent estimator. Needs two runs with steps (otherwise the values are ``None``).
 
     Returns ``nees_mc_mean``, ``nees_mc_low``, ``nees_mc_high``, ``nees_mc_inside`` and ``nees_mc_runs``.
     """
@@ -542,9 +542,8 @@ def run_level_nees(traces: Sequence[RunTrace], estimators: str | Sequence[str], 
         dims |= {t.errors[n].shape[1] for n in names if len(t.errors[n])}
         if values.size:
             means.append(float(values.mean()))
-    nan = float("nan")
-    if len(means) < 2 or len(dims) != 1:
-        return {"nees_mc_mean": nan, "nees_mc_low": nan, "nees_mc_high": nan, "nees_mc_inside": False,
+    if len(means) < 2 or len(dims) != 1:  # None, not NaN: the rows go to JSON
+        return {"nees_mc_mean": None, "nees_mc_low": None, "nees_mc_high": None, "nees_mc_inside": False,
                 "nees_mc_runs": len(means)}
     d, m = float(dims.pop()), np.asarray(means)
     half = float(norm.ppf(1 - alpha / 2) * m.std(ddof=1) / np.sqrt(m.size))
