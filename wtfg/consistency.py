@@ -529,7 +529,8 @@ def run_level_nees(traces: Sequence[RunTrace], estimators: str | Sequence[str], 
     too narrow for a time average. Independent runs (Monte-Carlo replicates) are independent: with
     ``m_r`` the mean NEES of run ``r`` (over its steps and the ``estimators``), the mean of the
     ``m_r`` is judged against ``d ± z_{1-α/2} s / √R`` (``s`` their standard deviation), which
-    contains ``d`` with probability about ``1 - α`` for a consistent estimator. Needs two runs with steps (otherwise the values are ``None``).
+    contains ``d`` with probability about ``1 - α`` for a consistent estimator. Needs two runs with steps
+    (otherwise the values are ``None``).
 
     Returns ``nees_mc_mean``, ``nees_mc_low``, ``nees_mc_high``, ``nees_mc_inside`` and ``nees_mc_runs``.
     """
