@@ -257,3 +257,21 @@ def test_a_considered_bias_counts_a_repeated_error_once():
         out[bias] = (float(np.mean(values)), float(belief.cov[0, 0]) ** 0.5)
     assert out[False][0] > 10.0 and out[False][1] < 0.3 * bias_std, out
     assert 1.6 < out[True][0] < 2.4 and out[True][1] > 0.9 * bias_std, out
+
+
+def test_paths_through_the_consider_fold_are_the_derivative_of_the_estimate():
+    """Central finite differences through the GTSAM estimators (re-run from reset, only the last action
+    perturbed) against the path-gradient sums, on the chain with its estimates re-used: the consider terms
+    are functions of covariances only, which the actions do not move on a linear-Gaussian graph."""
+    from wtfg.components import Goal
+    from wtfg.gradcheck import check_paths
+
+    g = chain(True).add(Goal("reach", ("relative",), lambda r: 0.5 * (r.mean**2).sum()),
+                        Goal("watch", ("target", "drone"), lambda t, d: 0.5 * ((t.mean - d.mean) ** 2).sum()))
+    frames = simulate(11, 8)
+    z = [{n: v for n, v in f[0].items()} for f in frames]
+    u = [dict(f[1]) for f in frames]
+    rows = check_paths(g.build(), z, u, eps=1e-3)
+    assert {(r.goal, r.action) for r in rows} == {("reach", "vg"), ("reach", "vd"), ("watch", "vd")}
+    worst = max(rows, key=lambda r: r.error)
+    assert worst.error < 1e-8, worst
