@@ -76,6 +76,7 @@ class GraphConfig:
     lidar_std: float = option(0.05, "std of a LiDAR fix of a target (12 rays: 30 degree bins) [m]")
     lidar_bias_std: float = option(0.0, "std of the part of a LiDAR fix's error that repeats while the robot "
                                         "approaches along one bearing (0: none; --lidar-std is then all of it) [m]")
+    lidar_bias_steps: float = option(100.0, "time constant of that repeating error [steps]")
     drone_process_std: float = option(0.01, "std of the quadrotor's position process noise per step [m]")
     ground_process_std: float = option(0.01, "std of the ground robot's position process noise per step [m]")
     relative_process_std: float = option(0.01, "std of a ground-frame target's process noise per step [m]")
