@@ -585,14 +585,14 @@ def consistency_table(graph: Graph, runs: Sequence[Sequence[Frame]], truth: Trut
         raise ValueError("consistency_table: no runs given; record some first")
     if not settings:
         raise ValueError("consistency_table: no settings given (e.g. settings_grid((1, 2), (0, 0.5)))")
-    from wtfg.threads import one_thread
-
-    one_thread()  # tiny matrices: BLAS threads only contend (consistent search estimators: 107 ms a step, 32 with one)
     if isinstance(replicates, bool) or not isinstance(replicates, int) or replicates < 1:
         raise ValueError(f"consistency_table: replicates must be a positive integer, got {replicates!r}")
     if replicates > 1 and ideal is None:
         raise ValueError("consistency_table: replicates > 1 needs ideal (the noiseless readings), or every replicate "
                          "would be the recorded run again; give the task's ideal readings")
+    from wtfg.threads import one_thread
+
+    one_thread()  # tiny matrices: BLAS threads only contend (consistent search estimators: 107 ms a step, 32 with one)
     names = list(truth(runs[0][0])) if estimators is None else list(estimators)
     if groups is None:
         groups = {n: [n] for n in names}

@@ -167,6 +167,3 @@ class CrossCovariances:
         joint = T @ self.joint @ T.T
         joint[s, s] += fresh
         self.joint[:] = 0.5 * (joint + joint.T)
-        self.posterior_gap = float(np.abs(self.joint[s, s] - P_plus).max() / max(np.abs(P_plus).max(), 1e-300))
-        """Relative gap between the estimator's own ``P⁺`` and the Joseph covariance of its last update
-        (0 up to rounding when the consider fold is exact)."""

@@ -305,10 +305,10 @@ class AiconGraph:
             act, leaves = action_leaves(u, self.structure.drives[name]) if twin else (u, {})
             controls = [act[a] for a in spec.process.controls]
             gated = any(ic.name in self._gated for ic, _ in feeds)
-            mean_pred, cov_pred = predict(spec, prior, controls, cov=twin or gated or ledger is not None)
-            if ledger is not None:
-                with torch.no_grad():
-                    F = spec.process.jacobians(prior.mean.unsqueeze(0), *(c.reshape(1, -1) for c in controls))[0][0]
+            if ledger is None:
+                mean_pred, cov_pred = predict(spec, prior, controls, cov=twin or gated)
+            else:
+                mean_pred, cov_pred, F = predict(spec, prior, controls, jacobian=True)
                 ledger.predict(name, F, cov_pred)
             x_lin = mean_pred.unsqueeze(0)  # GTSAM's first linearisation point, the gate's and the twin's
             bound, used, linearized, considered = [], [], [], []

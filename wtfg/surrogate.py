@@ -74,8 +74,10 @@ def action_leaves(u: dict[str, torch.Tensor], names) -> tuple[dict[str, torch.Te
     return {**u, **leaves}, leaves
 
 
-def predict(spec: RecursiveEstimator, prior: Belief, controls: Sequence[torch.Tensor], *, cov: bool = True):
+def predict(spec: RecursiveEstimator, prior: Belief, controls: Sequence[torch.Tensor], *, cov: bool = True,
+            jacobian: bool = False):
     """The process step ``μ⁻ = f(μ, u)``, ``P⁻ = F P Fᵀ + Q`` (``P⁻`` is ``None`` unless ``cov``).
+    ``jacobian`` (with ``cov``): also ``F``, a third item.
 
     Differentiable in ``controls``; the one prediction GTSAM's estimator starts from, its innovation
     gate reads and the twin updates from.
@@ -101,7 +103,9 @@ def predict(spec: RecursiveEstimator, prior: Belief, controls: Sequence[torch.Te
     elif batched and Q.ndim == 2 and x_prev.shape[0] > 1:  # a one-copy noise model: copy by copy
         Q = torch.stack([spec.process.noise(x_prev[b:b + 1], *(c[b:b + 1] for c in u))
                          for b in range(x_prev.shape[0])])
-    return mean_pred, (F if batched else F[0]) @ prior.cov @ (F.mT if batched else F[0].T) + Q
+    F = F if batched else F[0]
+    cov_pred = F @ prior.cov @ F.mT + Q
+    return (mean_pred, cov_pred, F) if jacobian else (mean_pred, cov_pred)
 
 
 def linearize(factor: TwinFactor, x_lin: torch.Tensor, *, batched: bool = False, every_input: bool = False):

@@ -63,7 +63,6 @@ def sample_layout(config: SearchConfig, rng: np.random.Generator) -> Layout:
     return Layout(targets, obstacles, ground, quad)
 
 
-
 class SearchEnv(ParallelEnv):
     """The search task as a PettingZoo ``ParallelEnv`` (agents ``quadrotor`` and ``ground_robot``).
 

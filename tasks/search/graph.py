@@ -64,9 +64,8 @@ def build_search_graph(env: SearchConfig | None = None, config: GraphConfig | No
     cc = config.cross_covariances
     spread = layout_std(env) if config.layout_priors else {"quadrotor": 1.0, "ground": 1.0, "target": 1.0,
                                                            "relative": 2.0}
-    walls = {"drone": (-1.0, 1.0), "ground": (-1.0 + env.ground_radius, 1.0 - env.ground_radius)}
-    if not config.walls:
-        walls = {"drone": None, "ground": None}
+    walls = ({"drone": (-1.0, 1.0), "ground": (-1.0 + env.ground_radius, 1.0 - env.ground_radius)} if config.walls
+             else {"drone": None, "ground": None})
     builders.add_localisation(g, "drone", action=DRONE_ACTION, sensor="drone_position", dt=env.dt,
                               speed=env.drone_speed, sensor_std=env.sensor_noise, start_std=spread["quadrotor"],
                               process_std=config.drone_process_std, cross_covariances=cc, bounds=walls["drone"],
