@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from wtfg.components import ProcessModel
@@ -81,12 +83,15 @@ class PlanarOdometry(ProcessModel):
 
 
 class BeaconRange(Interconnection):
-    """``h = r − (‖b − p‖ + β)``: a (biased) range from a planar pose to a beacon.
+    """``h = r − (k ‖b − p‖ + β)``: a (scaled, biased) range from a planar pose to a beacon.
 
     ``p`` is the pose's position (its first two components; a heading is ignored), ``b`` the
-    beacon's position — a known constant or an estimator — and ``β`` the range bias — a known
-    constant (default 0) or an estimator. With ``ρ = sqrt(‖b − p‖² + ε²)`` and ``v = b − p``:
-    ``∂h/∂p = [vᵀ/ρ, 0…]``, ``∂h/∂r = 1``, ``∂h/∂b = −vᵀ/ρ``, ``∂h/∂β = −1``.
+    beacon's position — a known constant or an estimator —, ``k`` the range scale — a known
+    constant (default 1) or an estimator — and ``β`` the range bias — a known constant (default 0)
+    or an estimator. A ranging radio whose clock rate or assumed propagation speed is off measures
+    ``k ≈ 1 + ε`` times the distance (the Plaza radios read 7 % long, ``wtfg estimate plaza``); an
+    offset in its timing adds ``β``. With ``ρ = sqrt(‖b − p‖² + ε²)`` and ``v = b − p``:
+    ``∂h/∂p = [k vᵀ/ρ, 0…]``, ``∂h/∂r = 1``, ``∂h/∂b = −k vᵀ/ρ``, ``∂h/∂k = −ρ``, ``∂h/∂β = −1``.
 
     Args:
         name: interconnection name.
@@ -94,24 +99,29 @@ class BeaconRange(Interconnection):
         measurement: sensor of the range ``(B, 1)``.
         beacon: estimator of the beacon position ``(B, 2)``; exclusive with ``position``.
         position: the known beacon position ``(x, y)``; exclusive with ``beacon``.
+        scale: estimator of the range scale ``(B, 1)``, or ``None``.
+        gain: known range scale when ``scale`` is ``None``.
         bias: estimator of the range bias ``(B, 1)``, or ``None``.
         offset: known range bias when ``bias`` is ``None``.
         eps: the smoothing ``ε`` of the distance.
         noise, updates, robust: as :class:`wtfg.interconnection.Interconnection` (``robust=``
             gives a Huber noise model: ranges with outliers).
 
-    Residual dimension 1. Input order: ``(pose, measurement[, beacon][, bias])``.
+    Residual dimension 1. Input order: ``(pose, measurement[, beacon][, scale][, bias])``.
     """
 
     def __init__(self, name: str, pose: str, measurement: str, *, beacon: str | None = None, position=None,
-                 bias: str | None = None, offset: float = 0.0, eps: float = 1e-6, **kw):
+                 scale: str | None = None, gain: float = 1.0, bias: str | None = None, offset: float = 0.0,
+                 eps: float = 1e-6, **kw):
         if (beacon is None) == (position is None):
             raise ValueError(f"'{name}': give exactly one of beacon= (an estimator) and position= (a constant)")
-        inputs = [pose, measurement] + ([beacon] if beacon is not None else []) + ([bias] if bias is not None else [])
+        if not (math.isfinite(gain) and gain > 0):
+            raise ValueError(f"'{name}': the known range scale gain= must be a positive number, got {gain!r}")
+        inputs = [pose, measurement] + [n for n in (beacon, scale, bias) if n is not None]
         super().__init__(name, inputs, 1, **kw)
-        self.has_beacon, self.has_bias = beacon is not None, bias is not None
+        self.has_beacon, self.has_scale, self.has_bias = beacon is not None, scale is not None, bias is not None
         self.position = None if position is None else torch.as_tensor(position, dtype=DT).reshape(1, 2)
-        self.offset, self.eps = float(offset), float(eps)
+        self.gain, self.offset, self.eps = float(gain), float(offset), float(eps)
 
     def _parts(self, values):
         p, r = values[0], values[1]
@@ -120,22 +130,28 @@ class BeaconRange(Interconnection):
         k = 2
         b = values[k] if self.has_beacon else self.position.expand(p.shape[0], 2)
         k += self.has_beacon
+        scale = values[k] if self.has_scale else None
+        k += self.has_scale
         beta = values[k] if self.has_bias else None
         v = b - p[:, :2]
         rho = torch.sqrt((v * v).sum(dim=1, keepdim=True) + self.eps**2)
-        return p, r, v, rho, beta
+        return p, r, v, rho, scale, beta
 
     def residual(self, *values):
-        _, r, _, rho, beta = self._parts(values)
-        return r - rho - (beta if beta is not None else self.offset)
+        _, r, _, rho, scale, beta = self._parts(values)
+        k = scale if scale is not None else self.gain
+        return r - k * rho - (beta if beta is not None else self.offset)
 
     def jacobians(self, *values):
-        p, r, v, rho, beta = self._parts(values)
-        g = (v / rho).unsqueeze(1)  # (B, 1, 2)
+        p, r, v, rho, scale, beta = self._parts(values)
+        k = scale.unsqueeze(2) if scale is not None else self.gain
+        g = k * (v / rho).unsqueeze(1)  # (B, 1, 2)
         Jp = torch.cat((g, torch.zeros(p.shape[0], 1, p.shape[1] - 2, dtype=p.dtype)), dim=2)
         out = [Jp, torch.ones_like(r).unsqueeze(2)]
         if self.has_beacon:
             out.append(-g)
+        if self.has_scale:
+            out.append(-rho.unsqueeze(2))
         if self.has_bias:
             out.append(-torch.ones_like(beta).unsqueeze(2))
         return tuple(out)

@@ -11,6 +11,7 @@ from wtfg.factors import DirectMeasurement, Velocity
 from wtfg.components import Action, ProcessModel, RecursiveEstimator, Sensor
 from wtfg.consistency import (
     Setting,
+    autocorrelation_time,
     chi_square_check,
     consistency_table,
     evaluate_run,
@@ -174,6 +175,44 @@ def test_nees_stats_are_the_plaza_summary():
     np.testing.assert_allclose(s["mean"], nees(err, covs).mean())
     assert s["bounds_95"] == pytest.approx([chi2.ppf(0.025, 2), chi2.ppf(0.975, 2)])
     assert 0.9 < s["fraction_inside_95"] < 0.98 and 1.7 < s["mean"] < 2.3
+
+
+def test_autocorrelation_time_of_an_ar1_series_is_its_closed_form():
+    """AR(1) ``x_t = φ x_{t-1} + w``: ``ρ_k = φ^k``, so ``τ = (1 + φ) / (1 − φ)`` (19 at φ = 0.9)."""
+    rng = np.random.default_rng(3)
+    for phi in (0.0, 0.5, 0.9):
+        x = np.zeros(200_000)
+        w = rng.normal(size=x.size)
+        for t in range(1, x.size):
+            x[t] = phi * x[t - 1] + w[t]
+        expected = (1 + phi) / (1 - phi)
+        assert autocorrelation_time(x) == pytest.approx(expected, rel=0.08), phi
+    assert autocorrelation_time(np.ones(10)) == 1.0
+    with pytest.raises(ValueError, match="finite"):
+        autocorrelation_time([1.0, np.nan, 2.0])
+
+
+def test_the_nees_band_of_one_correlated_run_covers_a_consistent_estimator():
+    """Errors that persist (AR(1), φ = 0.98, stationary covariance reported): the time-average interval of
+    independent terms rejects most consistent runs; the effective-sample band accepts about 95 %, and
+    rejects an estimator that reports half its error variance."""
+    rng = np.random.default_rng(4)
+    phi, n, runs = 0.98, 4000, 60
+    cov = np.broadcast_to(np.eye(2), (n, 2, 2))
+    inside, naive, halved = 0, 0, 0
+    for _ in range(runs):
+        e = np.zeros((n, 2))
+        e[0] = rng.normal(size=2)
+        w = rng.normal(size=(n, 2)) * np.sqrt(1 - phi**2)
+        for t in range(1, n):
+            e[t] = phi * e[t - 1] + w[t]
+        s = nees_stats(e, cov)
+        inside += s["mean_inside"]
+        naive += chi_square_check(nees(e, cov), 2).inside
+        halved += nees_stats(e, 0.5 * cov)["mean_inside"]
+    assert inside / runs > 0.85, inside
+    assert naive / runs < 0.5, naive
+    assert halved / runs < 0.2, halved
 
 
 @pytest.fixture(scope="module")

@@ -130,6 +130,14 @@ CASES = [
              torch.cat((_normal(g, B, 2), _uniform(g, -3, 3, B, 1)), 1))),
     Case("BeaconRange-known-bias", lambda: BeaconRange("br", "pose", "r", position=[0.5, 0.5], bias="beta"),
          lambda g: [_normal(g, B, 2), _uniform(g, 1, 4, B, 1), _normal(g, B, 1)]),
+    Case("BeaconRange-known-gain", lambda: BeaconRange("br", "pose", "r", position=[1.0, -2.0], gain=1.07),
+         lambda g: [torch.cat((_normal(g, B, 2), _uniform(g, -3, 3, B, 1)), 1), _uniform(g, 1, 4, B, 1)]),
+    Case("BeaconRange-estimated-scale", lambda: BeaconRange("br", "pose", "r", position=[0.5, 0.5], scale="k"),
+         lambda g: [torch.cat((_normal(g, B, 2), _uniform(g, -3, 3, B, 1)), 1), _uniform(g, 1, 4, B, 1),
+                    _uniform(g, 0.9, 1.1, B, 1)]),
+    Case("BeaconRange-scale-and-bias", lambda: BeaconRange("br", "pose", "r", beacon="b", scale="k", bias="beta"),
+         lambda g: (lambda p: [p, _uniform(g, 1, 4, B, 1), _away(g, p), _uniform(g, 0.9, 1.1, B, 1),
+                               _normal(g, B, 1)])(_normal(g, B, 2))),
 ]
 IC_CASES = [c for c in CASES if isinstance(c.make(), Interconnection)]
 

@@ -119,16 +119,52 @@ def chi_square_check(values: Sequence[float], dofs: int | Sequence[int], *, alph
                           float(inside.mean()), n)
 
 
+def autocorrelation_time(x: np.ndarray, window: float = 5.0) -> float:
+    """Integrated autocorrelation time ``τ = 1 + 2 Σ_k ρ_k`` of a series, in samples (Sokal's automatic window:
+    the sum runs to the first lag ``M ≥ window · τ(M)``). ``N / τ`` is the series' effective number of
+    independent samples. A constant series gives 1."""
+    x = np.asarray(x, dtype=float).reshape(-1)
+    n = x.size
+    if n < 2 or not np.isfinite(x).all():
+        raise ValueError(f"autocorrelation_time: need at least 2 finite values, got {n} (finite: "
+                         f"{int(np.isfinite(x).sum())})")
+    y = x - x.mean()
+    var = float(y @ y) / n
+    if var == 0.0:
+        return 1.0
+    f = np.fft.rfft(y, 2 * n)
+    rho = np.fft.irfft(f * np.conj(f))[:n] / (n * var)
+    tau = 2.0 * np.cumsum(rho) - 1.0
+    m = np.arange(n)
+    stop = np.flatnonzero(m >= window * tau)
+    return float(max(tau[stop[0]] if stop.size else tau[-1], 1.0))
+
+
 def nees_stats(err: np.ndarray, covs: np.ndarray) -> dict:
-    """Position NEES ``eᵀ Σ⁻¹ e`` per frame (2 dof) against the two-sided 95 % chi-square bounds."""
+    """Position NEES ``eᵀ Σ⁻¹ e`` per frame (2 dof) against the two-sided 95 % chi-square bounds, and the 95 %
+    band of its time average for one run of correlated frames.
+
+    The band (``mean_bounds_95``): the errors of one run are correlated from frame to frame, so its ``N``
+    frames hold ``N_eff = N / τ`` independent ones (``τ``: :func:`autocorrelation_time` of the NEES series).
+    A consistent estimator's average then lies in ``χ²_{2.5 %, 97.5 %}(2 N_eff) / N_eff`` (the sum of ``N``
+    correlated χ²(2) terms has variance ``4 N τ``). The time-average interval of independent terms
+    (:func:`chi_square_check`) would be far too narrow here; this one is wider where the run's errors persist.
+    """
     from scipy.stats import chi2
 
     values = nees(err, covs)
     lo, hi = chi2.ppf(0.025, 2), chi2.ppf(0.975, 2)
-    return {"mean": float(values.mean()), "median": float(np.median(values)), "expected_mean": 2.0,
+    tau = autocorrelation_time(values) if values.size > 1 else 1.0
+    n_eff = values.size / tau
+    band = [float(chi2.ppf(0.025, 2 * n_eff) / n_eff), float(chi2.ppf(0.975, 2 * n_eff) / n_eff)]
+    mean = float(values.mean())
+    return {"mean": mean, "median": float(np.median(values)), "expected_mean": 2.0,
+            "expected_median": float(chi2.ppf(0.5, 2)),
             "bounds_95": [float(lo), float(hi)],
             "fraction_inside_95": float(np.mean((values >= lo) & (values <= hi))),
-            "fraction_above_upper": float(np.mean(values > hi))}
+            "fraction_above_upper": float(np.mean(values > hi)),
+            "autocorrelation_frames": tau, "effective_frames": n_eff, "mean_bounds_95": band,
+            "mean_inside": bool(band[0] <= mean <= band[1])}
 
 
 @dataclass(frozen=True)

@@ -11,12 +11,14 @@ datasets:
 - ranges without a bias estimator: ``RangeFactor2D`` from the pose to a ``Point2`` beacon — an
   estimated beacon (SLAM) with its estimator's prior, or a known one held by a tight prior — with
   the sensor's noise and the same Huber model;
-- the range bias (when the graph estimates it): profiled out. GTSAM has no biased range factor,
-  and a ``gtsam.CustomFactor`` is no way out: the Python wrapper hands each call a copy of all
-  values, so a few thousand of them make the batch quadratic (3 minutes on Plaza1). The bias is
-  one scalar, so the joint minimum is ``min_β [½ (β − μ)²/σ² + min_x E(x; r − β)]``: a bounded
-  scalar search over ``β`` whose every evaluation is a native batch on the debiased ranges,
-  warm-started from the previous one.
+- the range scale ``k`` and bias ``β`` (when the graph estimates them): profiled out. GTSAM has no
+  scaled or biased range factor, and a ``gtsam.CustomFactor`` is no way out: the Python wrapper
+  hands each call a copy of all values, so a few thousand of them make the batch quadratic
+  (3 minutes on Plaza1). The calibration is one or two scalars, so the joint minimum is
+  ``min_{k,β} [prior(k, β) + min_x E(x; (r − β)/k, σ/k)]``: a bounded search over ``(k, β)``
+  (scalar when one is estimated, Nelder–Mead when both are) whose every evaluation is a native
+  batch on the calibrated ranges — the same whitened residuals ``(r − kρ − β)/σ`` — warm-started
+  from the previous one.
 """
 
 from __future__ import annotations
@@ -33,6 +35,11 @@ from wtfg.estimation import gaussian_covariance
 
 _T = torch.float64
 KNOWN_BEACON_STD = 1e-6  # [m] prior std that pins a known beacon
+WARM_START_STD = 3.0
+"""[m] Range noise of the first batch solve, from dead reckoning. Dead reckoning drifts tens of
+metres on Plaza2; with the ranges at their own noise (0.55 m) Levenberg–Marquardt then stops in a
+local minimum 16 m off. A solve with broad ranges first (3 m, what the additive-bias model used)
+lands near the optimum, and the profile starts from there."""
 
 
 @dataclass
@@ -40,6 +47,7 @@ class BatchResult:
     positions: np.ndarray  # (F, 2) per frame
     beacons: dict
     bias: float | None
+    scale: float | None
     iterations: int
     error_initial: float
     error_final: float
@@ -52,34 +60,52 @@ def _body_to_world(theta: float) -> np.ndarray:
 
 
 def batch_smooth(graph, driver: PlazaDriver, initial: np.ndarray, *, max_iterations: int = 50,
-                 bias_tolerance: float = 1e-3) -> BatchResult:
+                 bias_tolerance: float = 1e-3, scale_tolerance: float = 1e-5,
+                 start_std: float = WARM_START_STD) -> BatchResult:
     """Batch-smooth the whole run of ``driver`` with the models of ``graph`` (a :class:`wtfg.Graph`).
 
     Args:
         initial: ``(F, 3)`` initial poses per frame (dead reckoning).
         max_iterations: Levenberg–Marquardt iterations per solve.
         bias_tolerance: [m] the accuracy of the profiled range bias.
+        scale_tolerance: the accuracy of the profiled range scale.
+        start_std: [m] the range noise of a first solve that moves the poses off dead reckoning (see
+            :data:`WARM_START_STD`; 0: none).
     """
-    from scipy.optimize import minimize_scalar
+    from scipy.optimize import minimize, minimize_scalar
 
     from wtfg.components import RecursiveEstimator
 
     t0 = time.perf_counter()
     estimators = graph.of_kind(RecursiveEstimator)
     problem = _Problem(graph, driver, initial, max_iterations)
-    if "bias" not in estimators:
-        solution = problem.solve(0.0)
-        return problem.result(solution, None, time.perf_counter() - t0)
-    mean, cov = (float(a.reshape(-1)[0]) for a in estimators["bias"].prior.numpy())
-    std = math.sqrt(cov)
+    profiled = [n for n in ("scale", "bias") if n in estimators]
+    priors = {n: tuple(float(a.reshape(-1)[0]) for a in estimators[n].prior.numpy()) for n in profiled}
+    calibration = {"scale": 1.0, "bias": 0.0} | {n: m for n, (m, _) in priors.items()}
+    if start_std > 0:
+        problem.solve(**calibration, inflate=start_std)
+    if not profiled:
+        solution = problem.solve(**calibration)
+        return problem.result(solution, None, None, time.perf_counter() - t0)
 
-    def objective(beta: float) -> float:
-        return 0.5 * (beta - mean) ** 2 / cov + problem.solve(beta)["error"]
+    def objective(values) -> float:
+        c = dict(calibration) | dict(zip(profiled, np.atleast_1d(values)))
+        prior = sum(0.5 * (c[n] - m) ** 2 / v for n, (m, v) in priors.items())
+        return prior + problem.solve(**c)["error"]
 
-    found = minimize_scalar(objective, bounds=(mean - 4 * std, mean + 4 * std), method="bounded",
-                            options={"xatol": bias_tolerance})
-    solution = problem.solve(float(found.x))
-    return problem.result(solution, float(found.x), time.perf_counter() - t0)
+    bounds = [(m - 4 * math.sqrt(v), m + 4 * math.sqrt(v)) for m, v in priors.values()]
+    if len(profiled) == 1:
+        tol = scale_tolerance if profiled[0] == "scale" else bias_tolerance
+        found = minimize_scalar(objective, bounds=bounds[0], method="bounded", options={"xatol": tol})
+        best = [float(found.x)]
+    else:  # both: a derivative-free search over (scale, bias)
+        found = minimize(objective, [calibration[n] for n in profiled], method="Nelder-Mead", bounds=bounds,
+                         options={"xatol": min(scale_tolerance, bias_tolerance), "fatol": 1e-6})
+        best = [float(x) for x in found.x]
+    c = dict(calibration) | dict(zip(profiled, best))
+    solution = problem.solve(**c)
+    return problem.result(solution, c["bias"] if "bias" in profiled else None,
+                          c["scale"] if "scale" in profiled else None, time.perf_counter() - t0)
 
 
 class _Problem:
@@ -135,34 +161,39 @@ class _Problem:
                 fixed.add(gtsam.BetweenFactorPose2(X(k - 1), X(k), step, gauss(T @ Q @ T.T)))
             for s, z in frame.measurements.items():
                 for ic in by_sensor[s]:
-                    noise = gauss(sensors[s].cov.numpy() + ic.noise_cov().numpy())
-                    if ic.robust is not None:
-                        huber = gtsam.noiseModel.mEstimator.Huber.Create(float(ic.robust))
-                        noise = gtsam.noiseModel.Robust.Create(huber, noise)
+                    var = float((sensors[s].cov.numpy() + ic.noise_cov().numpy()).reshape(-1)[0])
                     beacon = keys[ic.inputs[2] if ic.has_beacon else ic.name]
                     offset = 0.0 if ic.has_bias else ic.offset
-                    self.ranges.append((X(k), beacon, float(np.asarray(z).reshape(-1)[0]), offset, noise))
+                    gain = 1.0 if ic.has_scale else ic.gain
+                    self.ranges.append((X(k), beacon, float(np.asarray(z).reshape(-1)[0]), offset, gain,
+                                        math.sqrt(var), ic.robust))
         self.fixed, self.values, self.initial_values = fixed, values, values
         self.params = gtsam.LevenbergMarquardtParams()
         self.params.setMaxIterations(max_iterations)
         self.params.setRelativeErrorTol(1e-6)
 
-    def solve(self, bias: float) -> dict:
-        """Minimise over poses (and beacons) with the ranges debiased by ``bias``; warm-started."""
+    def solve(self, scale: float = 1.0, bias: float = 0.0, inflate: float = 0.0) -> dict:
+        """Minimise over poses (and beacons) with the ranges calibrated, ``(r − β)/k`` with noise ``σ/k``
+        (the same whitened residual as ``r − (kρ + β)`` with noise ``σ``); warm-started. ``inflate``: a
+        floor on ``σ`` [m] (the warm start)."""
         import gtsam
 
         fg = gtsam.NonlinearFactorGraph(self.fixed)
-        for pose, beacon, r, offset, noise in self.ranges:
-            fg.add(gtsam.RangeFactor2D(pose, beacon, r - offset - bias, noise))
+        for pose, beacon, r, offset, gain, std, robust in self.ranges:
+            k = gain * scale
+            noise = gtsam.noiseModel.Isotropic.Sigma(1, max(std, inflate) / k)
+            if robust is not None:
+                noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(float(robust)), noise)
+            fg.add(gtsam.RangeFactor2D(pose, beacon, (r - offset - bias) / k, noise))
         e0 = fg.error(self.initial_values)
         opt = gtsam.LevenbergMarquardtOptimizer(fg, self.values, self.params)
         self.values = opt.optimize()
         return {"values": self.values, "error": fg.error(self.values), "error_initial": e0,
                 "iterations": opt.iterations()}
 
-    def result(self, solution: dict, bias: float | None, seconds: float) -> BatchResult:
+    def result(self, solution: dict, bias: float | None, scale: float | None, seconds: float) -> BatchResult:
         v = solution["values"]
         pos = np.array([[v.atPose2(self.X(k)).x(), v.atPose2(self.X(k)).y()] for k in range(self.frames)])
         beacons = {n: np.asarray(v.atPoint2(key)) for n, key in self.keys.items() if n.startswith("beacon_")}
-        return BatchResult(pos, beacons, bias, solution["iterations"], float(solution["error_initial"]),
+        return BatchResult(pos, beacons, bias, scale, solution["iterations"], float(solution["error_initial"]),
                            float(solution["error"]), seconds)

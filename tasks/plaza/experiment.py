@@ -44,8 +44,8 @@ def _rmse(est: np.ndarray, truth: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.sum((est - truth) ** 2, axis=1))))
 
 
-def run_plaza(dataset="Plaza1", graph="localisation", *, bias=False, out=None, config: PlazaConfig | None = None,
-              run: RunConfig | None = None, progress=False) -> dict:
+def run_plaza(dataset="Plaza1", graph="localisation", *, bias=False, scale=True, out=None,
+              config: PlazaConfig | None = None, run: RunConfig | None = None, progress=False) -> dict:
     """Run one experiment (``dataset``: a name, a path or a :class:`PlazaDataset`).
 
     Returns the summary (also written to ``out/summary.json`` when ``out``)."""
@@ -56,7 +56,7 @@ def run_plaza(dataset="Plaza1", graph="localisation", *, bias=False, out=None, c
     if run.seconds > 0:
         ds = ds.prefix(run.seconds)
     driver = PlazaDriver(ds)
-    spec = build_graph(ds, graph, bias=bias, config=config)
+    spec = build_graph(ds, graph, bias=bias, scale=scale, config=config)
     world = spec.build()
     out = None if out is None else Path(out)
     writer = None
@@ -65,7 +65,7 @@ def run_plaza(dataset="Plaza1", graph="localisation", *, bias=False, out=None, c
     if out is not None and run.log:
         from wtfg.runlog import RunLogWriter
 
-        meta = {"task": "plaza", "dataset": ds.name, "graph": graph, "bias": str(bias),
+        meta = {"task": "plaza", "dataset": ds.name, "graph": graph, "bias": str(bias), "scale": str(scale),
                 "config": json.dumps(asdict(config))}
         writer = RunLogWriter(out / "beliefs.mcap", metadata=meta, dt=max(ds.duration / len(driver), 1e-3))
     t0 = time.perf_counter()
@@ -84,7 +84,7 @@ def run_plaza(dataset="Plaza1", graph="localisation", *, bias=False, out=None, c
     est_time = float(np.sum(roll.step_times))
     final = roll.results[-1].beliefs
     summary = {
-        "dataset": ds.name, "graph": graph, "bias": bias, "seconds_of_data": ds.duration,
+        "dataset": ds.name, "graph": graph, "bias": bias, "scale": scale, "seconds_of_data": ds.duration,
         "frames": len(roll.frames), "odometry": n_odo, "ranges": n_rng,
         "estimators": len(world.estimators),
         "rmse": {"recursive": _rmse(est, truth), "dead_reckoning": _rmse(dr[:, :2], truth)},
@@ -100,6 +100,8 @@ def run_plaza(dataset="Plaza1", graph="localisation", *, bias=False, out=None, c
     summary["rmse"]["dataset_DRp"] = _rmse(ds.dead_reckoning[: len(odo_rows), 1:3], truth[odo_rows])
     if "bias" in final:
         summary["bias_estimate"] = float(final["bias"].mean[0])
+    if "scale" in final:
+        summary["scale_estimate"] = float(final["scale"].mean[0])
     beacon_est = {n[len("beacon_"):]: b.mean.numpy() for n, b in final.items() if n.startswith("beacon_")}
     if beacon_est:
         summary["beacon_error"] = {k: float(np.linalg.norm(v - ds.beacons[int(k)])) for k, v in beacon_est.items()}
@@ -111,6 +113,7 @@ def run_plaza(dataset="Plaza1", graph="localisation", *, bias=False, out=None, c
         summary["rmse"]["batch"] = _rmse(batch.positions, truth)
         summary["batch"] = {"iterations": batch.iterations, "error_initial": batch.error_initial,
                             "error_final": batch.error_final, "time_s": batch.seconds, "bias": batch.bias,
+                            "scale": batch.scale,
                             "beacon_error": {n: float(np.linalg.norm(v - ds.beacons[int(n[7:])]))
                                              for n, v in batch.beacons.items()}}
         summary["rmse_ratio_recursive_over_batch"] = summary["rmse"]["recursive"] / summary["rmse"]["batch"]
@@ -119,7 +122,8 @@ def run_plaza(dataset="Plaza1", graph="localisation", *, bias=False, out=None, c
         if run.log:
             summary["outputs"]["log"] = str(out / "beliefs.mcap")
         _plot(out / "plaza.png", ds, truth, dr, est, None if batch is None else batch.positions, beacon_est,
-              f"{ds.name} {graph}{' + bias' if bias else ''}: RMSE {summary['rmse']['recursive']:.2f} m")
+              f"{ds.name} {graph}{' + scale' if scale else ''}{' + bias' if bias else ''}: "
+              f"RMSE {summary['rmse']['recursive']:.2f} m")
         (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
     return summary
 

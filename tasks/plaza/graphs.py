@@ -5,9 +5,26 @@
   beacon with the surveyed position as a constant of the factor (no beacon estimators).
 * ``slam``: a static 2-D estimator ``beacon_<id>`` per beacon, initialised from the first ranges
   and dead reckoning (:func:`initial_beacons`); each range updates both robot and beacon.
-* ``bias=True``: a static scalar estimator ``bias`` that every range factor reads and updates.
+* ``scale=True`` (the default): a static scalar estimator ``scale`` that every range factor reads
+  and updates, ``r = k ‖b − p‖ + v``.
+* ``bias=True``: a static scalar estimator ``bias``, an additive range offset ``r = ρ + β + v``.
 
-All range factors use a Huber noise model (``robust=``): the ranges have outliers.
+**The range model, measured.** Against the ground truth the radios' ranges are ``1.070 ρ`` on
+Plaza1 and ``1.069–1.071 ρ`` on Plaza2, for every beacon (a least-squares fit of ``r = a + kρ``
+gives ``a`` within ±0.1 m): a scale error, not an offset. With the scale removed what is left is
+white (lag correlations below 0.03 at every lag from 1 to 100 s, where the additive-offset
+residual keeps 0.75 at one second: the offset model's error grows with the distance, so it
+repeats), Gaussian (excess kurtosis 0.03–0.05, none beyond 3.5 σ) and of std 0.54 / 0.56 m:
+``range_std`` 0.55. The scale estimator finds 1.070 / 1.071 from its prior ``1 ± 0.1``.
+
+**Odometry noise, tuned.** The distance and drift scales are process noise, not physics: chosen on
+Plaza1's ground truth (NEES of the position in its band, ``wtfg.consistency.nees_stats``) from a
+grid of ``distance_scale`` ∈ {0.02, 0.05, 0.1, 0.2}, ``turn_scale`` ∈ {0.05, 0.2}, ``drift`` ∈ {0.01,
+0.03, 0.1}; Plaza2 is the held-out check. The ranges' predictive likelihood (no ground truth)
+prefers less odometry noise (0.1, 0.01) and an overconfident position; ground truth decides.
+
+All range factors use a Huber noise model (``robust=``) and the innovation gate: ranges can have
+outliers (the recorded ones have none beyond 4 σ once calibrated).
 """
 
 from __future__ import annotations
@@ -33,16 +50,20 @@ GRAPHS = ("localisation", "slam")
 class PlazaConfig:
     """Noise and initialisation of the Plaza graphs (each one a ``wtfg estimate plaza`` option)."""
 
-    range_std: float = option(3.0, "range noise [m] (covers the beacon-to-beacon spread of the bias)")
+    range_std: float = option(0.55, "white range noise [m] of the calibrated ranges (measured: 0.54 and 0.56 m "
+                                    "once the 1.07 scale is removed; 3 m covers the uncalibrated error)")
     huber: float = option(2.0, "Huber threshold of the range factors [standard deviations]")
     gate: float = option(0.999, "χ² innovation gate of the range factors (0: no gate)")
-    distance_scale: float = option(0.05, "odometry: relative error of the travelled distance")
+    distance_scale: float = option(0.2, "odometry: relative error of the travelled distance per reading "
+                                        "(tuned on Plaza1's ground truth, see the module docstring)")
     turn_scale: float = option(0.05, "odometry: relative error of the heading change")
-    drift: float = option(0.01, "odometry: heading error per metre driven [rad/m]")
+    drift: float = option(0.03, "odometry: heading error per metre driven [rad/m] (tuned on Plaza1)")
     start_std: float = option(0.05, "prior std of the start position [m] (ground truth)")
     start_heading_std: float = option(0.02, "prior std of the start heading [rad]")
     bias_prior: float = option(0.0, "prior mean of the range bias [m]")
     bias_std: float = option(3.0, "prior std of the range bias [m]")
+    scale_prior: float = option(1.0, "prior mean of the range scale (measured range / distance)")
+    scale_std: float = option(0.1, "prior std of the range scale")
     beacon_std: float = option(5.0, "SLAM: prior std of a beacon initialised from the ranges [m]")
     init_distance: float = option(50.0, "SLAM: metres driven whose ranges and dead reckoning initialise the beacons")
     lag: int = option(5, "fixed-lag smoother lag [steps]")
@@ -112,7 +133,7 @@ def initial_beacons(dataset: PlazaDataset, distance: float = 100.0, model: Plana
     return out
 
 
-def build_graph(dataset: PlazaDataset, kind: str = "localisation", *, bias: bool = False,
+def build_graph(dataset: PlazaDataset, kind: str = "localisation", *, bias: bool = False, scale: bool = True,
                 config: PlazaConfig | None = None, beacons: dict | None = None) -> Graph:
     """The graph ``kind`` (``"localisation"`` or ``"slam"``), with a bias estimator if ``bias``.
 
@@ -132,6 +153,9 @@ def build_graph(dataset: PlazaDataset, kind: str = "localisation", *, bias: bool
     if bias:
         g.add(RecursiveEstimator("bias", 1, prior=([config.bias_prior], [config.bias_std**2]),
                                  process_noise=1e-10, lag=config.lag))
+    if scale:
+        g.add(RecursiveEstimator("scale", 1, prior=([config.scale_prior], [config.scale_std**2]),
+                                 process_noise=1e-10, lag=config.lag))
     if kind == "slam":
         beacons = initial_beacons(dataset, config.init_distance, model) if beacons is None else beacons
     for b, pos in dataset.beacons.items():
@@ -142,6 +166,7 @@ def build_graph(dataset: PlazaDataset, kind: str = "localisation", *, bias: bool
             g.add(RecursiveEstimator(f"beacon_{b}", 2, prior=(beacons[b], [config.beacon_std**2] * 2),
                                      process_noise=1e-10, lag=config.lag))
             where = {"beacon": f"beacon_{b}"}
-        g.add(BeaconRange(f"ranging_{b}", "robot", sensor, bias="bias" if bias else None, robust=config.huber,
+        g.add(BeaconRange(f"ranging_{b}", "robot", sensor, bias="bias" if bias else None,
+                          scale="scale" if scale else None, robust=config.huber,
                           gate=config.gate or None, **where))
     return g

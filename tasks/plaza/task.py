@@ -11,6 +11,8 @@ from wtfg.task import Estimation, Task
 
 
 def _add_arguments(p) -> None:
+    import argparse
+
     from wtfg.tasks.plaza.experiment import RunConfig
     from wtfg.tasks.plaza.graphs import GRAPHS, PlazaConfig
 
@@ -20,7 +22,10 @@ def _add_arguments(p) -> None:
                    help="Plaza1, Plaza2 or a path to a Plaza .mat file (default: %(default)s)")
     p.add_argument("--graph", choices=GRAPHS, default="localisation",
                    help="localisation (known beacons) or slam (beacons estimated) (default: %(default)s)")
-    p.add_argument("--bias", action="store_true", help="estimate the range bias with its own estimator")
+    p.add_argument("--bias", action="store_true", help="estimate an additive range bias with its own estimator")
+    p.add_argument("--scale", action=argparse.BooleanOptionalAction, default=True,
+                   help="estimate the range scale (measured range / distance) with its own estimator; the Plaza "
+                        "radios read 7 %% long (default: on)")
     add_config_arguments(p, PlazaConfig)
     add_config_arguments(p, RunConfig)
 
@@ -31,13 +36,15 @@ def _run(args, out, progress):
 
     from wtfg.cli.options import config_from_args
 
-    return run_plaza(args.dataset, args.graph, bias=args.bias, out=out, config=config_from_args(PlazaConfig, args),
-                     run=config_from_args(RunConfig, args), progress=progress)
+    return run_plaza(args.dataset, args.graph, bias=args.bias, scale=args.scale, out=out,
+                     config=config_from_args(PlazaConfig, args), run=config_from_args(RunConfig, args),
+                     progress=progress)
 
 
 def _report(s, args) -> list[str]:
     r = s["rmse"]
-    lines = [f"wtfg estimate plaza: {s['dataset']}, graph {s['graph']}{' + bias estimator' if s['bias'] else ''}, "
+    est = "".join(f" + {k} estimator" for k in ("scale", "bias") if s.get(k))
+    lines = [f"wtfg estimate plaza: {s['dataset']}, graph {s['graph']}{est}, "
              f"{s['seconds_of_data']:.0f} s of data, {s['odometry']} odometry readings + {s['ranges']} ranges",
              "  position RMSE vs ground truth [m]:",
              f"    recursive estimate     {r['recursive']:8.3f}",
@@ -48,6 +55,14 @@ def _report(s, args) -> list[str]:
     n = s["nees"]
     lines.append(f"  position NEES: mean {n['mean']:.2f} (2 if consistent), {100 * n['fraction_inside_95']:.1f} % "
                  f"inside the 95 % chi-square bounds [{n['bounds_95'][0]:.3f}, {n['bounds_95'][1]:.2f}]")
+    if "mean_bounds_95" in n:
+        lo, hi = n["mean_bounds_95"]
+        lines.append(f"    95 % band of the mean for this run: [{lo:.2f}, {hi:.2f}] "
+                     f"({n['effective_frames']:.0f} effective frames, errors correlated over "
+                     f"{n['autocorrelation_frames']:.0f}): "
+                     f"{'inside' if n['mean_inside'] else 'outside'}")
+    if "scale_estimate" in s:
+        lines.append(f"  range scale estimate: {s['scale_estimate']:.4f}")
     if "bias_estimate" in s:
         lines.append(f"  range bias estimate: {s['bias_estimate']:.3f} m")
     if "beacon_error" in s:
