@@ -60,7 +60,7 @@ def _body_to_world(theta: float) -> np.ndarray:
 
 
 def batch_smooth(graph, driver: PlazaDriver, initial: np.ndarray, *, max_iterations: int = 50,
-                 bias_tolerance: float = 1e-3, scale_tolerance: float = 1e-5,
+                 bias_tolerance: float = 1e-3, scale_tolerance: float = 1e-4,
                  start_std: float = WARM_START_STD) -> BatchResult:
     """Batch-smooth the whole run of ``driver`` with the models of ``graph`` (a :class:`wtfg.Graph`).
 

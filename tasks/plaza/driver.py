@@ -1,10 +1,22 @@
 """The Plaza data as a :class:`wtfg.drivers.Driver`: one frame per recorded event, in time order.
 
 Frame 0 is the start (the initial ground-truth pose, no measurement). Every later frame is
-one event: an odometry reading (action ``odometry = (d, Δθ)``, no measurement) or one range
-(measurement ``range_<beacon id>``, no motion). Ground truth ``robot`` (position, interpolated
-at the frame time) rides on every frame, the surveyed ``beacon_<id>`` positions on frame 0.
-Times are seconds since the start of the odometry.
+one event: an odometry reading (action ``odometry = (d, Δθ)``) or one range (measurement
+``range_<beacon id>``). Ground truth ``robot`` (position, interpolated at the frame time) rides
+on every frame, the surveyed ``beacon_<id>`` positions on frame 0. Times are seconds since the
+start of the odometry.
+
+**Motion at a range's time** (``interpolate=True``, the default). An odometry reading at ``t_j``
+reports the motion since the previous one, ``t_{j-1}``; a range taken between them was taken
+from a pose part of the way along. The range's frame carries the fraction
+``(t − t_{j-1}) / (t_j − t_{j-1})`` of reading ``j`` (past the previous range's share), and the
+reading's own frame the rest, so each range is fused at the pose of its own time and the
+frames' motion still sums to the readings' exactly. This waits for reading ``j`` before a
+range between ``t_{j-1}`` and ``t_j`` is fused: in a live system, a buffer of one odometry
+period (0.2 s on Plaza1, 0.1 s on Plaza2). Plaza2's robot drives 3.6 m/s, so a range fused at
+the last odometry pose instead is up to 0.36 m out of place; the recursive RMSE drops from 0.461
+to 0.429 m (Plaza1: 0.361 to 0.331 m). ``interpolate=False``: every range frame at the last
+odometry pose, no motion of its own.
 """
 
 from __future__ import annotations
@@ -30,10 +42,11 @@ class PlazaDriver:
 
     Args:
         dataset: the loaded dataset (use :meth:`PlazaDataset.prefix` for a part of it).
+        interpolate: give each range frame the odometry up to its own time (module docstring).
     """
 
-    def __init__(self, dataset: PlazaDataset):
-        self.dataset = dataset
+    def __init__(self, dataset: PlazaDataset, interpolate: bool = True):
+        self.dataset, self.interpolate = dataset, bool(interpolate)
         odo, rng = dataset.odometry, dataset.ranges
         times = np.concatenate((odo[:, 0], rng[:, 0]))
         kinds = np.concatenate((np.zeros(len(odo), int), np.ones(len(rng), int)))
@@ -43,6 +56,30 @@ class PlazaDriver:
         self._times = times[order]
         self._truth = dataset.truth_at(self._times)
         self._index = -1
+        self._share = self._motion_shares() if self.interpolate else None
+
+    def _motion_shares(self) -> np.ndarray:
+        """``(events,)`` the fraction of an odometry reading each event's frame carries: for a range, of the
+        reading whose period holds its time (0 past the last reading); for a reading, what its ranges left."""
+        odo, ds = self.dataset.odometry, self.dataset
+        ends = odo[:, 0]
+        starts = np.concatenate(([ds.start_time], ends[:-1]))
+        share = np.zeros(len(self._events))
+        done = np.zeros(len(odo))  # the part of each reading's period already given to ranges
+        for e, ((kind, j), t) in enumerate(zip(self._events, self._times)):
+            if kind == 0:
+                share[e] = 1.0 - done[j]
+                continue
+            k = int(np.searchsorted(ends, t, side="right"))  # starts[k] <= t < ends[k]
+            if k < len(odo) and ends[k] > starts[k]:
+                reached = min(max((t - starts[k]) / (ends[k] - starts[k]), 0.0), 1.0)
+                share[e] = max(reached - done[k], 0.0)
+                done[k] += share[e]
+        return share
+
+    def _range_reading(self, t: float) -> int:
+        """Index of the odometry reading whose period holds the time ``t`` (``len(odometry)``: none)."""
+        return int(np.searchsorted(self.dataset.odometry[:, 0], t, side="right"))
 
     def __len__(self) -> int:
         """Number of frames (the start frame plus one per event)."""
@@ -61,11 +98,16 @@ class PlazaDriver:
         kind, j = self._events[i - 1]
         t = float(self._times[i - 1])
         truth = {"robot": self._truth[i - 1]}
+        share = None if self._share is None else self._share[i - 1]
         if kind == 0:
-            return Frame(step=i, time=t - self.t0, actions={ACTION: ds.odometry[j, 1:3].copy()}, ground_truth=truth)
+            motion = ds.odometry[j, 1:3] * (1.0 if share is None else share)
+            return Frame(step=i, time=t - self.t0, actions={ACTION: motion}, ground_truth=truth)
         row = ds.ranges[j]
+        actions = {}
+        if share:
+            actions = {ACTION: ds.odometry[self._range_reading(t), 1:3] * share}
         return Frame(step=i, time=t - self.t0, measurements={range_sensor(row[2]): row[3:4].copy()},
-                     ground_truth=truth)
+                     actions=actions, ground_truth=truth)
 
     def frames(self):
         return (self.frame(i) for i in range(len(self)))

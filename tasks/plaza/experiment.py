@@ -24,8 +24,10 @@ class RunConfig:
 
     seconds: float = option(0.0, "use only the first this many seconds of the dataset (0: all)")
     batch: bool = option(True, "also run GTSAM batch smoothing of the same models, the offline bound "
-                             "(native GTSAM factors; about 12 s on the whole of Plaza1 with the bias)")
+                             "(native GTSAM factors; about a minute on the whole of Plaza1 with the scale profiled)")
     log: bool = option(True, "write the MCAP log of beliefs")
+    interpolate: bool = option(True, "fuse each range at the pose of its own time (the odometry reading around it "
+                                     "split there; PlazaDriver)")
 
 
 def frame_dead_reckoning(driver: PlazaDriver, model) -> np.ndarray:
@@ -55,7 +57,7 @@ def run_plaza(dataset="Plaza1", graph="localisation", *, bias=False, scale=True,
     ds = dataset if isinstance(dataset, PlazaDataset) else load_plaza(dataset)
     if run.seconds > 0:
         ds = ds.prefix(run.seconds)
-    driver = PlazaDriver(ds)
+    driver = PlazaDriver(ds, interpolate=run.interpolate)
     spec = build_graph(ds, graph, bias=bias, scale=scale, config=config)
     world = spec.build()
     out = None if out is None else Path(out)
@@ -96,7 +98,7 @@ def run_plaza(dataset="Plaza1", graph="localisation", *, bias=False, scale=True,
         "config": asdict(config),
     }
     # the dataset's own dead-reckoned path (DRp), at the odometry frames
-    odo_rows = np.array([i for i, f in enumerate(roll.frames) if ACTION in f.actions or i == 0])
+    odo_rows = np.array([i for i, f in enumerate(roll.frames) if not f.measurements])  # the start and the readings
     summary["rmse"]["dataset_DRp"] = _rmse(ds.dead_reckoning[: len(odo_rows), 1:3], truth[odo_rows])
     if "bias" in final:
         summary["bias_estimate"] = float(final["bias"].mean[0])
@@ -129,7 +131,7 @@ def run_plaza(dataset="Plaza1", graph="localisation", *, bias=False, scale=True,
 
 
 def sweep_plaza(dataset="Plaza1", *, dropouts=(0.0, 0.5, 0.8, 0.95), range_stds=(None,), seconds: float = 0.0,
-                bias: bool = True, seed: int = 0, progress: bool = False) -> list[dict]:
+                bias: bool = False, scale: bool = True, seed: int = 0, progress: bool = False) -> list[dict]:
     """Localisation under range dropout and assumed range noise: one row per setting.
 
     Each row holds the dropout fraction, the range std the graph assumes (``None``: the default),
@@ -144,7 +146,7 @@ def sweep_plaza(dataset="Plaza1", *, dropouts=(0.0, 0.5, 0.8, 0.95), range_stds=
     settings = [(d, s) for d in dropouts for s in range_stds]
     for drop, std in tqdm(settings, desc="plaza sweep", disable=not progress):
         config = PlazaConfig() if std is None else PlazaConfig(range_std=std)
-        s = run_plaza(ds.drop_ranges(drop, seed), "localisation", bias=bias, config=config,
+        s = run_plaza(ds.drop_ranges(drop, seed), "localisation", bias=bias, scale=scale, config=config,
                       run=RunConfig(log=False))
         rows.append({"dropout": drop, "range_std": config.range_std, "ranges": s["ranges"],
                      "rmse_recursive": s["rmse"]["recursive"], "rmse_dead_reckoning": s["rmse"]["dead_reckoning"],
