@@ -31,55 +31,88 @@ class PlanarOdometry(ProcessModel):
     ``Σ_u = diag((α_d d)² + σ_d², (α_θ Δθ)² + (β_θ d)² + σ_θ²)``; a step without motion (an
     asynchronous measurement between odometry readings) adds only the floor ``σ₀² I``.
 
+    **A steady heading drift** (``heading_drift=True``): wheels of slightly different radii turn the
+    robot by ``c`` radians per metre that the odometry does not report. The state is then
+    ``(x, y, θ, c)`` with ``c`` a calibration that the ranges estimate on line: the turn is
+    ``Δθ + c d`` (in ``φ`` and in ``θ``), and ``c`` walks by ``drift_walk`` per step (its own
+    process noise; the floor applies to the pose only). The Jacobians gain the ``c`` column
+    ``[−½ d² sin φ, ½ d² cos φ, d, 1]`` and ``∂φ/∂d = c/2``.
+
     Args:
         action: the odometry action's name, ``(d, Δθ)`` per reading.
         distance_scale: ``α_d``, relative error of the distance.
         turn_scale: ``α_θ``, relative error of the heading change.
-        drift: ``β_θ``, heading error per metre driven [rad/m].
+        drift: ``β_θ``, random heading error per metre driven [rad/m].
         distance_floor, turn_floor: ``σ_d`` [m], ``σ_θ`` [rad] per reading.
         floor: ``σ₀``, isotropic floor of every step (keeps ``Q`` positive definite).
+        heading_drift: estimate a steady heading drift ``c`` [rad/m] as a fourth state.
+        drift_walk: std of ``c``'s change per step [rad/m].
     """
 
     def __init__(self, action: str = "odometry", *, distance_scale: float = 0.05, turn_scale: float = 0.05,
                  drift: float = 0.01, distance_floor: float = 1e-3, turn_floor: float = 1e-3,
-                 floor: float = 1e-4):
+                 floor: float = 1e-4, heading_drift: bool = False, drift_walk: float = 1e-6):
         super().__init__((action,))
         self.distance_scale, self.turn_scale, self.drift = float(distance_scale), float(turn_scale), float(drift)
         self.distance_floor, self.turn_floor, self.floor = float(distance_floor), float(turn_floor), float(floor)
+        self.heading_drift, self.drift_walk = bool(heading_drift), float(drift_walk)
+        if not self.drift_walk > 0:
+            raise ValueError(f"PlanarOdometry: drift_walk must be > 0 (the drift state's process noise), "
+                             f"got {drift_walk}")
 
-    @staticmethod
-    def _split(x, u):
-        if x.ndim != 2 or x.shape[1] != 3:
-            raise ValueError(f"PlanarOdometry: the state must be (B, 3) = (x, y, θ), got {tuple(x.shape)}")
+    @property
+    def dim(self) -> int:
+        """The state's dimension: 3, or 4 with the heading drift."""
+        return 4 if self.heading_drift else 3
+
+    def _split(self, x, u):
+        if x.ndim != 2 or x.shape[1] != self.dim:
+            what = "(x, y, θ, c)" if self.heading_drift else "(x, y, θ)"
+            raise ValueError(f"PlanarOdometry: the state must be (B, {self.dim}) = {what}, got {tuple(x.shape)}")
         if u.ndim != 2 or u.shape[1] != 2:
             raise ValueError(f"PlanarOdometry: the control must be (B, 2) = (d, Δθ), got {tuple(u.shape)}")
         d, dth = u[:, 0], u[:, 1]
-        phi = x[:, 2] + 0.5 * dth
-        return d, dth, torch.cos(phi), torch.sin(phi)
+        c = x[:, 3] if self.heading_drift else torch.zeros_like(d)
+        turn = dth + c * d
+        phi = x[:, 2] + 0.5 * turn
+        return d, turn, c, torch.cos(phi), torch.sin(phi)
 
     def predict(self, x, u):
-        d, dth, c, s = self._split(x, u)
-        return torch.stack((x[:, 0] + d * c, x[:, 1] + d * s, x[:, 2] + dth), dim=1)
+        d, turn, c, cs, sn = self._split(x, u)
+        out = [x[:, 0] + d * cs, x[:, 1] + d * sn, x[:, 2] + turn]
+        if self.heading_drift:
+            out.append(c)
+        return torch.stack(out, dim=1)
 
-    def _G(self, d, c, s):
+    def _G(self, d, c, cs, sn):
         zero, one = torch.zeros_like(d), torch.ones_like(d)
-        return torch.stack((torch.stack((c, -0.5 * d * s), 1), torch.stack((s, 0.5 * d * c), 1),
-                            torch.stack((zero, one), 1)), 1)
+        rows = [torch.stack((cs - 0.5 * c * d * sn, -0.5 * d * sn), 1),
+                torch.stack((sn + 0.5 * c * d * cs, 0.5 * d * cs), 1), torch.stack((c, one), 1)]
+        if self.heading_drift:
+            rows.append(torch.stack((zero, zero), 1))
+        return torch.stack(rows, 1)
 
     def jacobians(self, x, u):
-        d, dth, c, s = self._split(x, u)
+        d, turn, c, cs, sn = self._split(x, u)
         zero, one = torch.zeros_like(d), torch.ones_like(d)
-        F = torch.stack((torch.stack((one, zero, -d * s), 1), torch.stack((zero, one, d * c), 1),
-                         torch.stack((zero, zero, one), 1)), 1)
-        return F, self._G(d, c, s)
+        rows = [[one, zero, -d * sn], [zero, one, d * cs], [zero, zero, one]]
+        if self.heading_drift:
+            rows[0].append(-0.5 * d * d * sn)
+            rows[1].append(0.5 * d * d * cs)
+            rows[2].append(d)
+            rows.append([zero, zero, zero, one])
+        F = torch.stack([torch.stack(r, 1) for r in rows], 1)
+        return F, self._G(d, c, cs, sn)
 
     def noise(self, x, u):
-        d, dth, c, s = self._split(x, u)
+        d, turn, c, cs, sn = self._split(x, u)
+        dth = u[:, 1]
         var_d = (self.distance_scale * d) ** 2 + self.distance_floor**2
         var_t = (self.turn_scale * dth) ** 2 + (self.drift * d) ** 2 + self.turn_floor**2
-        G = self._G(d, c, s)[0]
+        G = self._G(d, c, cs, sn)[0]
         Q = G @ torch.diag(torch.stack((var_d[0], var_t[0]))) @ G.T
-        return Q + self.floor**2 * torch.eye(3, dtype=x.dtype)
+        floor = [self.floor**2] * 3 + ([self.drift_walk**2] if self.heading_drift else [])
+        return Q + torch.diag(torch.tensor(floor, dtype=x.dtype))
 
 
 class BeaconRange(Interconnection):

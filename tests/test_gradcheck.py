@@ -163,10 +163,12 @@ def test_a_smoother_s_paths_are_exact_until_it_relinearises_an_earlier_state(cas
             _assert_rows(check_paths(g, z[:n], u[:n], eps=1e-6), NONLINEAR)
 
 
-@pytest.mark.parametrize("process", ["Velocity-gain", "Displacement", "PlanarOdometry"])
+@pytest.mark.parametrize("process", ["Velocity-gain", "Displacement", "PlanarOdometry", "PlanarOdometry-drift"])
 def test_every_process_model_s_paths_are_the_derivative_of_the_estimate(process):
     if process == "PlanarOdometry":
         model, n, c, prior = PlanarOdometry("u"), 3, 2, [0.1, -0.2, 0.3]
+    elif process == "PlanarOdometry-drift":
+        model, n, c, prior = PlanarOdometry("u", heading_drift=True), 4, 2, [0.1, -0.2, 0.3, 0.02]
     elif process == "Displacement":
         model, n, c, prior = Displacement("u"), 3, 3, [0.1, -0.2, 0.3]
     else:
@@ -178,7 +180,7 @@ def test_every_process_model_s_paths_are_the_derivative_of_the_estimate(process)
     rng = np.random.default_rng(2)
     z = [{"z": rng.normal(scale=0.3, size=2)} for _ in range(3)]
     u = [{"u": rng.uniform(0.1, 0.5, size=c)} for _ in range(3)]
-    linear = process != "PlanarOdometry"
+    linear = not process.startswith("PlanarOdometry")
     _assert_rows(check_paths(g, z, u, eps=1e-3 if linear else 1e-6), LINEAR if linear else NONLINEAR)
 
 

@@ -165,7 +165,7 @@ def _joint_reference(graph, driver, initial):
     from wtfg.interconnection import Interconnection
 
     problem = _Problem(graph, driver, initial, 50)
-    fg = gtsam.NonlinearFactorGraph(problem.fixed)
+    fg = problem.motion()
     values = gtsam.Values(problem.initial_values)
     estimators = graph.of_kind(RecursiveEstimator)
     keys = {n: gtsam.symbol("z", i) for i, n in enumerate(n for n in ("scale", "bias") if n in estimators)}
@@ -215,7 +215,7 @@ def test_profiled_calibration_batch_equals_the_joint_solution(plaza1, calibratio
 
     ds = plaza1.prefix(80)
     graph = build_graph(ds, "localisation", bias="bias" in calibration, scale="scale" in calibration,
-                        config=PlazaConfig(range_std=1.0))
+                        config=PlazaConfig(range_std=1.0, heading_drift=False))
     driver = PlazaDriver(ds)
     initial = frame_dead_reckoning(driver, graph.of_kind(RecursiveEstimator)["robot"].process)
     native = batch_smooth(graph, driver, initial, bias_tolerance=1e-5, scale_tolerance=1e-6)
@@ -226,10 +226,35 @@ def test_profiled_calibration_batch_equals_the_joint_solution(plaza1, calibratio
     assert np.abs(native.positions - positions).max() < 1e-3
 
 
+def test_heading_drift_injected_into_the_odometry_is_recovered_by_both_estimators(plaza1):
+    """Turning the odometry's headings by ``-c`` per metre adds ``c`` to the robot's true heading drift: the
+    recursive estimate of the drift and the batch's profiled one must move by ``c``."""
+    from wtfg.tasks.plaza.batch import batch_smooth
+    from wtfg.tasks.plaza.experiment import frame_dead_reckoning
+    from wtfg.tasks.plaza.graphs import build_graph
+
+    from wtfg.components import RecursiveEstimator
+
+    c = 0.004
+    ds = plaza1.prefix(300)
+    odo = ds.odometry.copy()
+    odo[:, 2] -= c * odo[:, 1]
+    turned = dataclasses.replace(ds, odometry=odo)
+    found = {}
+    for name, data in (("plain", ds), ("turned", turned)):
+        s = run_plaza(data, "localisation", run=RunConfig(batch=False, log=False))
+        graph, driver = build_graph(data, "localisation"), PlazaDriver(data)
+        initial = frame_dead_reckoning(driver, graph.of_kind(RecursiveEstimator)["robot"].process)
+        found[name] = (s["heading_drift_estimate"], batch_smooth(graph, driver, initial).drift)
+    recursive, batch = (found["turned"][i] - found["plain"][i] for i in range(2))
+    assert abs(recursive - c) < 0.25 * c, found
+    assert abs(batch - c) < 0.1 * c, found
+
+
 @pytest.mark.slow
 def test_full_plaza1_localisation_is_near_batch_and_consistent(tmp_path):
-    """The whole of Plaza1 with the scale estimator (measured: recursive 0.331 m, batch 0.252 m, dead reckoning
-    1.96 m, DRp 20.3 m; NEES 1.96 in its band [1.69, 2.34])."""
+    """The whole of Plaza1 with the scale estimator (measured: recursive 0.340 m, batch 0.252 m, dead reckoning
+    1.96 m, DRp 20.3 m; NEES 1.95 in its band [1.69, 2.34])."""
     s = run_plaza("Plaza1", "localisation", out=tmp_path, run=RunConfig(batch=True))
     r = s["rmse"]
     assert r["recursive"] < 0.1 * r["dataset_DRp"], r
@@ -240,12 +265,14 @@ def test_full_plaza1_localisation_is_near_batch_and_consistent(tmp_path):
 
 
 @pytest.mark.slow
-def test_full_plaza2_localisation_beats_the_additive_bias_model(tmp_path):
-    """Plaza2 (measured: scale 0.429 m against the additive bias 1.05 m; batch 0.252 m, ratio 1.70; NEES 2.51
-    above its band [1.69, 2.33]: ≤ 1.5× the batch and a NEES inside its band do not hold here)."""
+def test_full_plaza2_localisation_is_consistent_and_beats_the_additive_bias_model(tmp_path):
+    """Plaza2 (measured: 0.407 m against the additive bias's 1.05 m; NEES 2.21 in its band [1.70, 2.33];
+    batch 0.252 m, ratio 1.61: ≤ 1.5× the batch does not hold here)."""
     s = run_plaza("Plaza2", "localisation", run=RunConfig(batch=True, log=False))
-    old = run_plaza("Plaza2", "localisation", scale=False, bias=True, config=PlazaConfig(range_std=3.0,
-                    distance_scale=0.05, drift=0.01), run=RunConfig(batch=False, log=False))
-    assert s["rmse"]["recursive"] < 0.6 * old["rmse"]["recursive"], (s["rmse"], old["rmse"])
+    old = run_plaza("Plaza2", "localisation", scale=False, bias=True,
+                    config=PlazaConfig(range_std=3.0, distance_scale=0.05, drift=0.01, heading_drift=False),
+                    run=RunConfig(batch=False, log=False, interpolate=False))
+    assert s["rmse"]["recursive"] < 0.5 * old["rmse"]["recursive"], (s["rmse"], old["rmse"])
     assert s["rmse"]["recursive"] < 1.8 * s["rmse"]["batch"], s["rmse"]
-    assert s["nees"]["mean"] < old["nees"]["mean"], (s["nees"], old["nees"])
+    assert s["nees"]["mean_inside"], s["nees"]
+    assert abs(s["heading_drift_estimate"] - s["batch"]["heading_drift"]) < 3e-4, s

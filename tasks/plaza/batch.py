@@ -48,6 +48,7 @@ class BatchResult:
     beacons: dict
     bias: float | None
     scale: float | None
+    drift: float | None
     iterations: int
     error_initial: float
     error_final: float
@@ -60,7 +61,7 @@ def _body_to_world(theta: float) -> np.ndarray:
 
 
 def batch_smooth(graph, driver: PlazaDriver, initial: np.ndarray, *, max_iterations: int = 50,
-                 bias_tolerance: float = 1e-3, scale_tolerance: float = 1e-4,
+                 bias_tolerance: float = 1e-3, scale_tolerance: float = 1e-4, drift_tolerance: float = 1e-5,
                  start_std: float = WARM_START_STD) -> BatchResult:
     """Batch-smooth the whole run of ``driver`` with the models of ``graph`` (a :class:`wtfg.Graph`).
 
@@ -69,6 +70,7 @@ def batch_smooth(graph, driver: PlazaDriver, initial: np.ndarray, *, max_iterati
         max_iterations: Levenberg–Marquardt iterations per solve.
         bias_tolerance: [m] the accuracy of the profiled range bias.
         scale_tolerance: the accuracy of the profiled range scale.
+        drift_tolerance: [rad/m] the accuracy of the profiled heading drift.
         start_std: [m] the range noise of a first solve that moves the poses off dead reckoning (see
             :data:`WARM_START_STD`; 0: none).
     """
@@ -79,37 +81,43 @@ def batch_smooth(graph, driver: PlazaDriver, initial: np.ndarray, *, max_iterati
     t0 = time.perf_counter()
     estimators = graph.of_kind(RecursiveEstimator)
     problem = _Problem(graph, driver, initial, max_iterations)
-    profiled = [n for n in ("scale", "bias") if n in estimators]
-    priors = {n: tuple(float(a.reshape(-1)[0]) for a in estimators[n].prior.numpy()) for n in profiled}
-    calibration = {"scale": 1.0, "bias": 0.0} | {n: m for n, (m, _) in priors.items()}
+    priors = {n: tuple(float(a.reshape(-1)[0]) for a in estimators[n].prior.numpy())
+              for n in ("scale", "bias") if n in estimators}
+    robot = estimators["robot"]
+    if getattr(robot.process, "heading_drift", False):
+        mean, cov = robot.prior.numpy()
+        priors["drift"] = (float(mean[3]), float(cov[3, 3]))
+    profiled = list(priors)
+    calibration = {"scale": 1.0, "bias": 0.0, "drift": 0.0} | {n: m for n, (m, _) in priors.items()}
     if start_std > 0:
         problem.solve(**calibration, inflate=start_std)
     if not profiled:
         solution = problem.solve(**calibration)
-        return problem.result(solution, None, None, time.perf_counter() - t0)
+        return problem.result(solution, {}, time.perf_counter() - t0)
+    # searched in prior standard deviations, z = (value − mean) / std, within ±4
+    std = {n: math.sqrt(v) for n, (_, v) in priors.items()}
+    tolerance = {"scale": scale_tolerance, "bias": bias_tolerance, "drift": drift_tolerance}
 
-    def objective(values) -> float:
-        c = dict(calibration) | dict(zip(profiled, np.atleast_1d(values)))
-        prior = sum(0.5 * (c[n] - m) ** 2 / v for n, (m, v) in priors.items())
-        return prior + problem.solve(**c)["error"]
+    def values_of(z) -> dict:
+        return dict(calibration) | {n: priors[n][0] + std[n] * float(x) for n, x in zip(profiled, np.atleast_1d(z))}
 
-    bounds = [(m - 4 * math.sqrt(v), m + 4 * math.sqrt(v)) for m, v in priors.values()]
+    def objective(z) -> float:
+        return 0.5 * float(np.sum(np.square(z))) + problem.solve(**values_of(z))["error"]
+
+    xatol = min(tolerance[n] / std[n] for n in profiled)
     if len(profiled) == 1:
-        tol = scale_tolerance if profiled[0] == "scale" else bias_tolerance
-        found = minimize_scalar(objective, bounds=bounds[0], method="bounded", options={"xatol": tol})
-        best = [float(found.x)]
-    else:  # both: a derivative-free search over (scale, bias)
-        found = minimize(objective, [calibration[n] for n in profiled], method="Nelder-Mead", bounds=bounds,
-                         options={"xatol": min(scale_tolerance, bias_tolerance), "fatol": 1e-6})
-        best = [float(x) for x in found.x]
-    c = dict(calibration) | dict(zip(profiled, best))
-    solution = problem.solve(**c)
-    return problem.result(solution, c["bias"] if "bias" in profiled else None,
-                          c["scale"] if "scale" in profiled else None, time.perf_counter() - t0)
+        found = minimize_scalar(objective, bounds=(-4.0, 4.0), method="bounded", options={"xatol": xatol})
+    else:  # a derivative-free search over the calibration
+        found = minimize(objective, np.zeros(len(profiled)), method="Nelder-Mead", bounds=[(-4.0, 4.0)] * len(profiled),
+                         options={"xatol": xatol, "fatol": 1e-6})
+    best = values_of(found.x)
+    solution = problem.solve(**best)
+    return problem.result(solution, {n: best[n] for n in profiled}, time.perf_counter() - t0)
 
 
 class _Problem:
-    """The native factor graph of one run, for any value of the (profiled) range bias."""
+    """The native factor graph of one run, for any value of the profiled calibration (range scale and bias,
+    heading drift)."""
 
     def __init__(self, graph, driver: PlazaDriver, initial: np.ndarray, max_iterations: int):
         import gtsam
@@ -142,23 +150,26 @@ class _Problem:
                                                   gtsam.noiseModel.Isotropic.Sigma(2, KNOWN_BEACON_STD)))
                 values.insert(keys[ic.name], gtsam.Point2(*b))
         mean, cov = robot.prior.numpy()
+        mean, cov = mean[:3], cov[:3, :3]  # the pose (a heading drift is profiled)
         T0 = _body_to_world(mean[2]).T
         fixed.add(gtsam.PriorFactorPose2(X(0), gtsam.Pose2(*mean), gauss(T0 @ cov @ T0.T)))
         by_sensor = {s: [ic for ic in ics if s in ic.inputs] for s in sensors}
         zero = torch.zeros(1, 2, dtype=_T)
-        self.ranges = []  # (pose key, beacon key, range, offset, noise)
+        extra = np.asarray(robot.prior.mean.numpy())[3:]  # the noise model's state beyond the pose
+        self.odometry = []  # (k, d, Δθ, noise): the motion of frame k
+        self.ranges = []  # (pose key, beacon key, range, offset, gain, std, robust)
         self.frames = 0
         for k, frame in enumerate(driver.frames()):
             self.frames += 1
             values.insert(X(k), gtsam.Pose2(*initial[k]))
             if k > 0:
                 u = torch.as_tensor(frame.actions[ACTION], dtype=_T).reshape(1, 2) if ACTION in frame.actions else zero
+                state = torch.from_numpy(np.concatenate((initial[k - 1], extra))).unsqueeze(0)
                 with torch.no_grad():
-                    Q = model.noise(torch.from_numpy(initial[k - 1]).unsqueeze(0), u).numpy() + robot.Q.numpy()
+                    Q = (model.noise(state, u).numpy() + robot.Q.numpy())[:3, :3]
                 d, dth = u[0].tolist()
                 T = _body_to_world(initial[k, 2]).T
-                step = gtsam.Pose2(d * np.cos(dth / 2), d * np.sin(dth / 2), dth)
-                fixed.add(gtsam.BetweenFactorPose2(X(k - 1), X(k), step, gauss(T @ Q @ T.T)))
+                self.odometry.append((k, d, dth, gauss(T @ Q @ T.T)))
             for s, z in frame.measurements.items():
                 for ic in by_sensor[s]:
                     var = float((sensors[s].cov.numpy() + ic.noise_cov().numpy()).reshape(-1)[0])
@@ -172,28 +183,46 @@ class _Problem:
         self.params.setMaxIterations(max_iterations)
         self.params.setRelativeErrorTol(1e-6)
 
-    def solve(self, scale: float = 1.0, bias: float = 0.0, inflate: float = 0.0) -> dict:
-        """Minimise over poses (and beacons) with the ranges calibrated, ``(r − β)/k`` with noise ``σ/k``
-        (the same whitened residual as ``r − (kρ + β)`` with noise ``σ``); warm-started. ``inflate``: a
-        floor on ``σ`` [m] (the warm start)."""
+    def motion(self, drift: float = 0.0):
+        """The priors and the odometry factors, each turn ``Δθ + c d`` for the heading drift ``c``."""
         import gtsam
 
         fg = gtsam.NonlinearFactorGraph(self.fixed)
+        X = self.X
+        for k, d, dth, noise in self.odometry:
+            turn = dth + drift * d
+            step = gtsam.Pose2(d * np.cos(turn / 2), d * np.sin(turn / 2), turn)
+            fg.add(gtsam.BetweenFactorPose2(X(k - 1), X(k), step, noise))
+        return fg
+
+    def graph(self, scale: float = 1.0, bias: float = 0.0, drift: float = 0.0, inflate: float = 0.0):
+        """:meth:`motion` and the ranges calibrated, ``(r − β)/k`` with noise ``σ/k`` (the same whitened
+        residual as ``r − (kρ + β)`` with noise ``σ``); ``inflate``: a floor on ``σ`` [m] (the warm start)."""
+        import gtsam
+
+        fg = self.motion(drift)
         for pose, beacon, r, offset, gain, std, robust in self.ranges:
             k = gain * scale
             noise = gtsam.noiseModel.Isotropic.Sigma(1, max(std, inflate) / k)
             if robust is not None:
                 noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(float(robust)), noise)
             fg.add(gtsam.RangeFactor2D(pose, beacon, (r - offset - bias) / k, noise))
+        return fg
+
+    def solve(self, scale: float = 1.0, bias: float = 0.0, drift: float = 0.0, inflate: float = 0.0) -> dict:
+        """Minimise over poses (and beacons) for this calibration (:meth:`graph`); warm-started."""
+        import gtsam
+
+        fg = self.graph(scale, bias, drift, inflate)
         e0 = fg.error(self.initial_values)
         opt = gtsam.LevenbergMarquardtOptimizer(fg, self.values, self.params)
         self.values = opt.optimize()
         return {"values": self.values, "error": fg.error(self.values), "error_initial": e0,
                 "iterations": opt.iterations()}
 
-    def result(self, solution: dict, bias: float | None, scale: float | None, seconds: float) -> BatchResult:
+    def result(self, solution: dict, calibration: dict, seconds: float) -> BatchResult:
         v = solution["values"]
         pos = np.array([[v.atPose2(self.X(k)).x(), v.atPose2(self.X(k)).y()] for k in range(self.frames)])
         beacons = {n: np.asarray(v.atPoint2(key)) for n, key in self.keys.items() if n.startswith("beacon_")}
-        return BatchResult(pos, beacons, bias, scale, solution["iterations"], float(solution["error_initial"]),
-                           float(solution["error"]), seconds)
+        return BatchResult(pos, beacons, calibration.get("bias"), calibration.get("scale"), calibration.get("drift"),
+                           solution["iterations"], float(solution["error_initial"]), float(solution["error"]), seconds)

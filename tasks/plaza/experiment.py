@@ -24,22 +24,24 @@ class RunConfig:
 
     seconds: float = option(0.0, "use only the first this many seconds of the dataset (0: all)")
     batch: bool = option(True, "also run GTSAM batch smoothing of the same models, the offline bound "
-                             "(native GTSAM factors; about a minute on the whole of Plaza1 with the scale profiled)")
+                             "(native GTSAM factors; about 3 minutes on the whole of Plaza1 with the scale and the heading "
+                             "drift profiled)")
     log: bool = option(True, "write the MCAP log of beliefs")
     interpolate: bool = option(True, "fuse each range at the pose of its own time (the odometry reading around it "
                                      "split there; PlazaDriver)")
 
 
 def frame_dead_reckoning(driver: PlazaDriver, model) -> np.ndarray:
-    """``(F, 3)`` the process model integrated over the frames (range frames do not move)."""
-    x = torch.as_tensor(driver.dataset.start_pose, dtype=torch.float64).reshape(1, 3)
+    """``(F, 3)`` the process model integrated over the frames from the start pose (a heading drift state at 0)."""
+    extra = [0.0] * (getattr(model, "dim", 3) - 3)  # a heading drift state: none
+    x = torch.as_tensor([*driver.dataset.start_pose, *extra], dtype=torch.float64).reshape(1, -1)
     out = [x[0].clone()]
     with torch.no_grad():
         for frame in list(driver.frames())[1:]:
             if ACTION in frame.actions:
                 x = model.predict(x, torch.as_tensor(frame.actions[ACTION], dtype=torch.float64).reshape(1, 2))
             out.append(x[0].clone())
-    return torch.stack(out).numpy()
+    return torch.stack(out).numpy()[:, :3]
 
 
 def _rmse(est: np.ndarray, truth: np.ndarray) -> float:
@@ -104,6 +106,8 @@ def run_plaza(dataset="Plaza1", graph="localisation", *, bias=False, scale=True,
         summary["bias_estimate"] = float(final["bias"].mean[0])
     if "scale" in final:
         summary["scale_estimate"] = float(final["scale"].mean[0])
+    if final["robot"].mean.numel() > 3:
+        summary["heading_drift_estimate"] = float(final["robot"].mean[3])
     beacon_est = {n[len("beacon_"):]: b.mean.numpy() for n, b in final.items() if n.startswith("beacon_")}
     if beacon_est:
         summary["beacon_error"] = {k: float(np.linalg.norm(v - ds.beacons[int(k)])) for k, v in beacon_est.items()}
@@ -115,7 +119,7 @@ def run_plaza(dataset="Plaza1", graph="localisation", *, bias=False, scale=True,
         summary["rmse"]["batch"] = _rmse(batch.positions, truth)
         summary["batch"] = {"iterations": batch.iterations, "error_initial": batch.error_initial,
                             "error_final": batch.error_final, "time_s": batch.seconds, "bias": batch.bias,
-                            "scale": batch.scale,
+                            "scale": batch.scale, "heading_drift": batch.drift,
                             "beacon_error": {n: float(np.linalg.norm(v - ds.beacons[int(n[7:])]))
                                              for n, v in batch.beacons.items()}}
         summary["rmse_ratio_recursive_over_batch"] = summary["rmse"]["recursive"] / summary["rmse"]["batch"]

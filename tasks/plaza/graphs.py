@@ -8,6 +8,10 @@
 * ``scale=True`` (the default): a static scalar estimator ``scale`` that every range factor reads
   and updates, ``r = k ‖b − p‖ + v``.
 * ``bias=True``: a static scalar estimator ``bias``, an additive range offset ``r = ρ + β + v``.
+* ``PlazaConfig.heading_drift`` (on by default): the robot's state is ``(x, y, θ, c)``, with ``c``
+  a steady heading drift of the odometry [rad/m] (:class:`~wtfg.factors.PlanarOdometry`
+  ``heading_drift``). Plaza2's odometry heading falls behind by a steady 1.4 mrad per metre
+  against the ground-truth track; the estimators find 1.55 mrad/m (recursive and batch alike).
 
 **The range model, measured.** Against the ground truth the radios' ranges are ``1.070 ρ`` on
 Plaza1 and ``1.069–1.071 ρ`` on Plaza2, for every beacon (a least-squares fit of ``r = a + kρ``
@@ -60,6 +64,9 @@ class PlazaConfig:
     drift: float = option(0.03, "odometry: heading error per metre driven [rad/m] (tuned on Plaza1)")
     start_std: float = option(0.05, "prior std of the start position [m] (ground truth)")
     start_heading_std: float = option(0.02, "prior std of the start heading [rad]")
+    heading_drift: bool = option(True, "estimate a steady heading drift of the odometry [rad/m] in the robot's "
+                                       "state (PlanarOdometry heading_drift)")
+    heading_drift_std: float = option(0.005, "prior std of the heading drift [rad/m]")
     bias_prior: float = option(0.0, "prior mean of the range bias [m]")
     bias_std: float = option(3.0, "prior std of the range bias [m]")
     scale_prior: float = option(1.0, "prior mean of the range scale (measured range / distance)")
@@ -71,20 +78,21 @@ class PlazaConfig:
 
 def odometry_model(config: PlazaConfig) -> PlanarOdometry:
     return PlanarOdometry(ACTION, distance_scale=config.distance_scale, turn_scale=config.turn_scale,
-                          drift=config.drift)
+                          drift=config.drift, heading_drift=config.heading_drift)
 
 
 def dead_reckoning(dataset: PlazaDataset, model: PlanarOdometry | None = None) -> np.ndarray:
     """``(N + 1, 3)`` poses integrated from the odometry with the process model, from the start pose."""
     model = model or PlanarOdometry(ACTION)
-    x = torch.as_tensor(dataset.start_pose, dtype=torch.float64).reshape(1, 3)
+    extra = [0.0] * (model.dim - 3)  # a heading drift state: none
+    x = torch.as_tensor([*dataset.start_pose, *extra], dtype=torch.float64).reshape(1, -1)
     u = torch.as_tensor(dataset.odometry[:, 1:3], dtype=torch.float64)
     out = [x[0]]
     with torch.no_grad():
         for k in range(len(u)):
             x = model.predict(x, u[k : k + 1])
             out.append(x[0])
-    return torch.stack(out).numpy()
+    return torch.stack(out).numpy()[:, :3]
 
 
 def _trilaterate(points: np.ndarray, ranges: np.ndarray, guess: np.ndarray) -> tuple[np.ndarray, float]:
@@ -147,8 +155,11 @@ def build_graph(dataset: PlazaDataset, kind: str = "localisation", *, bias: bool
     start = dataset.start_pose
     g = Graph().add(
         Action(ACTION, 2),
-        RecursiveEstimator("robot", 3, prior=(start, [config.start_std**2] * 2 + [config.start_heading_std**2]),
-                           process=model, process_noise=1e-8, lag=config.lag),
+        RecursiveEstimator("robot", model.dim,
+                           prior=(list(start) + [0.0] * (model.dim - 3),
+                                  [config.start_std**2] * 2 + [config.start_heading_std**2]
+                                  + [config.heading_drift_std**2] * (model.dim - 3)),
+                           process=model, process_noise=[1e-8] * 3 + [1e-14] * (model.dim - 3), lag=config.lag),
     )
     if bias:
         g.add(RecursiveEstimator("bias", 1, prior=([config.bias_prior], [config.bias_std**2]),

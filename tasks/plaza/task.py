@@ -63,6 +63,10 @@ def _report(s, args) -> list[str]:
                      f"{'inside' if n['mean_inside'] else 'outside'}")
     if "scale_estimate" in s:
         lines.append(f"  range scale estimate: {s['scale_estimate']:.4f}")
+    if "heading_drift_estimate" in s:
+        batch = s.get("batch", {}).get("heading_drift")
+        lines.append(f"  heading drift estimate: {1e3 * s['heading_drift_estimate']:.2f} mrad/m"
+                     + ("" if batch is None else f" (batch {1e3 * batch:.2f})"))
     if "bias_estimate" in s:
         lines.append(f"  range bias estimate: {s['bias_estimate']:.3f} m")
     if "beacon_error" in s:
