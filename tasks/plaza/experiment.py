@@ -24,8 +24,8 @@ class RunConfig:
 
     seconds: float = option(0.0, "use only the first this many seconds of the dataset (0: all)")
     batch: bool = option(True, "also run GTSAM batch smoothing of the same models, the offline bound "
-                             "(native GTSAM factors; about 3 minutes on the whole of Plaza1 with the scale and the heading "
-                             "drift profiled)")
+                             "(native GTSAM factors; about 3 minutes on the whole of Plaza1 with the scale and "
+                             "the heading drift profiled)")
     log: bool = option(True, "write the MCAP log of beliefs")
     interpolate: bool = option(True, "fuse each range at the pose of its own time (the odometry reading around it "
                                      "split there; PlazaDriver)")
