@@ -50,22 +50,52 @@ class GaussMarkov(ProcessModel):
 class BiasedMeasurement(Interconnection):
     """``h(x, b, z) = x + b - z``: the sensor ``measurement`` reads the estimator ``state`` with the error ``bias``.
 
+    ``frame="bearing"`` (2-D only): the bias lives in the frame of the state's own bearing,
+    ``h = x + b_r u + b_t v − z`` with ``u = x / ‖x‖`` and ``v`` the left normal of ``u``: a sensor
+    whose repeating error has its own axes along and across the line of sight (a ray-cast fix is
+    accurate in range and coarse in bearing), so the bias estimator's covariance can be
+    ``diag(σ_r², σ_t²)`` while the robot's bearing turns. Jacobians: ``∂h/∂b = [u, v]``,
+    ``∂h/∂x = I + (b_r I + b_t J)(I − u uᵀ) / ρ`` (``J`` the quarter turn, ``ρ = sqrt(‖x‖² + ε²)``).
+
     Args:
         name: interconnection name.
         state, bias: estimator names (both of dimension ``dim``).
         measurement: sensor name.
         updates: default ``(state,)``: the bias is considered, not estimated from the readings.
+        frame: ``"world"`` (the bias adds in the state's own axes) or ``"bearing"`` (above).
+        eps: the smoothing ``ε`` of the bearing's norm.
         gate, noise, robust: as :class:`wtfg.interconnection.Interconnection`.
     """
 
-    def __init__(self, name: str, state: str, bias: str, measurement: str, dim: int, *, updates=None, **kw):
+    def __init__(self, name: str, state: str, bias: str, measurement: str, dim: int, *, updates=None,
+                 frame: str = "world", eps: float = 1e-9, **kw):
+        if frame not in ("world", "bearing"):
+            raise ValueError(f"'{name}': frame must be 'world' or 'bearing', got {frame!r}")
+        if frame == "bearing" and dim != 2:
+            raise ValueError(f"'{name}': a bias in the bearing frame needs a 2-D state, got dimension {dim}")
         super().__init__(name, (state, bias, measurement), dim, updates=(state,) if updates is None else updates,
                          **kw)
+        self.frame, self.eps = frame, float(eps)
+
+    def _axes(self, x):
+        rho = torch.sqrt((x * x).sum(dim=1, keepdim=True) + self.eps**2)
+        u = x / rho
+        v = torch.stack((-u[:, 1], u[:, 0]), dim=1)
+        return rho, u, v
 
     def residual(self, x, b, z):
-        return x + b - z
+        if self.frame == "world":
+            return x + b - z
+        _, u, v = self._axes(x)
+        return x + b[:, :1] * u + b[:, 1:] * v - z
 
     def jacobians(self, x, b, z):
         B, m = x.shape
         eye = torch.eye(m, dtype=x.dtype).expand(B, m, m)
-        return eye, eye, -eye
+        if self.frame == "world":
+            return eye, eye, -eye
+        rho, u, v = self._axes(x)
+        quarter = torch.tensor([[0.0, -1.0], [1.0, 0.0]], dtype=x.dtype)
+        du = (eye - u.unsqueeze(2) * u.unsqueeze(1)) / rho.unsqueeze(2)  # ∂u/∂x
+        rot = b[:, :1, None] * eye + b[:, 1:, None] * quarter  # b_r I + b_t J
+        return eye + rot @ du, torch.stack((u, v), dim=2), -eye

@@ -214,3 +214,29 @@ def test_the_process_noise_options_reach_their_estimators():
     assert g[names.drone].process_noise == pytest.approx(0.003**2)
     assert g[names.ground].process_noise == pytest.approx(0.004**2)
     assert all(g[r].process_noise == pytest.approx(0.02**2) for r in names.relatives)
+
+
+def test_lidar_bias_in_the_bearing_frame_has_its_own_stds_along_and_across_the_line_of_sight():
+    from wtfg.factors import BiasedMeasurement
+    from wtfg.tasks.search.graph import GraphConfig
+
+    from wtfg.components import Sensor
+
+    env = SearchConfig(targets=2)
+    graph, names = build_search_graph(env, GraphConfig(lidar_std=0.005, lidar_bias_std=0.02,
+                                                       lidar_bias_radial_std=0.006))
+    t = names.targets[0]
+    bias = graph.of_kind(RecursiveEstimator)[f"lidar_{t}_bias"]
+    mean, cov = bias.prior.numpy()
+    np.testing.assert_array_equal(mean, [0.0, 0.0])
+    np.testing.assert_allclose(cov, np.diag([0.006**2, 0.02**2]), rtol=1e-12)
+    fix = [ic for ic in graph.of_kind(BiasedMeasurement).values() if f"lidar_{t}" in ic.inputs][0]
+    assert fix.frame == "bearing"
+    assert graph.of_kind(Sensor)[f"lidar_{t}"].cov.numpy()[0, 0] == pytest.approx(0.005**2)
+    # a bias straight across the line of sight moves the reading sideways, not along it
+    x = torch.tensor([[0.2, 0.0]], dtype=torch.float64)
+    b = torch.tensor([[0.0, 0.01]], dtype=torch.float64)
+    z = torch.zeros(1, 2, dtype=torch.float64)
+    assert torch.allclose(fix.residual(x, b, z), torch.tensor([[0.2, 0.01]], dtype=torch.float64))
+    isotropic, _ = build_search_graph(env, GraphConfig(lidar_std=0.005, lidar_bias_std=0.02))
+    assert [ic for ic in isotropic.of_kind(BiasedMeasurement).values()][0].frame == "world"

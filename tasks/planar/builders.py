@@ -155,7 +155,8 @@ def add_abs2rel_framing(graph: Graph, entities: Sequence[str], *, robot: str, ac
 
 
 def add_lidar_fixes(graph: Graph, relatives: dict[str, str], *, std: float, prefix: str, bias_std: float = 0.0,
-                    bias_steps: float = 100.0, cross_covariances: bool = False) -> dict[str, str]:
+                    bias_steps: float = 100.0, bias_radial_std: float = 0.0,
+                    cross_covariances: bool = False) -> dict[str, str]:
     """A sensor ``{prefix}_{e}`` per entity (its robot-frame position from a LiDAR hit) read into
     the relative estimate. Returns ``{entity: sensor}``.
 
@@ -163,6 +164,8 @@ def add_lidar_fixes(graph: Graph, relatives: dict[str, str], *, std: float, pref
     of a ray-cast), a :class:`wtfg.factors.GaussMarkov` bias estimator ``{prefix}_{e}_bias`` of that
     std and time constant ``bias_steps``, read through :class:`wtfg.factors.BiasedMeasurement` and
     considered, not estimated; ``std`` is then the white part of the fix's error.
+    ``bias_radial_std > 0``: that bias lives in the bearing frame (``BiasedMeasurement(frame="bearing")``),
+    with std ``bias_radial_std`` along the line of sight and ``bias_std`` across it.
     """
     sensors = {}
     for e, r in relatives.items():
@@ -171,10 +174,12 @@ def add_lidar_fixes(graph: Graph, relatives: dict[str, str], *, std: float, pref
         if bias_std > 0:
             process = GaussMarkov(bias_steps)
             bias = f"{sensors[e]}_bias"
-            graph.add(RecursiveEstimator(bias, 2, ([0.0, 0.0], [bias_std**2] * 2), process,
-                                         process_noise=process.stationary_noise(bias_std),
+            stds = [bias_radial_std, bias_std] if bias_radial_std > 0 else [bias_std] * 2
+            graph.add(RecursiveEstimator(bias, 2, ([0.0, 0.0], [v**2 for v in stds]), process,
+                                         process_noise=[process.stationary_noise(v) for v in stds],
                                          cross_covariances=cross_covariances),
-                      BiasedMeasurement(f"{sensors[e]}_fix", r, bias, sensors[e], 2))
+                      BiasedMeasurement(f"{sensors[e]}_fix", r, bias, sensors[e], 2,
+                                        frame="bearing" if bias_radial_std > 0 else "world"))
         else:
             graph.add(DirectMeasurement(f"{sensors[e]}_fix", r, sensors[e], 2))
     return sensors
