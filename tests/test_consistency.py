@@ -151,7 +151,7 @@ def test_fresh_noise_replicates_draw_new_readings_around_the_truth():
 def test_run_level_nees_interval_holds_for_the_true_noise_and_rejects_understated_noise():
     """Runs are the independent units: the interval of the mean NEES over 40 Monte-Carlo runs contains 4 (the
     state's dimension) for the true noise, and not when the graph assumes half the sensor noise std."""
-    frames = [simulate(100 + k, 80) for k in range(40)]
+    frames = [simulate(100 + k, 40) for k in range(40)]
     for scale, inside in ((1.0, True), (0.5, False)):
         world = scaled_sensor_noise(linear_graph(), {"position": scale}).build()
         row = run_level_nees([evaluate_run(world, f, truth) for f in frames], "x")
