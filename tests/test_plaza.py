@@ -85,7 +85,10 @@ def test_mcap_conversion_replays_identically(plaza1, tmp_path):
 def test_slam_initialisation_finds_the_beacons_within_a_few_metres(plaza1):
     est = initial_beacons(plaza1, 50.0)
     errors = {b: np.linalg.norm(est[b] - plaza1.beacons[b]) for b in plaza1.beacons}
-    assert max(errors.values()) < 6.0, errors  # measured 1.2–4.6 m (the range bias is ignored)
+    assert max(errors.values()) < 6.0, errors  # measured 1.2–4.6 m (the ranges read 7 % long)
+    calibrated = initial_beacons(plaza1, 50.0, gain=1.07)
+    better = {b: np.linalg.norm(calibrated[b] - plaza1.beacons[b]) for b in plaza1.beacons}
+    assert sum(better.values()) < sum(errors.values()), (errors, better)
 
 
 def test_localisation_recovers_from_a_wrong_start_heading_and_stays_near_batch(plaza1):
@@ -122,7 +125,9 @@ def test_range_outliers_do_not_break_the_estimate_with_the_huber_model_or_the_ga
 def test_slam_and_bias_run_and_write_their_outputs(plaza1, tmp_path):
     s = run_plaza(plaza1.prefix(200), "slam", bias=True, out=tmp_path, run=RunConfig(batch=False))
     assert set(s["beacon_error"]) == {str(b) for b in plaza1.beacons}
-    assert all(np.isfinite(v) and v < 10 for v in s["beacon_error"].values())
+    assert "scale_estimate" not in s and s["config"]["range_gain"] == 1.07  # SLAM: the known calibration
+    # measured 0.36–1.15 m with the known scale; 1.6–4.6 m with the additive offset alone
+    assert all(np.isfinite(v) and v < 2.0 for v in s["beacon_error"].values()), s["beacon_error"]
     for k in ("summary", "plot", "log"):
         assert (tmp_path / s["outputs"][k].split("/")[-1]).is_file()
     from wtfg.runlog import RunLogReader
@@ -174,10 +179,10 @@ def _joint_reference(graph, driver, initial):
         fg.add(gtsam.PriorFactorVector(key, mean, gtsam.noiseModel.Gaussian.Covariance(cov)))
         values.insert(key, mean)
 
-    def error(r, this, v, H):  # e = k‖b − p‖ + β − r on (Pose2, Point2[, scale][, bias])
+    def error(r, gain, this, v, H):  # e = k‖b − p‖ + β − r on (Pose2, Point2[, scale][, bias])
         pose, b = v.atPose2(this.keys()[0]), v.atPoint2(this.keys()[1])
         cal = dict(zip(keys, (v.atVector(k)[0] for k in this.keys()[2:])))
-        k, beta = cal.get("scale", 1.0), cal.get("bias", 0.0)
+        k, beta = cal.get("scale", gain), cal.get("bias", 0.0)
         d = np.asarray(b) - np.array([pose.x(), pose.y()])
         rho = np.linalg.norm(d)
         if H is not None:
@@ -189,12 +194,12 @@ def _joint_reference(graph, driver, initial):
                 H[2 + i] = np.array([[rho if n == "scale" else 1.0]])
         return np.array([k * rho + beta - r])
 
-    for pose, beacon, r, _, _, std, robust in problem.ranges:
+    for pose, beacon, r, _, gain, std, robust in problem.ranges:
         noise = gtsam.noiseModel.Isotropic.Sigma(1, std)
         if robust is not None:
             noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(float(robust)), noise)
         fg.add(gtsam.CustomFactor(noise, [pose, beacon, *keys.values()],
-                                  lambda this, v, H, r=r: error(r, this, v, H)))
+                                  lambda this, v, H, r=r, gain=gain: error(r, gain, this, v, H)))
     assert len(graph.of_kind(Interconnection)) == len(graph.of_kind(Sensor))
     result = gtsam.LevenbergMarquardtOptimizer(fg, values).optimize()
     positions = np.array([[result.atPose2(problem.X(k)).x(), result.atPose2(problem.X(k)).y()]
@@ -270,7 +275,8 @@ def test_full_plaza2_localisation_is_consistent_and_beats_the_additive_bias_mode
     batch 0.252 m, ratio 1.61: ≤ 1.5× the batch does not hold here)."""
     s = run_plaza("Plaza2", "localisation", run=RunConfig(batch=True, log=False))
     old = run_plaza("Plaza2", "localisation", scale=False, bias=True,
-                    config=PlazaConfig(range_std=3.0, distance_scale=0.05, drift=0.01, heading_drift=False),
+                    config=PlazaConfig(range_std=3.0, distance_scale=0.05, drift=0.01, heading_drift=False,
+                                       range_gain=1.0),
                     run=RunConfig(batch=False, log=False, interpolate=False))
     assert s["rmse"]["recursive"] < 0.5 * old["rmse"]["recursive"], (s["rmse"], old["rmse"])
     assert s["rmse"]["recursive"] < 1.8 * s["rmse"]["batch"], s["rmse"]

@@ -48,7 +48,7 @@ def _rmse(est: np.ndarray, truth: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.sum((est - truth) ** 2, axis=1))))
 
 
-def run_plaza(dataset="Plaza1", graph="localisation", *, bias=False, scale=True, out=None,
+def run_plaza(dataset="Plaza1", graph="localisation", *, bias=False, scale=None, out=None,
               config: PlazaConfig | None = None, run: RunConfig | None = None, progress=False) -> dict:
     """Run one experiment (``dataset``: a name, a path or a :class:`PlazaDataset`).
 
@@ -60,6 +60,8 @@ def run_plaza(dataset="Plaza1", graph="localisation", *, bias=False, scale=True,
     if run.seconds > 0:
         ds = ds.prefix(run.seconds)
     driver = PlazaDriver(ds, interpolate=run.interpolate)
+    if scale is None:
+        scale = graph == "localisation"
     spec = build_graph(ds, graph, bias=bias, scale=scale, config=config)
     world = spec.build()
     out = None if out is None else Path(out)
@@ -135,7 +137,7 @@ def run_plaza(dataset="Plaza1", graph="localisation", *, bias=False, scale=True,
 
 
 def sweep_plaza(dataset="Plaza1", *, dropouts=(0.0, 0.5, 0.8, 0.95), range_stds=(None,), seconds: float = 0.0,
-                bias: bool = False, scale: bool = True, seed: int = 0, progress: bool = False) -> list[dict]:
+                bias: bool = False, scale: bool | None = None, seed: int = 0, progress: bool = False) -> list[dict]:
     """Localisation under range dropout and assumed range noise: one row per setting.
 
     Each row holds the dropout fraction, the range std the graph assumes (``None``: the default),

@@ -5,8 +5,11 @@
   beacon with the surveyed position as a constant of the factor (no beacon estimators).
 * ``slam``: a static 2-D estimator ``beacon_<id>`` per beacon, initialised from the first ranges
   and dead reckoning (:func:`initial_beacons`); each range updates both robot and beacon.
-* ``scale=True`` (the default): a static scalar estimator ``scale`` that every range factor reads
-  and updates, ``r = k ‖b − p‖ + v``.
+* ``scale=True`` (the default of ``localisation``): a static scalar estimator ``scale`` that every
+  range factor reads and updates, ``r = k ‖b − p‖ + v``. Otherwise the scale is the known
+  ``PlazaConfig.range_gain``, 1.07 as measured: the default of ``slam``, where an estimated scale
+  trades against the estimated beacons (on Plaza1 it settles at 0.995 and the RMSE is 2.47 m,
+  against 0.56 m with the known scale).
 * ``bias=True``: a static scalar estimator ``bias``, an additive range offset ``r = ρ + β + v``.
 * ``PlazaConfig.heading_drift`` (on by default): the robot's state is ``(x, y, θ, c)``, with ``c``
   a steady heading drift of the odometry [rad/m] (:class:`~wtfg.factors.PlanarOdometry`
@@ -71,6 +74,8 @@ class PlazaConfig:
     bias_std: float = option(3.0, "prior std of the range bias [m]")
     scale_prior: float = option(1.0, "prior mean of the range scale (measured range / distance)")
     scale_std: float = option(0.1, "prior std of the range scale")
+    range_gain: float = option(1.07, "the known range scale where it is not estimated (--no-scale, and SLAM's "
+                                     "default): the Plaza radios' calibration, measured on both datasets")
     beacon_std: float = option(5.0, "SLAM: prior std of a beacon initialised from the ranges [m]")
     init_distance: float = option(50.0, "SLAM: metres driven whose ranges and dead reckoning initialise the beacons")
     lag: int = option(5, "fixed-lag smoother lag [steps]")
@@ -111,12 +116,14 @@ def _trilaterate(points: np.ndarray, ranges: np.ndarray, guess: np.ndarray) -> t
     return b, float(np.sqrt(np.mean((ranges - rho) ** 2)))
 
 
-def initial_beacons(dataset: PlazaDataset, distance: float = 100.0, model: PlanarOdometry | None = None) -> dict:
+def initial_beacons(dataset: PlazaDataset, distance: float = 100.0, model: PlanarOdometry | None = None,
+                    gain: float = 1.0) -> dict:
     """Beacon id → ``(2,)`` position from the ranges and dead reckoning of the first ``distance`` metres driven.
 
-    Least squares over the ranges to each beacon (bias ignored: it lands in the beacon prior's
-    spread), started from guesses on a circle of the median range around the path; of the
-    solutions (the path's mirror images among them) the one with the smallest residual wins.
+    Least squares over the ranges to each beacon, divided by the range scale ``gain`` (a bias is
+    ignored: it lands in the beacon prior's spread), started from guesses on a circle of the median
+    range around the path; of the solutions (the path's mirror images among them) the one with the
+    smallest residual wins.
     """
     path = dead_reckoning(dataset, model)
     times = np.concatenate(([dataset.start_time], dataset.odometry[:, 0]))
@@ -131,17 +138,18 @@ def initial_beacons(dataset: PlazaDataset, distance: float = 100.0, model: Plana
         if len(window) < 3:
             raise ValueError(f"{dataset.name}: only {len(window)} ranges to beacon {b}: cannot initialise it")
         pts = np.column_stack((np.interp(window[:, 0], times, path[:, 0]), np.interp(window[:, 0], times, path[:, 1])))
-        centre, r = pts.mean(axis=0), float(np.median(window[:, 3]))
+        ranges = window[:, 3] / gain
+        centre, r = pts.mean(axis=0), float(np.median(ranges))
         best = None
         for a in np.linspace(0, 2 * np.pi, 12, endpoint=False):
-            pos, rms = _trilaterate(pts, window[:, 3], centre + r * np.array([np.cos(a), np.sin(a)]))
+            pos, rms = _trilaterate(pts, ranges, centre + r * np.array([np.cos(a), np.sin(a)]))
             if best is None or rms < best[1] - 1e-6:
                 best = (pos, rms)
         out[b] = best[0]
     return out
 
 
-def build_graph(dataset: PlazaDataset, kind: str = "localisation", *, bias: bool = False, scale: bool = True,
+def build_graph(dataset: PlazaDataset, kind: str = "localisation", *, bias: bool = False, scale: bool | None = None,
                 config: PlazaConfig | None = None, beacons: dict | None = None) -> Graph:
     """The graph ``kind`` (``"localisation"`` or ``"slam"``), with a bias estimator if ``bias``.
 
@@ -151,6 +159,8 @@ def build_graph(dataset: PlazaDataset, kind: str = "localisation", *, bias: bool
     config = config or PlazaConfig()
     if kind not in GRAPHS:
         raise ValueError(f"unknown graph '{kind}': choose one of {GRAPHS}")
+    if scale is None:  # estimated where the beacons are known, the calibration where they are estimated
+        scale = kind == "localisation"
     model = odometry_model(config)
     start = dataset.start_pose
     g = Graph().add(
@@ -168,7 +178,8 @@ def build_graph(dataset: PlazaDataset, kind: str = "localisation", *, bias: bool
         g.add(RecursiveEstimator("scale", 1, prior=([config.scale_prior], [config.scale_std**2]),
                                  process_noise=1e-10, lag=config.lag))
     if kind == "slam":
-        beacons = initial_beacons(dataset, config.init_distance, model) if beacons is None else beacons
+        gain = config.scale_prior if scale else config.range_gain
+        beacons = initial_beacons(dataset, config.init_distance, model, gain) if beacons is None else beacons
     for b, pos in dataset.beacons.items():
         sensor = range_sensor(b)
         g.add(Sensor(sensor, 1, noise=config.range_std**2))
@@ -178,6 +189,7 @@ def build_graph(dataset: PlazaDataset, kind: str = "localisation", *, bias: bool
                                      process_noise=1e-10, lag=config.lag))
             where = {"beacon": f"beacon_{b}"}
         g.add(BeaconRange(f"ranging_{b}", "robot", sensor, bias="bias" if bias else None,
-                          scale="scale" if scale else None, robust=config.huber,
+                          scale="scale" if scale else None, gain=1.0 if scale else config.range_gain,
+                          robust=config.huber,
                           gate=config.gate or None, **where))
     return g

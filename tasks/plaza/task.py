@@ -23,9 +23,9 @@ def _add_arguments(p) -> None:
     p.add_argument("--graph", choices=GRAPHS, default="localisation",
                    help="localisation (known beacons) or slam (beacons estimated) (default: %(default)s)")
     p.add_argument("--bias", action="store_true", help="estimate an additive range bias with its own estimator")
-    p.add_argument("--scale", action=argparse.BooleanOptionalAction, default=True,
+    p.add_argument("--scale", action=argparse.BooleanOptionalAction, default=None,
                    help="estimate the range scale (measured range / distance) with its own estimator; the Plaza "
-                        "radios read 7 %% long (default: on)")
+                        "radios read 7 %% long (default: on for localisation; for slam the known --range-gain)")
     add_config_arguments(p, PlazaConfig)
     add_config_arguments(p, RunConfig)
 
