@@ -65,6 +65,10 @@ class PlanarOdometry(ProcessModel):
         """The state's dimension: 3, or 4 with the heading drift."""
         return 4 if self.heading_drift else 3
 
+    def state(self, pose, drift: float = 0.0) -> list[float]:
+        """The model's state for a pose ``(x, y, θ)``: the pose, and the heading drift where the state has one."""
+        return [float(v) for v in pose] + ([float(drift)] if self.heading_drift else [])
+
     def _split(self, x, u):
         if x.ndim != 2 or x.shape[1] != self.dim:
             what = "(x, y, θ, c)" if self.heading_drift else "(x, y, θ)"

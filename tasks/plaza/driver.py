@@ -58,28 +58,27 @@ class PlazaDriver:
         self._index = -1
         self._share = self._motion_shares() if self.interpolate else None
 
-    def _motion_shares(self) -> np.ndarray:
-        """``(events,)`` the fraction of an odometry reading each event's frame carries: for a range, of the
-        reading whose period holds its time (0 past the last reading); for a reading, what its ranges left."""
+    def _motion_shares(self) -> list[tuple[int, float]]:
+        """Per event, ``(reading, fraction)``: the odometry reading whose motion the event's frame carries a part
+        of, and that part. A range gets its share of the reading whose period holds its time (none past the
+        last reading); a reading, what its ranges left."""
         odo, ds = self.dataset.odometry, self.dataset
         ends = odo[:, 0]
         starts = np.concatenate(([ds.start_time], ends[:-1]))
-        share = np.zeros(len(self._events))
+        shares = []
         done = np.zeros(len(odo))  # the part of each reading's period already given to ranges
-        for e, ((kind, j), t) in enumerate(zip(self._events, self._times)):
+        for (kind, j), t in zip(self._events, self._times):
             if kind == 0:
-                share[e] = 1.0 - done[j]
+                shares.append((int(j), 1.0 - done[j]))
                 continue
             k = int(np.searchsorted(ends, t, side="right"))  # starts[k] <= t < ends[k]
+            share = 0.0
             if k < len(odo) and ends[k] > starts[k]:
                 reached = min(max((t - starts[k]) / (ends[k] - starts[k]), 0.0), 1.0)
-                share[e] = max(reached - done[k], 0.0)
-                done[k] += share[e]
-        return share
-
-    def _range_reading(self, t: float) -> int:
-        """Index of the odometry reading whose period holds the time ``t`` (``len(odometry)``: none)."""
-        return int(np.searchsorted(self.dataset.odometry[:, 0], t, side="right"))
+                share = max(reached - done[k], 0.0)
+                done[k] += share
+            shares.append((k, share))
+        return shares
 
     def __len__(self) -> int:
         """Number of frames (the start frame plus one per event)."""
@@ -98,14 +97,11 @@ class PlazaDriver:
         kind, j = self._events[i - 1]
         t = float(self._times[i - 1])
         truth = {"robot": self._truth[i - 1]}
-        share = None if self._share is None else self._share[i - 1]
+        reading, share = (j, 1.0) if self._share is None else self._share[i - 1]
         if kind == 0:
-            motion = ds.odometry[j, 1:3] * (1.0 if share is None else share)
-            return Frame(step=i, time=t - self.t0, actions={ACTION: motion}, ground_truth=truth)
+            return Frame(step=i, time=t - self.t0, actions={ACTION: ds.odometry[j, 1:3] * share}, ground_truth=truth)
         row = ds.ranges[j]
-        actions = {}
-        if share:
-            actions = {ACTION: ds.odometry[self._range_reading(t), 1:3] * share}
+        actions = {ACTION: ds.odometry[reading, 1:3] * share} if self._share is not None and share else {}
         return Frame(step=i, time=t - self.t0, measurements={range_sensor(row[2]): row[3:4].copy()},
                      actions=actions, ground_truth=truth)
 

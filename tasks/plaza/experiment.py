@@ -14,6 +14,7 @@ from wtfg.tasks.plaza.data import PlazaDataset, load_plaza
 from wtfg.tasks.plaza.driver import ACTION, PlazaDriver
 from wtfg.tasks.plaza.graphs import PlazaConfig, build_graph, odometry_model
 
+from wtfg.components import RecursiveEstimator
 from wtfg.config import option
 from wtfg.consistency import nees_stats
 
@@ -33,8 +34,7 @@ class RunConfig:
 
 def frame_dead_reckoning(driver: PlazaDriver, model) -> np.ndarray:
     """``(F, 3)`` the process model integrated over the frames from the start pose (a heading drift state at 0)."""
-    extra = [0.0] * (getattr(model, "dim", 3) - 3)  # a heading drift state: none
-    x = torch.as_tensor([*driver.dataset.start_pose, *extra], dtype=torch.float64).reshape(1, -1)
+    x = torch.as_tensor(model.state(driver.dataset.start_pose), dtype=torch.float64).reshape(1, -1)
     out = [x[0].clone()]
     with torch.no_grad():
         for frame in list(driver.frames())[1:]:
@@ -60,9 +60,8 @@ def run_plaza(dataset="Plaza1", graph="localisation", *, bias=False, scale=None,
     if run.seconds > 0:
         ds = ds.prefix(run.seconds)
     driver = PlazaDriver(ds, interpolate=run.interpolate)
-    if scale is None:
-        scale = graph == "localisation"
     spec = build_graph(ds, graph, bias=bias, scale=scale, config=config)
+    scale = "scale" in spec.of_kind(RecursiveEstimator)  # the graph's default where not given
     world = spec.build()
     out = None if out is None else Path(out)
     writer = None

@@ -89,8 +89,7 @@ def odometry_model(config: PlazaConfig) -> PlanarOdometry:
 def dead_reckoning(dataset: PlazaDataset, model: PlanarOdometry | None = None) -> np.ndarray:
     """``(N + 1, 3)`` poses integrated from the odometry with the process model, from the start pose."""
     model = model or PlanarOdometry(ACTION)
-    extra = [0.0] * (model.dim - 3)  # a heading drift state: none
-    x = torch.as_tensor([*dataset.start_pose, *extra], dtype=torch.float64).reshape(1, -1)
+    x = torch.as_tensor(model.state(dataset.start_pose), dtype=torch.float64).reshape(1, -1)
     u = torch.as_tensor(dataset.odometry[:, 1:3], dtype=torch.float64)
     out = [x[0]]
     with torch.no_grad():
@@ -166,7 +165,7 @@ def build_graph(dataset: PlazaDataset, kind: str = "localisation", *, bias: bool
     g = Graph().add(
         Action(ACTION, 2),
         RecursiveEstimator("robot", model.dim,
-                           prior=(list(start) + [0.0] * (model.dim - 3),
+                           prior=(model.state(start),
                                   [config.start_std**2] * 2 + [config.start_heading_std**2]
                                   + [config.heading_drift_std**2] * (model.dim - 3)),
                            process=model, process_noise=[1e-8] * 3 + [1e-14] * (model.dim - 3), lag=config.lag),
