@@ -94,6 +94,10 @@ class MaskedGridObservation(Interconnection):
     def residual(self, o, m, z):
         return self._block(m) * (o - self._block(z))
 
+    def input_support(self, k: int) -> slice | None:
+        """The block's cells of the two grid sensors (inputs 1 and 2); all of the occupancy."""
+        return slice(self.start, self.start + self.dim) if k in (1, 2) else None
+
     def jacobians(self, o, m, z):
         mb, zb = self._block(m), self._block(z)
         B, N = m.shape

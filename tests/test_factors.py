@@ -510,3 +510,31 @@ def test_linearize_agrees_with_residual_and_jacobians(case):
     torch.testing.assert_close(r, obj.residual(*values), atol=0, rtol=0)
     for J, J2 in zip(jac, obj.jacobians(*values)):
         torch.testing.assert_close(J, J2, atol=0, rtol=0)
+
+
+def test_input_support_folds_only_the_columns_a_factor_reads():
+    """A factor on a block of a large sensor (the search map's bands) declares the block (``input_support``): its
+    Jacobian is zero elsewhere, and the fold over the block equals the fold over the whole sensor, for a diagonal
+    and a full covariance, with an exact (zero-noise) input skipped."""
+    from wtfg.factors import MaskedGridObservation
+    from wtfg.interconnection import folded_noise
+
+    g = torch.Generator().manual_seed(3)
+    n, k, start = 12, 5, 4
+    ic = MaskedGridObservation("grid", "o", "seen", "values", k, start=start)
+    o = _uniform(g, 0, 1, B, k)
+    m = (torch.rand(B, n, generator=g) < 0.6).to(DT)
+    z = (torch.rand(B, n, generator=g) < 0.5).to(DT)
+    a = _normal(g, n, n)
+    full = a @ a.T + torch.eye(n, dtype=DT)
+    diag = torch.diag(_uniform(g, 0.01, 0.1, n))
+    auto = autograd_jacobians(ic.residual, (o, m, z), k)
+    outside = torch.ones(n, dtype=torch.bool)
+    outside[ic.input_support(1)] = False
+    for J in auto[1:]:
+        assert J[..., outside].abs().max() == 0 and J[..., ~outside].abs().max() > 0
+    for C in (diag, full):
+        covs = (None, torch.zeros(n, n, dtype=DT), C)
+        want = ic.noise_cov(o, m, z) + auto[1] @ covs[1] @ auto[1].mT + auto[2] @ C @ auto[2].mT
+        got = folded_noise(ic, 0, (o, m, z), covs, batched=True)
+        torch.testing.assert_close(got, 0.5 * (want + want.mT), atol=1e-14, rtol=0)

@@ -124,6 +124,15 @@ class Interconnection(abc.ABC):
         """``(m, m)`` or ``(B, m, m)`` covariance of the regularity (constant by default)."""
         return self._noise
 
+    def input_support(self, k: int) -> slice | None:
+        """The components of input ``k`` the residual depends on (``None``: all of them).
+
+        Outside them the Jacobian columns are zero, so the noise fold (:func:`folded_noise`) reads only
+        these: a factor on a block of a large sensor (the search map's bands of a 100-cell grid
+        reading) folds its block, not the whole sensor. The factor tests check the zero columns.
+        """
+        return None
+
     def gtsam_factor(self, key: int, slot: int, values: Sequence[torch.Tensor], noise):
         """A native GTSAM factor equal to this one on the state at ``slot``, or ``None``.
 
@@ -192,6 +201,12 @@ def folded_noise(
             continue
         Jk = J if batched else J[0]
         d = _diagonal(C)
+        if d is not None and d.numel() and _is_zero(d):  # an exact input (a mask): nothing to fold
+            continue
+        cols = ic.input_support(k)
+        if cols is not None:  # the Jacobian's other columns are zero
+            Jk = Jk[..., cols]
+            d, C = (d[cols], None) if d is not None else (None, C[..., cols, cols])
         total = total + ((Jk * d) @ Jk.mT if d is not None else Jk @ C @ Jk.mT)
     if batched and total.ndim == 2:  # no folded input: the constant noise, one per copy
         total = total.expand(values[slot].shape[0], *total.shape)
@@ -199,6 +214,18 @@ def folded_noise(
 
 
 _DIAGONALS: dict[int, tuple] = {}  # id(C) → (weak reference to C, its diagonal or None)
+_ZEROS: dict[int, tuple] = {}  # id(d) → (weak reference to d, whether it is all zero)
+
+
+def _is_zero(d: torch.Tensor) -> bool:
+    """Whether a cached diagonal (of :func:`_diagonal`) is all zero (an exact sensor's), decided once per tensor."""
+    hit = _ZEROS.get(id(d))
+    if hit is not None and hit[0]() is d:
+        return hit[1]
+    zero = not bool(d.any())
+    key = id(d)
+    _ZEROS[key] = (weakref.ref(d, lambda _, key=key: _ZEROS.pop(key, None)), zero)
+    return zero
 
 
 def _diagonal(C: torch.Tensor) -> torch.Tensor | None:

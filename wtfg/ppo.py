@@ -276,8 +276,9 @@ class PPO:
         and when, changes only the wall time: a free slot starts the next episode unless the episodes
         begun are expected to fill the budget (those in flight counted at their length so far or the
         mean length of the episodes finished in this call or the last, whichever is larger); with
-        none in flight and the budget short, it starts one. Episodes played past the prefix (the
-        ``surplus``, fewer than ``B``) are dropped and their seeds are the next call's first. Same
+        none in flight and the budget short, it starts one. Episodes begun past the prefix (the
+        ``surplus``, fewer than ``B``) are dropped, abandoned where they are once the prefix is complete
+        (:meth:`~wtfg.rollouts.VectorModulatorEnv.abandon`), and their seeds are the next call's first. Same
         episodes as :meth:`collect` would play on those seeds, except for the sampling stream.
         """
         cfg = self.config
@@ -316,9 +317,12 @@ class PPO:
                 for j, b in enumerate(ended):
                     e = episodes[slot.pop(b)]
                     e["final"] = torch.zeros(()) if e["ended"] == "terminated" else values[j]
+                if _prefix(episodes, frames) is not None:  # the kept episodes are all played: drop the rest
+                    for b in slot:
+                        venv.abandon(b)
+                    break
                 for b in sorted({*ended, *idle}):
-                    if _prefix(episodes, frames) is None:
-                        begin(b)
+                    begin(b)
             live = [b for b in sorted(ready) if b not in ended]
             if not live:
                 continue
@@ -338,7 +342,8 @@ class PPO:
                 if terminated or truncated:
                     e["ended"], e["info"] = ("terminated" if terminated else "truncated"), info
         keep = _prefix(episodes, frames)
-        self._episode_length = sum(len(e["steps"]) for e in episodes) / len(episodes)
+        finished = [len(e["steps"]) for e in episodes if e["final"] is not None]
+        self._episode_length = sum(finished) / len(finished)
         out = Rollout()
         for e in episodes[:keep]:
             out.add_episode(e["steps"], e["rewards"], [*e["values"], e["final"]], e["dones"], e["return"], e["info"],

@@ -31,7 +31,7 @@ import torch
 
 from wtfg.vector import step_frames
 
-__all__ = ["GraphModulatorEnv", "ProcessVectorEnv", "RayVectorEnv", "RolloutServer", "SplitVectorEnv",
+__all__ = ["GraphModulatorEnv", "LazyCopy", "ProcessVectorEnv", "RayVectorEnv", "RolloutServer", "SplitVectorEnv",
            "VectorModulatorEnv"]
 
 
@@ -63,6 +63,18 @@ class GraphModulatorEnv(ABC):
         episode lacks never read; the same rollouts); returns whether it does. A vector env asks each of its
         envs (one batched step per round instead of one per structure)."""
         return False
+
+    @property
+    def unwrapped(self) -> GraphModulatorEnv:
+        """The env itself (a wrapper such as :class:`wtfg.supervised.ExpertBonus` gives the env it wraps)."""
+        return self
+
+    @classmethod
+    def read_batch(cls, envs: list[GraphModulatorEnv], result) -> None:
+        """Before :meth:`advance`: read the batched step ``result`` (a :class:`wtfg.batched.BatchedStepResult`
+        whose copy ``j`` is ``envs[j]``'s, all of this class) for every env at once. The default reads nothing:
+        each env reads its own copy in :meth:`advance`. A task whose per-copy reading costs more than one pass
+        over the batch overrides it (search: :meth:`wtfg.tasks.search.modulated.SearchModulatorEnv.read_batch`)."""
 
     @abstractmethod
     def begin(self, seed: int):
@@ -117,6 +129,21 @@ class GraphModulatorEnv(ABC):
         return self.observation
 
 
+class LazyCopy:
+    """Copy ``j`` of a batched step result (:meth:`wtfg.batched.BatchedStepResult.copy`), split only when first
+    read: an env whose :meth:`GraphModulatorEnv.read_batch` read the batch may never need its own copy."""
+
+    def __init__(self, batched, j: int):
+        self._batched, self._j, self._copy = batched, j, None
+
+    def __getattr__(self, name):
+        if name.startswith("_"):
+            raise AttributeError(name)
+        if self._copy is None:
+            self._copy = self._batched.copy(self._j)
+        return getattr(self._copy, name)
+
+
 class VectorModulatorEnv:
     """``batch`` envs from ``make_env`` (:class:`GraphModulatorEnv` s, or wrappers with the same phases, e.g.
     :class:`wtfg.supervised.ExpertBonus`), their graphs the copies of one batched graph per structure
@@ -158,6 +185,10 @@ class VectorModulatorEnv:
         self._key[b] = key
         self._pending[b] = frame
 
+    def abandon(self, b: int) -> None:
+        """Drop slot ``b``'s episode in flight (its frame waiting, or its decision): the slot can be started again."""
+        self._pending.pop(b, None)
+
     def poll(self) -> dict[int, object]:
         """One round: step every waiting frame (one batched step per structure); returns slot → observation
         of the slots now ready to decide (the rest are warming up)."""
@@ -168,8 +199,11 @@ class VectorModulatorEnv:
         for key, idx in groups.items():
             idx.sort()
             out, _ = step_frames(self._graphs[key], [self._pending[b] for b in idx], idx)
+            inner = [getattr(self.envs[b], "unwrapped", self.envs[b]) for b in idx]
+            if all(type(e) is type(inner[0]) for e in inner) and hasattr(inner[0], "read_batch"):
+                inner[0].read_batch(inner, out)
             for j, b in enumerate(idx):
-                nxt = self.envs[b].advance(out.copy(j))
+                nxt = self.envs[b].advance(LazyCopy(out, j))
                 if nxt is None:
                     del self._pending[b]
                     ready[b] = self.envs[b].observation
@@ -248,6 +282,13 @@ class SplitVectorEnv:
         self._where[b], self._slot[(w, i)] = (w, i), b
         self._starts[w].append((i, int(seed)))
 
+    def abandon(self, b: int) -> None:
+        if b in self._where:
+            w, i = self._where.pop(b)
+            del self._slot[(w, i)]
+            self._free[w].append(i)
+            self._starts[w].append((i, None))  # the worker drops it before its next round
+
     def poll(self) -> dict[int, object]:
         answers = self._ask([("poll", self._starts[w]) for w in range(self.workers)])
         self._starts = {w: [] for w in range(self.workers)}
@@ -280,10 +321,14 @@ class RolloutServer:
         self.venv = VectorModulatorEnv(make_env, batch, share)
 
     def handle(self, cmd: str, payload):
-        """``("poll", [(slot, seed), ...])``: start those episodes, then one round; ``("act", {slot: decision})``."""
+        """``("poll", [(slot, seed), ...])``: start those episodes (seed ``None``: abandon the slot's), then one round;
+        ``("act", {slot: decision})``."""
         if cmd == "poll":
             for b, seed in payload:
-                self.venv.start(b, seed)
+                if seed is None:
+                    self.venv.abandon(b)
+                else:
+                    self.venv.start(b, seed)
             return self.venv.poll()
         if cmd == "act":
             return self.venv.act_all(payload)

@@ -111,6 +111,11 @@ class ExpertBonus:
             raise TypeError(f"{type(env).__name__} has no expert(): the expert bonus needs an expert oracle")
         self.env, self.bonus = env, float(bonus)
 
+    @property
+    def unwrapped(self):
+        """The env this wraps (a vector env reads its batched steps through it)."""
+        return getattr(self.env, "unwrapped", self.env)
+
     def reset(self, seed: int):
         return self.env.reset(seed)
 

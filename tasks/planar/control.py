@@ -6,10 +6,11 @@ gradient into a velocity, clipped in norm to the robot's speed (:func:`clip_norm
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 
-def clip_norm(v: torch.Tensor, limit: float) -> torch.Tensor:
-    """``v`` scaled down to norm ``limit`` if longer."""
-    n = float(v.norm())
+def clip_norm(v: torch.Tensor | np.ndarray, limit: float) -> torch.Tensor | np.ndarray:
+    """``v`` scaled down to norm ``limit`` if longer (a tensor or an array)."""
+    n = float(v.norm()) if isinstance(v, torch.Tensor) else float(np.sqrt(np.dot(v, v)))
     return v * (limit / n) if n > limit else v

@@ -10,7 +10,7 @@ count-invariant form of :class:`wtfg.modulator.PathModulator`):
 * context: the drone's position estimate, the mean cell entropy of the map, the sensor-noise
   scalar the quadrotor observes, the fraction of the step budget used;
 * one entry per target goal: the first two components of the gradient of its steepest path
-  into the ground robot's velocity (:func:`wtfg.rules.steepest_step`; scaled by ``κ_base``, so 1 means
+  into the ground robot's velocity (:func:`step_view`; scaled by ``κ_base``, so 1 means
   "saturates the speed", clipped to ±:data:`GRADIENT_CLIP`), and the robot-frame estimate of the target; available
   while the goal is (seen by the drone, not collected).
 
@@ -26,6 +26,7 @@ env, the TSP expert as ``expert()``, a 5-step AICON warm-up, the number of targe
 from __future__ import annotations
 
 import dataclasses
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -37,7 +38,6 @@ from wtfg.tasks.search.policies import PolicyConfig, SearchPolicy, TspExpert
 
 from wtfg.modulator import Decision, ModulatorInput, PathModulator
 from wtfg.rollouts import GraphModulatorEnv
-from wtfg.rules import steepest_step
 
 ROBOT_FEATURES, CONTEXT_FEATURES, PATH_FEATURES = 5, 5, 4
 WARMUP = 5
@@ -59,23 +59,119 @@ def modulator(kappa_base: float = PolicyConfig().ground_gain, steepest_prior: fl
                          steepest_prior=steepest_prior)
 
 
+@dataclass(frozen=True)
+class StepView:
+    """What the search task factor reads of a graph step, for ``B`` copies at once (numpy, float64).
+
+    One definition for one env on its GTSAM graph (``B = 1``, :func:`step_view` of a
+    :class:`wtfg.StepResult`) and for the copies of a batched step (a
+    :class:`wtfg.batched.BatchedStepResult`: one pass over the batch's tensors per round, not one
+    per copy). Every gradient is unscaled; the gains apply where it is followed.
+
+    Attributes:
+        ground, drone: ``(B, 2)`` the two robots' position estimates.
+        entropy: ``(B,)`` the map goal's cost per cell (its mean cell entropy).
+        steepest: ``(B, G, 2)`` per target goal, the gradient of its steepest available path into the
+            ground robot's velocity (zero where none is available).
+        totals: ``(B, G, 2)`` per target goal, the sum of its paths' gradients into that velocity.
+        relatives: ``(B, G, 2)`` the ground-frame estimates of the targets.
+        available: ``(B, G)`` bool, each target goal's availability.
+        explore: ``(B, 2)`` the map goal's steepest available path into the quadrotor's velocity.
+        clearance: ``(B, C, 2)`` per obstacle's keep-clear goal, the sum of its paths into the ground
+            robot's velocity, zero where the goal is unavailable.
+    """
+
+    ground: np.ndarray
+    drone: np.ndarray
+    entropy: np.ndarray
+    steepest: np.ndarray
+    totals: np.ndarray
+    relatives: np.ndarray
+    available: np.ndarray
+    explore: np.ndarray
+    clearance: np.ndarray
+
+    def row(self, j: int, goals: int | None = None) -> StepView:
+        """Copy ``j`` as a view of one copy (its first ``goals`` target goals: an episode's own, on a shared
+        structure)."""
+        g = slice(None, goals)
+        return StepView(self.ground[j:j + 1], self.drone[j:j + 1], self.entropy[j:j + 1],
+                        self.steepest[j:j + 1, g], self.totals[j:j + 1, g], self.relatives[j:j + 1, g],
+                        self.available[j:j + 1, g], self.explore[j:j + 1], self.clearance[j:j + 1])
+
+    def follow(self, k: int, gain: float) -> np.ndarray:
+        """``(2,)`` copy 0's ``-κ ∇_a g_k`` for target goal ``k`` (:meth:`SearchPolicy.follow`; zero where unavailable)."""
+        return -gain * self.totals[0, k] if self.available[0, k] else np.zeros(2)
+
+    def keep_clear(self, gain: float) -> np.ndarray:
+        """``(2,)`` copy 0's sum of the obstacles' keep-clear commands (:meth:`SearchPolicy.clearance`)."""
+        v = np.zeros(2)
+        for c in self.clearance[0]:
+            v = v + -gain * c
+        return v
+
+
+def _steepest_of(gradients: np.ndarray, available: np.ndarray, of_goal: np.ndarray) -> np.ndarray:
+    """``(B, d)`` per copy the gradient of largest norm among the available paths of ``of_goal`` ``(P,)``
+    (the first of equal norms, as :func:`wtfg.rules.steepest`; zero where none)."""
+    norms = np.where(available & of_goal, np.linalg.norm(gradients, axis=2), -1.0)
+    best = norms.argmax(1)
+    picked = gradients[np.arange(len(gradients)), best]
+    return np.where(norms.max(1)[:, None] >= 0, picked, 0.0)
+
+
+def step_view(result, names) -> StepView:
+    """The :class:`StepView` of a :class:`wtfg.StepResult` (``B = 1``) or of a batched step's copies."""
+    from wtfg.batched import BatchedStepResult
+
+    batched = isinstance(result, BatchedStepResult)
+    lift = (lambda x: x) if batched else (lambda x: x[None])
+
+    def mean(n):
+        return lift(result.beliefs[n].mean.detach().numpy())
+
+    def flags(goal):
+        return np.asarray(result.goal_available[goal], dtype=bool).reshape(-1)
+
+    def action_paths(action):
+        ap = result.paths.for_action(action)
+        return (lift(ap.gradients.detach().numpy()), lift(np.asarray(ap.available, dtype=bool)),
+                np.array([p.goal for p in ap.paths]))
+
+    grads, avail, of = action_paths(names.ground_action)
+    steep = [_steepest_of(grads, avail, of == g) for g in names.goals]
+    totals = [(grads * (of == g)[None, :, None]).sum(1) for g in names.goals]
+    clear = [(grads * (of == g)[None, :, None]).sum(1) * flags(g)[:, None] for g in names.clearance_goals]
+    dgrads, davail, dof = action_paths(names.drone_action)
+    B = len(grads)
+
+    def stack(rows, *shape):  # per goal (B, ...) → (B, goals, ...)
+        return np.stack(rows, 1) if rows else np.zeros((B, 0, *shape))
+
+    return StepView(
+        ground=mean(names.ground), drone=mean(names.drone),
+        entropy=np.asarray(result.goal_costs[names.map_goal], dtype=float).reshape(-1) / max(len(names.occupancy), 1),
+        steepest=stack(steep, 2), totals=stack(totals, 2), relatives=stack([mean(r) for r in names.relatives], 2),
+        available=stack([flags(g) for g in names.goals]).astype(bool),
+        explore=_steepest_of(dgrads, davail, dof == names.map_goal), clearance=stack(clear, 2))
+
+
+def view_features(view: StepView, env: SearchConfig, velocity, step: int, kappa_base: float) -> ModulatorInput:
+    """The modulator's input from copy 0 of ``view`` (module docstring)."""
+    robot = torch.tensor([[[0.5, *view.ground[0], *np.asarray(velocity) / env.ground_speed]]], dtype=torch.float32)
+    context = torch.tensor([[*view.drone[0], view.entropy[0], env.sensor_noise * 10, step / env.max_steps]],
+                           dtype=torch.float32)
+    # each goal's steepest path, the per-path view AICON ranks by (ranking by the sum of the goal's paths
+    # chooses differently: max-grad 0.686 against AICON's 0.702 on seeds 100–119)
+    g = np.clip(view.steepest[0] * kappa_base / env.ground_speed, -GRADIENT_CLIP, GRADIENT_CLIP)
+    rows = np.concatenate([g, view.relatives[0]], 1)
+    return ModulatorInput(robot, context, torch.tensor(rows[None, None], dtype=torch.float32),
+                          torch.ones(1, 1, dtype=torch.bool), torch.from_numpy(view.available[0].copy())[None, None])
+
+
 def features(result, names, env: SearchConfig, velocity, step: int, kappa_base: float) -> ModulatorInput:
     """The modulator's view of one step of the search graph (a batch of one team of one robot)."""
-    b = result.beliefs
-    ground = b[names.ground].mean.numpy()
-    robot = torch.tensor([[[0.5, *ground, *np.asarray(velocity) / env.ground_speed]]], dtype=torch.float32)
-    entropy = float(result.goal_costs[names.map_goal]) / max(len(names.occupancy), 1)
-    context = torch.tensor([[*b[names.drone].mean.numpy(), entropy, env.sensor_noise * 10, step / env.max_steps]],
-                           dtype=torch.float32)
-    rows, mask, ground_paths = [], [], result.paths.for_action(names.ground_action)
-    for goal, rel in zip(names.goals, names.relatives):
-        # the goal's steepest path, the per-path view AICON ranks by (ranking by the sum of the
-        # goal's paths chooses differently: max-grad 0.686 against AICON's 0.702 on seeds 100–119)
-        g = steepest_step(ground_paths, goal=goal).numpy() * kappa_base / env.ground_speed
-        rows.append([*np.clip(g[:2], -GRADIENT_CLIP, GRADIENT_CLIP), *b[rel].mean.numpy()])
-        mask.append(bool(result.goal_available[goal]))
-    paths = torch.tensor([[rows]], dtype=torch.float32)
-    return ModulatorInput(robot, context, paths, torch.ones(1, 1, dtype=torch.bool), torch.tensor([[mask]]))
+    return view_features(step_view(result, names), env, velocity, step, kappa_base)
 
 
 class Modulated(SearchPolicy):
@@ -140,13 +236,29 @@ class SearchModulatorEnv(CountedWorlds, GraphModulatorEnv):
         self.velocity, self.steps = np.zeros(2), 0
         return self.driver.reset(seed)
 
+    _batch_view = None  # this step's StepView row, set by read_batch when a vector env steps the graph
+
+    @classmethod
+    def read_batch(cls, envs, result) -> None:
+        """Read the batched step ``result`` of ``envs`` (copy ``j`` is ``envs[j]``'s) for all of them at once:
+        one :func:`step_view` per round instead of one per copy (:meth:`wtfg.rollouts.GraphModulatorEnv.read_batch`)."""
+        full = max((e.names for e in envs), key=lambda n: len(n.goals))  # on a shared structure the others' prefix
+        view = step_view(result, full)
+        for j, env in enumerate(envs):
+            env._batch_view = view.row(j, len(env.names.goals))
+
+    def _view_of(self, result) -> StepView:
+        view, self._batch_view = self._batch_view, None
+        return view if view is not None else step_view(result, self.names)
+
     def warmup_actions(self, result):
-        drone = self.helper.explore(result)
-        return {self.names.drone_action: clip_norm(drone, self.config.drone_speed).numpy(),
+        drone = self.policy_config.drone_gain * -self._view_of(result).explore[0]
+        return {self.names.drone_action: clip_norm(drone, self.config.drone_speed),
                 self.names.ground_action: np.zeros(2)}
 
     def observe(self, result) -> ModulatorInput:
-        return features(result, self.names, self.config, self.velocity, self.steps, self.policy_config.ground_gain)
+        self.view = self._view_of(result)
+        return view_features(self.view, self.config, self.velocity, self.steps, self.policy_config.ground_gain)
 
     @property
     def kappa_base(self) -> float:
@@ -166,17 +278,16 @@ class SearchModulatorEnv(CountedWorlds, GraphModulatorEnv):
         return torch.tensor([-1 if goal is None else self.names.goals.index(goal)])
 
     def act(self, decision: Decision):
-        n, r = self.names, self.result
-        drone = self.helper.explore(r)
+        n, view, c = self.names, self.view, self.policy_config
+        drone = c.drone_gain * -view.explore[0]
         k = int(decision.selection[0, 0])
-        ground = self.helper.clearance(r)
-        if k >= 0 and bool(r.goal_available[n.goals[k]]):
-            ground = ground + self.helper.follow(r, n.goals[k], n.ground_action, float(decision.gain[0, 0].detach()))
+        ground = view.keep_clear(c.clearance_gain)
+        if k >= 0 and view.available[0, k]:
+            ground = ground + view.follow(k, float(decision.gain[0, 0].detach()))
         ground = clip_norm(ground, self.config.ground_speed)
         before = self.driver.episode_return
-        frame = self.driver.step({n.drone_action: clip_norm(drone, self.config.drone_speed).numpy(),
-                                  n.ground_action: ground.numpy()})
-        self.velocity, self.steps = ground.numpy(), self.steps + 1
+        frame = self.driver.step({n.drone_action: clip_norm(drone, self.config.drone_speed), n.ground_action: ground})
+        self.velocity, self.steps = ground, self.steps + 1
         reward = self.driver.episode_return - before
         done = bool(self.driver.done)
         info = {}
