@@ -517,6 +517,7 @@ def test_input_support_folds_only_the_columns_a_factor_reads():
     Jacobian is zero elsewhere, and the fold over the block equals the fold over the whole sensor, for a diagonal
     and a full covariance, with an exact (zero-noise) input skipped."""
     from wtfg.factors import MaskedGridObservation
+
     from wtfg.interconnection import folded_noise
 
     g = torch.Generator().manual_seed(3)

@@ -75,6 +75,7 @@ class GraphModulatorEnv(ABC):
         whose copy ``j`` is ``envs[j]``'s, all of this class) for every env at once. The default reads nothing:
         each env reads its own copy in :meth:`advance`. A task whose per-copy reading costs more than one pass
         over the batch overrides it (search: :meth:`wtfg.tasks.search.modulated.SearchModulatorEnv.read_batch`)."""
+        return None
 
     @abstractmethod
     def begin(self, seed: int):

@@ -100,7 +100,7 @@ class StepView:
                         self.available[j:j + 1, g], self.explore[j:j + 1], self.clearance[j:j + 1])
 
     def follow(self, k: int, gain: float) -> np.ndarray:
-        """``(2,)`` copy 0's ``-κ ∇_a g_k`` for target goal ``k`` (:meth:`SearchPolicy.follow`; zero where unavailable)."""
+        """``(2,)`` copy 0's ``-κ ∇_a g_k`` of target goal ``k`` (:meth:`SearchPolicy.follow`; 0 if unavailable)."""
         return -gain * self.totals[0, k] if self.available[0, k] else np.zeros(2)
 
     def keep_clear(self, gain: float) -> np.ndarray:
