@@ -95,6 +95,16 @@ class ModulatorInput:
         """The rows ``i`` of the batch."""
         return ModulatorInput(self.robots[i], self.context[i], self.paths[i], self.robot_mask[i], self.path_mask[i])
 
+    def team(self, j: int, paths: int | None = None) -> ModulatorInput:
+        """Team ``j`` alone, with its first ``paths`` paths (default all): a slice of this batch, whose checks
+        it passed (the shapes, masks and finiteness hold for every row), so not checked again."""
+        p = slice(None, paths)
+        out = object.__new__(ModulatorInput)
+        out.__dict__.update(robots=self.robots[j:j + 1], context=self.context[j:j + 1],
+                            paths=self.paths[j:j + 1, :, p], robot_mask=self.robot_mask[j:j + 1],
+                            path_mask=self.path_mask[j:j + 1, :, p])
+        return out
+
 
 @dataclass
 class Decision:

@@ -42,8 +42,8 @@ class SearchDriver:
                    GROUND: np.asarray(actions.get(n.ground_action, np.zeros(2)), dtype=float)}
         space = self.env.action_space
         applied = {a: np.clip(v, space(a).low, space(a).high) for a, v in applied.items()}
-        _, rewards, _, _, _ = self.env.step(applied)
-        self.episode_return += float(rewards[GROUND])
+        reward, _, _, _ = self.env.advance(applied)
+        self.episode_return += float(reward)
         newly = (self.env.collected & (self.collected_at < 0))
         self.collected_at[newly] = self.env.steps
         return self._frame({n.drone_action: applied[QUADROTOR], n.ground_action: applied[GROUND]})

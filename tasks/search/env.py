@@ -178,6 +178,14 @@ class SearchEnv(ParallelEnv):
 
     def step(self, actions: dict):
         """Apply both velocities; returns ``(observations, rewards, terminations, truncations, infos)``."""
+        agents = list(self.agents)
+        reward, done, truncated, new = self.advance(actions)
+        obs, infos = self._observations(agents), self._infos(new, agents)
+        return (obs, {a: reward for a in agents}, {a: done for a in agents}, {a: truncated for a in agents}, infos)
+
+    def advance(self, actions: dict) -> tuple[float, bool, bool, list[int]]:
+        """:meth:`step` without the PettingZoo dictionaries (what a driver reading :attr:`readings` needs):
+        returns ``(team reward, all collected, truncated, the targets collected now)``."""
         if not self.agents:
             raise RuntimeError("the episode is over: call reset() before step()")
         c = self.config
@@ -195,13 +203,9 @@ class SearchEnv(ParallelEnv):
             reward += c.shaping * (phi - self._potential)
             self._potential = phi
         truncated = not done and self.steps >= c.max_steps
-        obs, infos = self._observations(), self._infos(new)
-        rewards = {a: reward for a in self.agents}
-        terms = {a: done for a in self.agents}
-        truncs = {a: truncated for a in self.agents}
         if done or truncated:
             self.agents = []
-        return obs, rewards, terms, truncs, infos
+        return reward, done, truncated, new
 
     @property
     def finished(self) -> bool:
@@ -271,9 +275,9 @@ class SearchEnv(ParallelEnv):
         """Every robot's current flat observation (what ``reset`` and ``step`` return, by agent)."""
         return self._all_observations()
 
-    def _observations(self) -> dict[str, np.ndarray]:
+    def _observations(self, agents=None) -> dict[str, np.ndarray]:
         obs = self._all_observations()
-        return {a: obs[a] for a in self.agents}
+        return {a: obs[a] for a in (self.agents if agents is None else agents)}
 
     def _all_observations(self) -> dict[str, np.ndarray]:
         c = self.config
@@ -285,7 +289,7 @@ class SearchEnv(ParallelEnv):
         g = np.concatenate([ground, self.world.velocity(GROUND), self.scan.distances, self.scan.hits + 1.0])
         return {QUADROTOR: q.astype(np.float32), GROUND: g.astype(np.float32)}
 
-    def _infos(self, collected_now=()) -> dict[str, dict[str, np.ndarray]]:
+    def _infos(self, collected_now=(), agents=None) -> dict[str, dict[str, np.ndarray]]:
         """Fresh fixed-shape arrays under string keys (see the class docstring); ``collected_now``: indices."""
         r, c = self._readings, self.config
 
@@ -306,7 +310,7 @@ class SearchEnv(ParallelEnv):
         ground = {"ground_position": r["ground_position"].copy(), "lidar_targets": lidar,
                   "lidar_targets_mask": lidar_mask, "collected": r["collected"].copy(), "collected_now": now}
         infos = {QUADROTOR: quad, GROUND: ground}
-        return {a: infos[a] for a in self.agents}
+        return {a: infos[a] for a in (self.agents if agents is None else agents)}
 
     def ground_truth(self) -> dict[str, np.ndarray]:
         """True positions (robots, targets, obstacles) and the collected/discovered flags."""

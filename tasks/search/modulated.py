@@ -156,22 +156,31 @@ def step_view(result, names) -> StepView:
         explore=_steepest_of(dgrads, davail, dof == names.map_goal), clearance=stack(clear, 2))
 
 
-def view_features(view: StepView, env: SearchConfig, velocity, step: int, kappa_base: float) -> ModulatorInput:
-    """The modulator's input from copy 0 of ``view`` (module docstring)."""
-    robot = torch.tensor([[[0.5, *view.ground[0], *np.asarray(velocity) / env.ground_speed]]], dtype=torch.float32)
-    context = torch.tensor([[*view.drone[0], view.entropy[0], env.sensor_noise * 10, step / env.max_steps]],
-                           dtype=torch.float32)
+def batch_features(view: StepView, envs, velocities: np.ndarray, steps: np.ndarray, kappa_base: float
+                   ) -> ModulatorInput:
+    """The modulator's inputs of ``B`` teams (one robot each) from the copies of ``view`` (module docstring).
+
+    ``envs``: each copy's :class:`SearchConfig`; ``velocities`` ``(B, 2)`` the ground robots' last commands,
+    ``steps`` ``(B,)`` the decisions so far."""
+    speed = np.array([e.ground_speed for e in envs], dtype=float)[:, None]
+    B = len(speed)
+    robot = np.concatenate([np.full((B, 1), 0.5), view.ground, np.asarray(velocities) / speed], 1)
+    context = np.stack([view.drone[:, 0], view.drone[:, 1], view.entropy,
+                        np.array([e.sensor_noise * 10 for e in envs]),
+                        np.asarray(steps) / np.array([e.max_steps for e in envs])], 1)
     # each goal's steepest path, the per-path view AICON ranks by (ranking by the sum of the goal's paths
     # chooses differently: max-grad 0.686 against AICON's 0.702 on seeds 100–119)
-    g = np.clip(view.steepest[0] * kappa_base / env.ground_speed, -GRADIENT_CLIP, GRADIENT_CLIP)
-    rows = np.concatenate([g, view.relatives[0]], 1)
-    return ModulatorInput(robot, context, torch.tensor(rows[None, None], dtype=torch.float32),
-                          torch.ones(1, 1, dtype=torch.bool), torch.from_numpy(view.available[0].copy())[None, None])
+    g = np.clip(view.steepest * kappa_base / speed[:, :, None], -GRADIENT_CLIP, GRADIENT_CLIP)
+    paths = np.concatenate([g, view.relatives], 2)
+    return ModulatorInput(torch.tensor(robot[:, None], dtype=torch.float32),
+                          torch.tensor(context, dtype=torch.float32),
+                          torch.tensor(paths[:, None], dtype=torch.float32), torch.ones(B, 1, dtype=torch.bool),
+                          torch.from_numpy(view.available.copy())[:, None])
 
 
 def features(result, names, env: SearchConfig, velocity, step: int, kappa_base: float) -> ModulatorInput:
     """The modulator's view of one step of the search graph (a batch of one team of one robot)."""
-    return view_features(step_view(result, names), env, velocity, step, kappa_base)
+    return batch_features(step_view(result, names), [env], np.asarray(velocity)[None], np.array([step]), kappa_base)
 
 
 class Modulated(SearchPolicy):
@@ -236,29 +245,37 @@ class SearchModulatorEnv(CountedWorlds, GraphModulatorEnv):
         self.velocity, self.steps = np.zeros(2), 0
         return self.driver.reset(seed)
 
-    _batch_view = None  # this step's StepView row, set by read_batch when a vector env steps the graph
+    _batch = None  # (this step's StepView row, the batch's inputs, row): set by read_batch in a vector env
 
     @classmethod
     def read_batch(cls, envs, result) -> None:
         """Read the batched step ``result`` of ``envs`` (copy ``j`` is ``envs[j]``'s) for all of them at once:
-        one :func:`step_view` per round instead of one per copy (:meth:`wtfg.rollouts.GraphModulatorEnv.read_batch`)."""
+        one :func:`step_view` and one :func:`batch_features` per round instead of one per copy
+        (:meth:`wtfg.rollouts.GraphModulatorEnv.read_batch`)."""
         full = max((e.names for e in envs), key=lambda n: len(n.goals))  # on a shared structure the others' prefix
         view = step_view(result, full)
+        inputs = batch_features(view, [e.config for e in envs], np.stack([e.velocity for e in envs]),
+                                np.array([e.steps for e in envs]), envs[0].policy_config.ground_gain)
         for j, env in enumerate(envs):
-            env._batch_view = view.row(j, len(env.names.goals))
+            env._batch = (view.row(j, len(env.names.goals)), inputs, j)
 
     def _view_of(self, result) -> StepView:
-        view, self._batch_view = self._batch_view, None
-        return view if view is not None else step_view(result, self.names)
+        return self._batch[0] if self._batch is not None else step_view(result, self.names)
 
     def warmup_actions(self, result):
         drone = self.policy_config.drone_gain * -self._view_of(result).explore[0]
+        self._batch = None
         return {self.names.drone_action: clip_norm(drone, self.config.drone_speed),
                 self.names.ground_action: np.zeros(2)}
 
     def observe(self, result) -> ModulatorInput:
         self.view = self._view_of(result)
-        return view_features(self.view, self.config, self.velocity, self.steps, self.policy_config.ground_gain)
+        if self._batch is not None:
+            _, inputs, j = self._batch
+            self._batch = None
+            return inputs.team(j, len(self.names.goals))
+        return batch_features(self.view, [self.config], self.velocity[None], np.array([self.steps]),
+                              self.policy_config.ground_gain)
 
     @property
     def kappa_base(self) -> float:
