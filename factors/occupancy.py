@@ -94,6 +94,10 @@ class MaskedGridObservation(Interconnection):
     def residual(self, o, m, z):
         return self._block(m) * (o - self._block(z))
 
+    def elementwise(self, slot: int) -> bool:
+        """In the occupancy: row ``i`` reads cell ``i`` of the block and cell ``start + i`` of the sensors."""
+        return slot == 0
+
     def input_support(self, k: int) -> slice | None:
         """The block's cells of the two grid sensors (inputs 1 and 2); all of the occupancy."""
         return slice(self.start, self.start + self.dim) if k in (1, 2) else None

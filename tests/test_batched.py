@@ -350,3 +350,54 @@ def test_iterated_updates_converge_to_the_map_of_one_nonlinear_step():
     assert np.abs(one - best).max() > 1e-3  # one step is not there: the test can tell them apart
     with pytest.raises(ValueError, match="iterations"):
         BatchedGraph(world, batch=1, iterations=0)
+
+
+def _map_graph(prior_cov=None) -> wtfg.Graph:
+    """Two 3-cell occupancy bands of a 6-cell grid sensor (the search map's shape, small), read by
+    ``MaskedGridObservation``, and a goal on their means."""
+    from wtfg.factors import MaskedGridObservation
+
+    g = wtfg.Graph().add(wtfg.Sensor("seen", 6, exact=True), wtfg.Sensor("values", 6, [0.01, 0.02, 0.03] * 2))
+    for b in range(2):
+        cov = prior_cov if prior_cov is not None else [0.25, 0.3, 0.2]
+        g.add(wtfg.RecursiveEstimator(f"band_{b}", 3, ([0.5] * 3, cov), process_noise=[1e-4, 2e-4, 1e-4]),
+              MaskedGridObservation(f"grid_{b}", f"band_{b}", "seen", "values", 3, start=3 * b))
+    g.add(wtfg.Action("v", 2), wtfg.Sensor("p", 2, 0.01),
+          wtfg.RecursiveEstimator("x", 2, ([0, 0], [1, 1]), Velocity("v", 0.1), process_noise=1e-3),
+          DirectMeasurement("x_p", "x", "p", 2))
+    return g.add(wtfg.Goal("map", ("x", "band_0", "band_1"),
+                           lambda x, a, b: (x.mean * x.mean).sum() * (a.mean * b.mean).sum()))
+
+
+def test_elementwise_estimators_update_as_the_dense_algebra_does():
+    """The map bands (a static process, diagonal noises, a factor elementwise in them) are updated component by
+    component; on 60 steps of random masks, readings missing per copy and an outlier the gate rejects, means,
+    covariances, rejections, goal costs and path gradients equal the dense update's to 1e-14."""
+    B = 6
+    fast, dense = BatchedGraph(_map_graph().build(), batch=B), BatchedGraph(_map_graph().build(), batch=B)
+    assert fast._elementwise == {"band_0", "band_1"}
+    dense._elementwise = set()
+    g = torch.Generator().manual_seed(0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for k in range(60):
+            seen = (torch.rand(B, 6, generator=g) < 0.6).to(F64)
+            values = (torch.rand(B, 6, generator=g) < 0.3).to(F64)
+            values[torch.rand(B, generator=g) < 0.2] = NAN  # no reading in those copies
+            if k == 30:
+                values[2] = 50.0  # an outlier: rejected in copy 2
+                seen[2] = 1.0
+            z = {"seen": seen, "values": values, "p": torch.randn(B, 2, generator=g, dtype=F64)}
+            u = {"v": torch.randn(B, 2, generator=g, dtype=F64)}
+            a, b = fast.step(z, u), dense.step(z, u)
+            for n in a.beliefs:
+                torch.testing.assert_close(a.beliefs[n].mean, b.beliefs[n].mean, atol=1e-14, rtol=0)
+                torch.testing.assert_close(a.beliefs[n].cov, b.beliefs[n].cov, atol=1e-14, rtol=0)
+            assert all(torch.equal(a.rejected[n], b.rejected[n]) for n in a.rejected)
+            torch.testing.assert_close(a.goal_costs["map"], b.goal_costs["map"], atol=1e-14, rtol=0)
+            torch.testing.assert_close(a.paths.stacked(), b.paths.stacked(), atol=1e-14, rtol=0)
+    assert int(fast.rejections["grid_0"][2] + fast.rejections["grid_1"][2]) >= 1
+    # a correlated prior given at a reset: the dense update from then on
+    full = torch.tensor([[0.25, 0.1, 0.0], [0.1, 0.3, 0.0], [0.0, 0.0, 0.2]], dtype=F64)
+    fast.reset(priors={"band_0": wtfg.Belief(torch.full((3,), 0.5, dtype=F64), full)})
+    assert fast._elementwise == {"band_1"}

@@ -246,6 +246,9 @@ class BatchedGraph:
         self.paths = enumerate_paths(structure)
         self._on_path = {n for p in self.paths for n in p.trace[1:-1]}
         self._gated = gated_interconnections(structure)
+        self._elementwise = self._elementwise_estimators() if iterations == 1 else set()
+        """Estimators whose covariance stays diagonal (:meth:`_elementwise_estimators`): updated component by
+        component instead of with dense ``n × n`` algebra (the search map's 25-cell bands)."""
         self.goal_modes: dict[str, str] = {}
         """Goal → how its cost is evaluated over the copies: ``"vmap"`` or ``"loop"`` (decided at its first use)."""
         self._avail_modes: dict[str, str] = {}
@@ -290,6 +293,9 @@ class BatchedGraph:
             p = priors.get(n, spec.prior)
             m = as_tensor(p.mean).expand(B, spec.dim)
             c = as_tensor(p.cov).expand(B, spec.dim, spec.dim)
+            if n in priors and n in self._elementwise and not bool((c == torch.diag_embed(
+                    torch.diagonal(c, dim1=-2, dim2=-1))).all()):
+                self._elementwise.discard(n)  # a correlated prior: the dense update from now on
             if envs is None:
                 self.mean[n], self.cov[n] = m.clone(), c.clone()
             else:
@@ -408,6 +414,8 @@ class BatchedGraph:
         """One estimator's update on every copy; with ``twins`` and ``name`` on a path, with autograd
         (the driving actions and the live estimates it reads enter as leaves, returned in the store)."""
         spec = self.structure.estimators[name]
+        if name in self._elementwise:
+            return self._update_elementwise(name, z, have, current, in_row, rejected), {}
         twin = twins is not None and name in self._on_path
         with torch.set_grad_enabled(twin):
             act, store = action_leaves(u, self.structure.drives[name]) if twin else (u, {})
@@ -448,6 +456,83 @@ class BatchedGraph:
                 "interconnection?); the step was undone"
             )
         return belief, store
+
+    def _elementwise_estimators(self) -> set[str]:
+        """The estimators whose covariance stays diagonal: a :class:`wtfg.Static` process with a diagonal process
+        noise and prior, off every gradient path, fed only by interconnections elementwise in it
+        (:meth:`wtfg.Interconnection.elementwise`) whose other inputs are sensors of diagonal noise. For them
+        ``P⁻``, every ``H`` and ``R`` are diagonal, so the update below is the dense one component by component."""
+        from wtfg.components import Static
+
+        def diagonal(c):
+            return bool((c == torch.diag(torch.diagonal(c))).all())
+
+        out = set()
+        for name, spec in self.structure.estimators.items():
+            feeds = self.structure.feeds[name]
+            if (type(spec.process) is not Static or name in self._on_path or not feeds
+                    or not diagonal(spec.Q) or not diagonal(as_tensor(spec.prior.cov))):
+                continue
+            if all(ic.elementwise(slot) and all(
+                    k in self.sensors and diagonal(self.sensors[k].cov) for i, k in enumerate(ic.inputs) if i != slot)
+                   for ic, slot in feeds):
+                out.add(name)
+        return out
+
+    def _update_elementwise(self, name, z, have, current, in_row, rejected) -> Belief:
+        """:meth:`_update` of an estimator of :attr:`_elementwise`, on its variances ``(B, n)``: per component
+        ``S = h² P⁻ + R``, ``K = P⁻ h / S``, ``μ⁺ = μ⁻ − K r``, ``P⁺ = P⁻ − K h P⁻`` (factor after factor; each
+        copy's missing or gated ones skipped), the gate's ``ε = Σ r² / S``."""
+        from wtfg.interconnection import folded_variances
+
+        spec = self.structure.estimators[name]
+        mean = current[name].mean
+        var = torch.diagonal(current[name].cov, dim1=-2, dim2=-1) + torch.diagonal(spec.Q)
+        for ic, slot in self.structure.feeds[name]:
+            ok = torch.ones(self.batch, dtype=torch.bool)
+            for k in ic.inputs:
+                if k in have:
+                    ok = ok & have[k]
+            if not bool(ok.any()):
+                continue
+            at = [mean if i == slot else z[k] for i, k in enumerate(ic.inputs)]
+            r, jac = ic.linearize(*at)
+            h = torch.diagonal(jac[slot], dim1=-2, dim2=-1)
+            R = folded_variances(ic, slot, at, [None if i == slot else self.sensors[k].cov
+                                                for i, k in enumerate(ic.inputs)], jac)
+            S = h * var * h + R
+            if ic.name in self._gated:
+                finite = torch.isfinite(r).all(1) & torch.isfinite(h).all(1)
+                S_ok = torch.where(finite[:, None], S, 1.0)
+                nis = (torch.where(finite[:, None], r, 0.0) ** 2 / S_ok).sum(1)
+                judged = ok & finite & (S_ok != 0).all(1)
+                reject, reacquire, count = gate_rule(nis.numpy(), judged.numpy(),
+                                                     chi2_quantile(self._gated[ic.name], ic.dim),
+                                                     in_row[ic.name].numpy())
+                reject, reacquire = torch.from_numpy(reject), torch.from_numpy(reacquire)
+                in_row[ic.name] = torch.from_numpy(np.asarray(count, dtype=np.int64))
+                rejected[ic.name] = rejected[ic.name] | reject
+                if bool(reacquire.any()):
+                    self._note(ic.name, f"accepted a reading after {REACQUIRE} rejected in a row, to re-acquire, in "
+                                        f"copies {reacquire.nonzero().flatten().tolist()}")
+                ok = ok & ~reject
+                if not bool(ok.any()):
+                    continue
+            hp = h * var
+            K = hp / S
+            mean = torch.where(ok[:, None], mean - K * r, mean)
+            var = torch.where(ok[:, None], var - K * hp, var)
+        belief = Belief(mean, torch.diag_embed(var))
+        bad = ~(torch.isfinite(mean).all(1) & torch.isfinite(var).all(1))
+        if bool(bad.any()):
+            used = [ic.name for ic, _ in self.structure.feeds[name]]
+            raise EstimationError(
+                f"estimator '{name}' (dim {spec.dim}) has a non-finite estimate in copies "
+                f"{bad.nonzero().flatten().tolist()} after its update; interconnections it reads: {used}. Check "
+                "those copies' readings and factors (an ill-posed update, or an outlier past an ungated "
+                "interconnection?); the step was undone"
+            )
+        return belief
 
     def _inputs(self, ic, z, act, current, twins, store):
         """``(values, covs)`` of ``ic``'s inputs over the copies; with ``twins``, an estimate whose twin was

@@ -124,6 +124,14 @@ class Interconnection(abc.ABC):
         """``(m, m)`` or ``(B, m, m)`` covariance of the regularity (constant by default)."""
         return self._noise
 
+    def elementwise(self, slot: int) -> bool:
+        """Whether residual component ``i`` depends on component ``i`` of the state at ``slot`` alone, and on at
+        most one component of each other input's :meth:`input_support` (the same for every ``i``, in order):
+        every Jacobian is then diagonal on its support, and an estimator with a diagonal covariance keeps it
+        diagonal. The batched backend then updates such an estimator component by component
+        (:class:`wtfg.batched.BatchedGraph`; the search map's bands). Default ``False``."""
+        return False
+
     def input_support(self, k: int) -> slice | None:
         """The components of input ``k`` the residual depends on (``None``: all of them).
 
@@ -211,6 +219,29 @@ def folded_noise(
     if batched and total.ndim == 2:  # no folded input: the constant noise, one per copy
         total = total.expand(values[slot].shape[0], *total.shape)
     return 0.5 * (total + total.mT)
+
+
+def folded_variances(ic: Interconnection, slot: int, values: Sequence[torch.Tensor],
+                     covs: Sequence[torch.Tensor | None], jacobians: Sequence[torch.Tensor]) -> torch.Tensor:
+    """``(B, m)`` the diagonal of :func:`folded_noise` (batched) for a factor :meth:`~Interconnection.elementwise`
+    in ``slot`` whose other inputs have diagonal covariances ``(n_k, n_k)`` (or ``None``): each fold term
+    ``(J_k d_k) J_k`` on the Jacobians' diagonals, in the order the dense fold multiplies."""
+    noise = ic.noise_cov(*values)
+    total = torch.diagonal(noise, dim1=-2, dim2=-1).expand(values[slot].shape[0], ic.dim)
+    for k, (J, C) in enumerate(zip(jacobians, covs)):
+        if k == slot or C is None:
+            continue
+        d = _diagonal(C)
+        if d is None:
+            raise ValueError(f"folded_variances: input {k} of '{ic.name}' has a non-diagonal covariance")
+        if d.numel() and _is_zero(d):
+            continue
+        cols = ic.input_support(k)
+        if cols is not None:
+            J, d = J[..., cols], d[cols]
+        j = torch.diagonal(J, dim1=-2, dim2=-1)
+        total = total + (j * d) * j
+    return total
 
 
 _DIAGONALS: dict[int, tuple] = {}  # id(C) → (weak reference to C, its diagonal or None)
