@@ -6,7 +6,10 @@ episode (:meth:`~GraphModulatorEnv.begin`), the warm-up commands, the modulator'
 (:meth:`~GraphModulatorEnv.observe`), how a decision acts (:meth:`~GraphModulatorEnv.act`) —
 and never steps the graph itself. Run alone (``reset``/``step``) the env steps its own GTSAM
 graph; in a :class:`VectorModulatorEnv` the steps of ``B`` envs are one
-:class:`wtfg.batched.BatchedGraph` step. One definition of the task's logic serves both.
+:class:`wtfg.batched.BatchedGraph` step. One definition of the task's logic serves both. A task
+may read a round's batched result for all its copies at once (:meth:`~GraphModulatorEnv.read_batch`,
+search's features and commands); each env's copy of the result is split only when it is read
+(:class:`LazyCopy`).
 
 :class:`VectorModulatorEnv` advances in *rounds*: every env with a frame waiting (warming up, or
 after its last decision) has it stepped in one batched graph step per graph structure; the envs
