@@ -25,6 +25,7 @@ from ``robots`` per episode, the shared team reward for every robot, the E.3 ora
 from __future__ import annotations
 
 import dataclasses
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -91,44 +92,133 @@ def team_features(positions, plate_left, plate_right, plate_radius: float) -> np
     return rows
 
 
+@dataclass(frozen=True)
+class PlateView:
+    """What the pressure-plate task factor reads of a graph step, for ``B`` copies at once (numpy, float64).
+
+    One definition for one env on its GTSAM graph (``B = 1``, :func:`plate_view` of a
+    :class:`wtfg.StepResult`) and for the copies of a batched step (one pass over the batch's
+    tensors per round). ``N`` robots, ``G`` goals each, ``C`` keep-clear goals each.
+
+    Attributes:
+        positions: ``(B, N, 2)`` the robots' position estimates.
+        plates: ``(B, 2, 2)`` the plates' estimates (left, right).
+        door, drone: ``(B,)`` the door-state estimate, ``(B, 2)`` the drone's position estimate.
+        totals: ``(B, N, G, 2)`` each goal's :meth:`wtfg.PathGradients.goal_total` into its robot's velocity.
+        relatives: ``(B, N, G, 2)`` the robot-frame estimates of the goals' targets.
+        available: ``(B, N, G)`` bool, each goal's availability.
+        clearance: ``(B, N, C, 2)`` the keep-clear goals' totals, zero where unavailable.
+        explore: ``(B, 2)`` the map goal's total into the drone's velocity, zero where unavailable.
+    """
+
+    positions: np.ndarray
+    plates: np.ndarray
+    door: np.ndarray
+    drone: np.ndarray
+    totals: np.ndarray
+    relatives: np.ndarray
+    available: np.ndarray
+    clearance: np.ndarray
+    explore: np.ndarray
+
+    def row(self, j: int, robots: int | None = None) -> PlateView:
+        """Copy ``j`` with its first ``robots`` robots (an episode's own, on a shared structure)."""
+        r = slice(None, robots)
+        return PlateView(self.positions[j:j + 1, r], self.plates[j:j + 1], self.door[j:j + 1], self.drone[j:j + 1],
+                         self.totals[j:j + 1, r], self.relatives[j:j + 1, r], self.available[j:j + 1, r],
+                         self.clearance[j:j + 1, r], self.explore[j:j + 1])
+
+
+def plate_view(result, names) -> PlateView:
+    """The :class:`PlateView` of a :class:`wtfg.StepResult` (``B = 1``) or of a batched step's copies."""
+    from wtfg.batched import BatchedStepResult
+    from wtfg.paths import _goal_index
+
+    batched = isinstance(result, BatchedStepResult)
+    lift = (lambda x: x) if batched else (lambda x: x[None])
+    paths = result.paths
+    pairs = _goal_index(paths.paths).pairs
+    grads = [lift(g.detach().numpy()) for g in paths.gradients]
+    B = len(lift(np.asarray(result.goal_available[names.map_goal], dtype=bool).reshape(-1)))
+
+    def mean(n):
+        return lift(result.beliefs[n].mean.detach().numpy())
+
+    def flags(goal):
+        return np.asarray(result.goal_available[goal], dtype=bool).reshape(-1)
+
+    def total(goal, action):  # (B, 2): goal_total's sum of the pair's paths, in their order
+        sel = pairs.get((goal, action))
+        if not sel:
+            return np.zeros((B, 2))
+        out = grads[sel[0]]
+        for i in sel[1:]:
+            out = out + grads[i]
+        return out
+
+    def grid(rows, *shape):  # rows[i][k] (B, ...) → (B, N, K, ...)
+        if not rows or not rows[0]:
+            return np.zeros((B, len(rows), 0, *shape))
+        return np.stack([np.stack(r, 1) for r in rows], 1)
+
+    N = len(names.robots)
+    return PlateView(
+        positions=np.stack([mean(r) for r in names.robots], 1) if N else np.zeros((B, 0, 2)),
+        plates=np.stack([mean(p) for p in names.plates], 1), door=mean(names.door_state)[:, 0],
+        drone=mean(names.drone),
+        totals=grid([[total(g, a) for g in gs] for gs, a in zip(names.goals, names.actions)], 2),
+        relatives=grid([[mean(r) for r in rs] for rs in names.relatives], 2),
+        available=grid([[flags(g) for g in gs] for gs in names.goals]).astype(bool),
+        clearance=grid([[total(g, a) * flags(g)[:, None] for g in gs]
+                        for gs, a in zip(names.clearance_goals, names.actions)], 2),
+        explore=total(names.map_goal, names.drone_action) * flags(names.map_goal)[:, None])
+
+
+def view_features(view: PlateView, env: PressurePlateConfig, velocities, ids, step: int, kappa_base: float):
+    """The modulator's input from copy 0 of ``view`` (a batch of one team; module docstring)."""
+    pos = view.positions[0]
+    team = team_features(pos, view.plates[0, 0], view.plates[0, 1], env.plate_radius)
+    n = len(pos)
+    robots = np.concatenate([np.asarray(ids, dtype=float).reshape(n, 1), pos,
+                             np.asarray(velocities, dtype=float).reshape(n, 2) / env.ground_speed, team], 1)
+    g = np.clip(view.totals[0] * kappa_base / env.ground_speed, -10, 10)
+    paths = np.concatenate([g, view.relatives[0]], 2)
+    context = [float(view.door[0]), *view.drone[0], step / env.max_steps]
+    return ModulatorInput(torch.tensor(robots[None], dtype=torch.float32), torch.tensor([context], dtype=torch.float32),
+                          torch.tensor(paths[None], dtype=torch.float32), torch.ones(1, n, dtype=torch.bool),
+                          torch.from_numpy(view.available[0].copy())[None])
+
+
 def features(result, names, env: PressurePlateConfig, velocities, ids, step: int, kappa_base: float):
     """The modulator's view of one step (a batch of one team)."""
-    b = result.beliefs
-    pos = np.array([b[r].mean.numpy() for r in names.robots])
-    pl, pr = (b[p].mean.numpy() for p in names.plates)
-    team = team_features(pos, pl, pr, env.plate_radius)
-    robots, paths, mask = [], [], []
-    for i in range(len(names.robots)):
-        robots.append([float(ids[i]), *pos[i], *np.asarray(velocities[i]) / env.ground_speed, *team[i]])
-        rows, avail = [], []
-        for goal, rel in zip(names.goals[i], names.relatives[i]):
-            g = result.paths.goal_total(goal, names.actions[i]).numpy() * kappa_base / env.ground_speed
-            rows.append([*np.clip(g[:2], -10, 10), *b[rel].mean.numpy()])
-            avail.append(bool(result.goal_available[goal]))
-        paths.append(rows)
-        mask.append(avail)
-    context = [float(b[names.door_state].mean[0]), *b[names.drone].mean.numpy(), step / env.max_steps]
-    n = len(names.robots)
-    return ModulatorInput(torch.tensor([robots], dtype=torch.float32), torch.tensor([context], dtype=torch.float32),
-                          torch.tensor([paths], dtype=torch.float32), torch.ones(1, n, dtype=torch.bool),
-                          torch.tensor([mask]))
+    return view_features(plate_view(result, names), env, velocities, ids, step, kappa_base)
+
+
+def view_commands(view: PlateView, decision: Decision, names, env: PressurePlateConfig, config: PolicyConfig,
+                  choice: list | None = None) -> dict[str, np.ndarray]:
+    """Velocities of every robot for the modulator's ``decision`` (and the drone's map goal), from copy 0 of
+    ``view``; ``choice`` (per robot) receives the goal each follows."""
+    out = {names.drone_action: clip_norm(-config.drone_gain * view.explore[0], env.drone_speed)}
+    for i, action in enumerate(names.actions):
+        k = int(decision.selection[0, i])
+        v = np.zeros(2)
+        for c in view.clearance[0, i]:
+            v = v + -config.clearance_gain * c
+        if choice is not None:
+            choice[i] = None
+        if k >= 0:
+            if choice is not None:
+                choice[i] = names.goals[i][k]
+            if view.available[0, i, k]:
+                v = v + -float(decision.gain[0, i].detach()) * view.totals[0, i, k]
+        out[action] = clip_norm(v, env.ground_speed)
+    return out
 
 
 def _commands(helper: PressurePlatePolicy, result, decision: Decision, names, env: PressurePlateConfig):
-    """Velocities of every robot for the modulator's ``decision`` (and the drone's map goal)."""
-    c = helper.config
-    out = {names.drone_action: clip_norm(helper.follow(result, names.map_goal, names.drone_action, c.drone_gain),
-                                         env.drone_speed)}
-    for i, action in enumerate(names.actions):
-        k = int(decision.selection[0, i])
-        v = helper.clearance(result, i)
-        helper.choice[i] = None
-        if k >= 0:
-            goal = names.goals[i][k]
-            helper.choice[i] = goal
-            v = v + helper.follow(result, goal, action, float(decision.gain[0, i].detach()))
-        out[action] = clip_norm(v, env.ground_speed)
-    return out
+    """Velocities of every robot for the modulator's ``decision`` (and the drone's map goal), as tensors."""
+    out = view_commands(plate_view(result, names), decision, names, env, helper.config, helper.choice)
+    return {k: torch.from_numpy(v) for k, v in out.items()}
 
 
 class Modulated(PressurePlatePolicy):
@@ -188,15 +278,30 @@ class PressurePlateModulatorEnv(CountedWorlds, GraphModulatorEnv):
         self.velocities, self.steps = np.zeros((n, 2)), 0
         return self.driver.reset(seed)
 
+    _batch = None  # this step's PlateView row: set by read_batch when a vector env steps the graph
+
+    @classmethod
+    def read_batch(cls, envs, result) -> None:
+        """One :func:`plate_view` per round for all ``envs`` (:meth:`wtfg.rollouts.GraphModulatorEnv.read_batch`)."""
+        full = max((e.names for e in envs), key=lambda n: len(n.robots))  # the others' prefix on a shared structure
+        view = plate_view(result, full)
+        for j, env in enumerate(envs):
+            env._batch = view.row(j, len(env.names.robots))
+
+    def _view_of(self, result) -> PlateView:
+        view, self._batch = self._batch, None
+        return view if view is not None else plate_view(result, self.names)
+
     def warmup_actions(self, result):
         actions = {a: np.zeros(2) for a in self.names.actions}
-        drone = self.helper.follow(result, self.names.map_goal, self.names.drone_action, self.policy_config.drone_gain)
-        actions[self.names.drone_action] = clip_norm(drone, self.config.drone_speed).numpy()
+        explore = self._view_of(result).explore[0]
+        actions[self.names.drone_action] = clip_norm(-self.policy_config.drone_gain * explore, self.config.drone_speed)
         return actions
 
     def observe(self, result) -> ModulatorInput:
-        return features(result, self.names, self.config, self.velocities, self.ids, self.steps,
-                        self.policy_config.ground_gain)
+        self.view = self._view_of(result)
+        return view_features(self.view, self.config, self.velocities, self.ids, self.steps,
+                             self.policy_config.ground_gain)
 
     @property
     def kappa_base(self) -> float:
@@ -214,10 +319,10 @@ class PressurePlateModulatorEnv(CountedWorlds, GraphModulatorEnv):
         return torch.as_tensor(self.oracle.labels(self.result), dtype=torch.long)
 
     def act(self, decision: Decision):
-        out = _commands(self.helper, self.result, decision, self.names, self.config)
+        out = view_commands(self.view, decision, self.names, self.config, self.policy_config, self.helper.choice)
         before = self.driver.episode_return
-        frame = self.driver.step({k: v.numpy() for k, v in out.items()})
-        self.velocities = np.array([out[a].numpy() for a in self.names.actions])
+        frame = self.driver.step(out)
+        self.velocities = np.array([out[a] for a in self.names.actions])
         self.steps += 1
         reward = self.driver.episode_return - before
         done = bool(self.driver.done)
