@@ -423,10 +423,7 @@ class BatchedGraph:
             mean_pred, cov_pred = predict(spec, current[name], controls)
             linearized, masks, factors = [], [], []
             for ic, slot in self.structure.feeds[name]:
-                ok = torch.ones(self.batch, dtype=torch.bool)
-                for k in ic.inputs:
-                    if k in have:
-                        ok = ok & have[k]
+                ok = self._present(ic, have)
                 if not bool(ok.any()):
                     continue
                 values, covs = self._inputs(ic, z, act, current, twins if twin else None, store)
@@ -446,16 +443,28 @@ class BatchedGraph:
                     r, H, R = linearize(f, x, batched=True)
                     relinearized.append((r + (H @ (mean_pred - x).unsqueeze(-1)).squeeze(-1), H, R))
                 belief = correct(mean_pred, cov_pred, relinearized, masks)
-        bad = ~(torch.isfinite(belief.mean).all(1) & torch.isfinite(belief.cov).flatten(1).all(1))
+        self._check_estimate(name, belief.mean, belief.cov.flatten(1))
+        return belief, store
+
+    def _present(self, ic, have) -> torch.Tensor:
+        """``(B,)`` the copies that have every sensor ``ic`` reads this step."""
+        ok = torch.ones(self.batch, dtype=torch.bool)
+        for k in ic.inputs:
+            if k in have:
+                ok = ok & have[k]
+        return ok
+
+    def _check_estimate(self, name, mean, cov) -> None:
+        """Refuse a non-finite updated estimate (``mean (B, n)``, ``cov`` flattened per copy), naming the copies."""
+        bad = ~(torch.isfinite(mean).all(1) & torch.isfinite(cov).all(1))
         if bool(bad.any()):
             used = [ic.name for ic, _ in self.structure.feeds[name]]
             raise EstimationError(
-                f"estimator '{name}' (dim {spec.dim}) has a non-finite estimate in copies "
+                f"estimator '{name}' (dim {self.structure.estimators[name].dim}) has a non-finite estimate in copies "
                 f"{bad.nonzero().flatten().tolist()} after its update; interconnections it reads: {used}. Check "
                 "those copies' readings and factors (an ill-posed update, or an outlier past an ungated "
                 "interconnection?); the step was undone"
             )
-        return belief, store
 
     def _elementwise_estimators(self) -> set[str]:
         """The estimators whose covariance stays diagonal: a :class:`wtfg.Static` process with a diagonal process
@@ -489,10 +498,7 @@ class BatchedGraph:
         mean = current[name].mean
         var = torch.diagonal(current[name].cov, dim1=-2, dim2=-1) + torch.diagonal(spec.Q)
         for ic, slot in self.structure.feeds[name]:
-            ok = torch.ones(self.batch, dtype=torch.bool)
-            for k in ic.inputs:
-                if k in have:
-                    ok = ok & have[k]
+            ok = self._present(ic, have)
             if not bool(ok.any()):
                 continue
             at = [mean if i == slot else z[k] for i, k in enumerate(ic.inputs)]
@@ -505,34 +511,15 @@ class BatchedGraph:
                 finite = torch.isfinite(r).all(1) & torch.isfinite(h).all(1)
                 S_ok = torch.where(finite[:, None], S, 1.0)
                 nis = (torch.where(finite[:, None], r, 0.0) ** 2 / S_ok).sum(1)
-                judged = ok & finite & (S_ok != 0).all(1)
-                reject, reacquire, count = gate_rule(nis.numpy(), judged.numpy(),
-                                                     chi2_quantile(self._gated[ic.name], ic.dim),
-                                                     in_row[ic.name].numpy())
-                reject, reacquire = torch.from_numpy(reject), torch.from_numpy(reacquire)
-                in_row[ic.name] = torch.from_numpy(np.asarray(count, dtype=np.int64))
-                rejected[ic.name] = rejected[ic.name] | reject
-                if bool(reacquire.any()):
-                    self._note(ic.name, f"accepted a reading after {REACQUIRE} rejected in a row, to re-acquire, in "
-                                        f"copies {reacquire.nonzero().flatten().tolist()}")
-                ok = ok & ~reject
+                ok = self._judge(ic, nis, ok, ok & finite & (S_ok != 0).all(1), in_row, rejected)
                 if not bool(ok.any()):
                     continue
             hp = h * var
             K = hp / S
             mean = torch.where(ok[:, None], mean - K * r, mean)
             var = torch.where(ok[:, None], var - K * hp, var)
-        belief = Belief(mean, torch.diag_embed(var))
-        bad = ~(torch.isfinite(mean).all(1) & torch.isfinite(var).all(1))
-        if bool(bad.any()):
-            used = [ic.name for ic, _ in self.structure.feeds[name]]
-            raise EstimationError(
-                f"estimator '{name}' (dim {spec.dim}) has a non-finite estimate in copies "
-                f"{bad.nonzero().flatten().tolist()} after its update; interconnections it reads: {used}. Check "
-                "those copies' readings and factors (an ill-posed update, or an outlier past an ungated "
-                "interconnection?); the step was undone"
-            )
-        return belief
+        self._check_estimate(name, mean, var)
+        return Belief(mean, torch.diag_embed(var))
 
     def _inputs(self, ic, z, act, current, twins, store):
         """``(values, covs)`` of ``ic``'s inputs over the copies; with ``twins``, an estimate whose twin was
@@ -565,7 +552,11 @@ class BatchedGraph:
         S = torch.where(finite[:, None, None], S, eye)
         sol, info = torch.linalg.solve_ex(S, torch.where(finite[:, None], r, 0.0).unsqueeze(-1))
         nis = (r * sol.squeeze(-1)).sum(1)
-        judged = ok & finite & (info == 0)
+        return self._judge(ic, nis, ok, ok & finite & (info == 0), in_row, rejected)
+
+    def _judge(self, ic, nis, ok, judged, in_row, rejected) -> torch.Tensor:
+        """The gate's rule (:func:`wtfg.graph.gate_rule`) on the normalised innovations ``nis`` of the copies
+        ``judged``; returns the copies of ``ok`` admitted, updates ``in_row`` and ``rejected``."""
         reject, reacquire, count = gate_rule(nis.numpy(), judged.numpy(), chi2_quantile(self._gated[ic.name], ic.dim),
                                              in_row[ic.name].numpy())
         reject, reacquire = torch.from_numpy(reject), torch.from_numpy(reacquire)

@@ -139,13 +139,14 @@ def plate_view(result, names) -> PlateView:
     paths = result.paths
     pairs = _goal_index(paths.paths).pairs
     grads = [lift(g.detach().numpy()) for g in paths.gradients]
-    B = len(lift(np.asarray(result.goal_available[names.map_goal], dtype=bool).reshape(-1)))
 
     def mean(n):
         return lift(result.beliefs[n].mean.detach().numpy())
 
     def flags(goal):
         return np.asarray(result.goal_available[goal], dtype=bool).reshape(-1)
+
+    B = len(flags(names.map_goal))
 
     def total(goal, action):  # (B, 2): goal_total's sum of the pair's paths, in their order
         sel = pairs.get((goal, action))
