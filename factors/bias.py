@@ -57,25 +57,42 @@ class BiasedMeasurement(Interconnection):
     ``diag(σ_r², σ_t²)`` while the robot's bearing turns. Jacobians: ``∂h/∂b = [u, v]``,
     ``∂h/∂x = I + (b_r I + b_t J)(I − u uᵀ) / ρ`` (``J`` the quarter turn, ``ρ = sqrt(‖x‖² + ε²)``).
 
+    ``frame="reading"`` (2-D only): the same axes taken from the reading's bearing, ``u = z / ‖z‖``
+    (the direction of the ray that returned it, which the sensor knows exactly): ``h`` is then linear
+    in the state (``∂h/∂x = I``) and stays regular where the estimate is still at the origin (a
+    target not yet seen, whose relative estimate rests on its prior), where the state's bearing is
+    undefined. ``∂h/∂z = −I + (b_r I + b_t J)(I − u uᵀ) / ρ_z``.
+
+    ``offset``: a known mean of the sensor's error, in the bias's frame, added to ``b`` (a ray-cast
+    fix that never places a target short has a positive mean along the line of sight); the bias
+    estimator then carries only the zero-mean part.
+
     Args:
         name: interconnection name.
         state, bias: estimator names (both of dimension ``dim``).
         measurement: sensor name.
         updates: default ``(state,)``: the bias is considered, not estimated from the readings.
-        frame: ``"world"`` (the bias adds in the state's own axes) or ``"bearing"`` (above).
+        frame: ``"world"`` (the bias adds in the state's own axes), ``"bearing"`` or ``"reading"`` (above).
+        offset: the error's known mean ``(dim,)`` in that frame (default zero).
         eps: the smoothing ``ε`` of the bearing's norm.
         gate, noise, robust: as :class:`wtfg.interconnection.Interconnection`.
     """
 
+    FRAMES = ("world", "bearing", "reading")
+
     def __init__(self, name: str, state: str, bias: str, measurement: str, dim: int, *, updates=None,
-                 frame: str = "world", eps: float = 1e-9, **kw):
-        if frame not in ("world", "bearing"):
-            raise ValueError(f"'{name}': frame must be 'world' or 'bearing', got {frame!r}")
-        if frame == "bearing" and dim != 2:
-            raise ValueError(f"'{name}': a bias in the bearing frame needs a 2-D state, got dimension {dim}")
+                 frame: str = "world", offset=None, eps: float = 1e-9, **kw):
+        if frame not in self.FRAMES:
+            raise ValueError(f"'{name}': frame must be one of {self.FRAMES}, got {frame!r}")
+        if frame != "world" and dim != 2:
+            raise ValueError(f"'{name}': a bias in the {frame} frame needs a 2-D state, got dimension {dim}")
         super().__init__(name, (state, bias, measurement), dim, updates=(state,) if updates is None else updates,
                          **kw)
         self.frame, self.eps = frame, float(eps)
+        offset = torch.zeros(dim, dtype=torch.float64) if offset is None else torch.as_tensor(offset, dtype=torch.float64)
+        if offset.shape != (dim,) or not bool(torch.isfinite(offset).all()):
+            raise ValueError(f"'{name}': offset must be {dim} finite numbers (the error's known mean), got {offset.tolist()}")
+        self.offset = offset
 
     def _axes(self, x):
         rho = torch.sqrt((x * x).sum(dim=1, keepdim=True) + self.eps**2)
@@ -84,9 +101,10 @@ class BiasedMeasurement(Interconnection):
         return rho, u, v
 
     def residual(self, x, b, z):
+        b = b + self.offset.to(b.dtype)
         if self.frame == "world":
             return x + b - z
-        _, u, v = self._axes(x)
+        _, u, v = self._axes(x if self.frame == "bearing" else z)
         return x + b[:, :1] * u + b[:, 1:] * v - z
 
     def jacobians(self, x, b, z):
@@ -94,8 +112,11 @@ class BiasedMeasurement(Interconnection):
         eye = torch.eye(m, dtype=x.dtype).expand(B, m, m)
         if self.frame == "world":
             return eye, eye, -eye
-        rho, u, v = self._axes(x)
+        b = b + self.offset.to(b.dtype)
+        rho, u, v = self._axes(x if self.frame == "bearing" else z)
         quarter = torch.tensor([[0.0, -1.0], [1.0, 0.0]], dtype=x.dtype)
-        du = (eye - u.unsqueeze(2) * u.unsqueeze(1)) / rho.unsqueeze(2)  # ∂u/∂x
+        du = (eye - u.unsqueeze(2) * u.unsqueeze(1)) / rho.unsqueeze(2)  # ∂u/∂(x or z)
         rot = b[:, :1, None] * eye + b[:, 1:, None] * quarter  # b_r I + b_t J
-        return eye + rot @ du, torch.stack((u, v), dim=2), -eye
+        if self.frame == "bearing":
+            return eye + rot @ du, torch.stack((u, v), dim=2), -eye
+        return eye, torch.stack((u, v), dim=2), rot @ du - eye

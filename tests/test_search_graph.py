@@ -231,12 +231,23 @@ def test_lidar_bias_in_the_bearing_frame_has_its_own_stds_along_and_across_the_l
     np.testing.assert_array_equal(mean, [0.0, 0.0])
     np.testing.assert_allclose(cov, np.diag([0.006**2, 0.02**2]), rtol=1e-12)
     fix = [ic for ic in graph.of_kind(BiasedMeasurement).values() if f"lidar_{t}" in ic.inputs][0]
-    assert fix.frame == "bearing"
+    assert fix.frame == "reading"
     assert graph.of_kind(Sensor)[f"lidar_{t}"].cov.numpy()[0, 0] == pytest.approx(0.005**2)
-    # a bias straight across the line of sight moves the reading sideways, not along it
-    x = torch.tensor([[0.2, 0.0]], dtype=torch.float64)
+    # a bias straight across the line of sight (the ray's: a reading along +x) moves the reading sideways
+    zero = torch.zeros(1, 2, dtype=torch.float64)
     b = torch.tensor([[0.0, 0.01]], dtype=torch.float64)
-    z = torch.zeros(1, 2, dtype=torch.float64)
-    assert torch.allclose(fix.residual(x, b, z), torch.tensor([[0.2, 0.01]], dtype=torch.float64))
+    z = torch.tensor([[0.2, 0.0]], dtype=torch.float64)
+    assert torch.allclose(fix.residual(zero, b, z), torch.tensor([[-0.2, 0.01]], dtype=torch.float64))
+    # ... and the state's bearing plays no part: the fix is linear in it, regular at the origin
+    J_x = fix.jacobians(zero, b, z)[0]
+    assert torch.equal(J_x, torch.eye(2, dtype=torch.float64).expand(1, 2, 2))
     isotropic, _ = build_search_graph(env, GraphConfig(lidar_std=0.005, lidar_bias_std=0.02))
     assert [ic for ic in isotropic.of_kind(BiasedMeasurement).values()][0].frame == "world"
+    # the known mean along the line of sight: a fix 5 mm beyond the centre reads as no error
+    offset, _ = build_search_graph(env, GraphConfig(lidar_std=0.005, lidar_bias_std=0.02, lidar_bias_radial_std=0.006,
+                                                    lidar_radial_offset=0.005))
+    fix = [ic for ic in offset.of_kind(BiasedMeasurement).values() if f"lidar_{t}" in ic.inputs][0]
+    x = torch.tensor([[0.2, 0.0]], dtype=torch.float64)
+    assert torch.allclose(fix.residual(x, zero, torch.tensor([[0.205, 0.0]], dtype=torch.float64)), zero)
+    with pytest.raises(ValueError, match="bearing frame"):
+        build_search_graph(env, GraphConfig(lidar_bias_std=0.02, lidar_radial_offset=0.005))

@@ -155,7 +155,7 @@ def add_abs2rel_framing(graph: Graph, entities: Sequence[str], *, robot: str, ac
 
 
 def add_lidar_fixes(graph: Graph, relatives: dict[str, str], *, std: float, prefix: str, bias_std: float = 0.0,
-                    bias_steps: float = 100.0, bias_radial_std: float = 0.0,
+                    bias_steps: float = 100.0, bias_radial_std: float = 0.0, radial_offset: float = 0.0,
                     cross_covariances: bool = False) -> dict[str, str]:
     """A sensor ``{prefix}_{e}`` per entity (its robot-frame position from a LiDAR hit) read into
     the relative estimate. Returns ``{entity: sensor}``.
@@ -164,9 +164,15 @@ def add_lidar_fixes(graph: Graph, relatives: dict[str, str], *, std: float, pref
     of a ray-cast), a :class:`wtfg.factors.GaussMarkov` bias estimator ``{prefix}_{e}_bias`` of that
     std and time constant ``bias_steps``, read through :class:`wtfg.factors.BiasedMeasurement` and
     considered, not estimated; ``std`` is then the white part of the fix's error.
-    ``bias_radial_std > 0``: that bias lives in the bearing frame (``BiasedMeasurement(frame="bearing")``),
-    with std ``bias_radial_std`` along the line of sight and ``bias_std`` across it.
+    ``bias_radial_std > 0``: that bias lives in the frame of the fix's own bearing, the ray's
+    (``BiasedMeasurement(frame="reading")``), with std ``bias_radial_std`` along the line of sight and
+    ``bias_std`` across it, and
+    ``radial_offset`` is the error's known mean along the line of sight (a fix placed beyond the
+    target's centre on average).
     """
+    if radial_offset and not bias_radial_std > 0:
+        raise ValueError("add_lidar_fixes: radial_offset is a mean along the line of sight, which needs the bias in "
+                         "the bearing frame: give bias_radial_std > 0 as well")
     sensors = {}
     for e, r in relatives.items():
         sensors[e] = f"{prefix}_{e}"
@@ -179,7 +185,8 @@ def add_lidar_fixes(graph: Graph, relatives: dict[str, str], *, std: float, pref
                                          process_noise=[process.stationary_noise(v) for v in stds],
                                          cross_covariances=cross_covariances),
                       BiasedMeasurement(f"{sensors[e]}_fix", r, bias, sensors[e], 2,
-                                        frame="bearing" if bias_radial_std > 0 else "world"))
+                                        frame="reading" if bias_radial_std > 0 else "world",
+                                        offset=[radial_offset, 0.0]))
         else:
             graph.add(DirectMeasurement(f"{sensors[e]}_fix", r, sensors[e], 2))
     return sensors

@@ -79,6 +79,8 @@ class GraphConfig:
     lidar_bias_steps: float = option(100.0, "time constant of that repeating error [steps]")
     lidar_bias_radial_std: float = option(0.0, "std of that repeating error along the line of sight [m]: > 0 puts it "
                                                "in the bearing frame, --lidar-bias-std then across it (0: isotropic)")
+    lidar_radial_offset: float = option(0.0, "known mean of a LiDAR fix's error along the line of sight [m] (the ray "
+                                             "meets the rim: the fix never falls short); needs --lidar-bias-radial-std")
     drone_process_std: float = option(0.01, "std of the quadrotor's position process noise per step [m]")
     ground_process_std: float = option(0.01, "std of the ground robot's position process noise per step [m]")
     relative_process_std: float = option(0.01, "std of a ground-frame target's process noise per step [m]")

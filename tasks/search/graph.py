@@ -84,7 +84,8 @@ def build_search_graph(env: SearchConfig | None = None, config: GraphConfig | No
                                        cross_covariances=cc)
     builders.add_lidar_fixes(g, rel, std=config.lidar_std, prefix="lidar", bias_std=config.lidar_bias_std,
                              bias_steps=config.lidar_bias_steps,
-                             bias_radial_std=config.lidar_bias_radial_std, cross_covariances=cc)
+                             bias_radial_std=config.lidar_bias_radial_std, radial_offset=config.lidar_radial_offset,
+                             cross_covariances=cc)
     M = env.targets
     g.add(
         Sensor("collected", M, 1e-4),
