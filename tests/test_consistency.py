@@ -43,13 +43,13 @@ class ConstantVelocity(ProcessModel):
         return x @ torch.as_tensor(F).T + a @ torch.as_tensor(G).T
 
 
-def linear_graph() -> Graph:
+def linear_graph(gate: float | None = None) -> Graph:
     return Graph().add(
         Action("accel", 2),
         Sensor("position", 2, SIGMA_Z**2),
         RecursiveEstimator("x", 4, (M0, P0), ConstantVelocity(), process_noise=Q, lag=3),
         # no gate: compared with the textbook KF, which uses every reading (a 0.999 gate drops 1 in 1000)
-        DirectMeasurement("position_fix", "x", "position", indices=(0, 1), gate=None),
+        DirectMeasurement("position_fix", "x", "position", indices=(0, 1), gate=gate),
     )
 
 
@@ -113,6 +113,32 @@ def test_dropout_leaves_no_nis_term_where_the_measurement_is_missing(world):
     np.testing.assert_allclose([i.nis for i in trace.innovations], [q for _, q in ref_nis], rtol=1e-8, atol=1e-8)
     np.testing.assert_allclose(trace.nees["x"], ref_nees, rtol=1e-8, atol=1e-8)
     assert len(trace.nees["x"]) == len(frames)  # the NEES is still taken at every step
+
+
+def test_rejected_readings_count_in_the_nis_as_the_textbook_gated_filter_computes_them():
+    """With the gate on and two outliers, every reading's innovation is recorded — the two the gate rejected
+    flagged — and equals a textbook Kalman filter that skips a reading beyond the χ² 0.999 quantile."""
+    gated = linear_graph(gate=0.999).build()
+    frames = [Frame(f.step, f.time, {"position": f.measurements["position"] + (5.0 if f.step in (20, 41) else 0.0)},
+                    f.actions, f.ground_truth) for f in simulate(4, 60)]
+    trace = evaluate_run(gated, frames, truth)
+    limit = chi2.ppf(0.999, 2)
+    m, P, ref = M0.copy(), P0.copy(), []
+    for f in frames:
+        a = np.asarray(f.actions.get("accel", np.zeros(2)))
+        m, P = F @ m + G @ a, F @ P @ F.T + Q
+        nu = f.measurements["position"] - H @ m
+        S = H @ P @ H.T + R
+        q = float(nu @ np.linalg.solve(S, nu))
+        ref.append((f.step, q, q > limit))
+        if q <= limit:
+            K = P @ H.T @ np.linalg.inv(S)
+            m, P = m + K @ nu, (np.eye(4) - K @ H) @ P
+    got = sorted((i.step, i.nis, i.rejected) for i in trace.innovations)
+    assert [(s, r) for s, _, r in got] == [(s, r) for s, _, r in ref]
+    assert [s for s, _, r in got if r] == [20, 41]
+    np.testing.assert_allclose([q for _, q, _ in got], [q for _, q, _ in ref], rtol=1e-8)
+    assert "step" not in gated.__dict__  # the recorder took its tap off the graph
 
 
 def test_perturbation_scales_the_noise_with_common_random_numbers():

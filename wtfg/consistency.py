@@ -179,6 +179,10 @@ class Innovation:
         innovation: ``(m,)`` ``ν = -h(x⁻, v)``.
         S: ``(m, m)`` ``H P⁻ Hᵀ + R``.
         nis: ``νᵀ S⁻¹ ν``.
+        rejected: the innovation gate rejected the reading (the estimate did not take it). It
+            counts in the NIS all the same: a consistent filter's NIS is χ² over every reading,
+            and leaving out the gated tail (0.1 % of them at the default 0.999 gate) would bias
+            the mean NIS low by about 0.7 % (χ²(2): 2 → 1.986).
     """
 
     step: int
@@ -188,6 +192,7 @@ class Innovation:
     innovation: np.ndarray
     S: np.ndarray
     nis: float
+    rejected: bool = False
 
     @property
     def dim(self) -> int:
@@ -207,7 +212,8 @@ class UpdateRecorder:
 
     A context manager: inside it, every :meth:`wtfg.GtsamEstimator.update` of the chosen
     estimators also records its prediction ``(x⁻, P⁻)`` and one :class:`Innovation` per bound
-    factor; on exit the estimators are as before. An update that fails records nothing.
+    factor, and every step the readings its innovation gate rejected (``rejected=True``); on exit
+    the graph and its estimators are as before. An update that fails records nothing.
 
     Args:
         graph: the running graph.
@@ -246,11 +252,27 @@ class UpdateRecorder:
         for n in self.names:
             est = self.graph.estimators[n]
             est.update = self._tap(n, est, est.update)  # instance attribute, shadows the method
+        self.graph.step = self._tap_step(self.graph.step)
         return self
 
     def __exit__(self, *exc_info) -> None:
         for n in self.names:
             self.graph.estimators[n].__dict__.pop("update", None)
+        self.graph.__dict__.pop("step", None)
+
+    def _tap_step(self, step):
+        def recorded(*args, **kw):
+            result = step(*args, **kw)
+            sensors = self.graph.sensors
+            for g in self.graph.rejected_innovations:
+                if g.estimator in self.names:
+                    ic = self.graph.structure.interconnections[g.interconnection]
+                    self.innovations.append(Innovation(self.graph.step_count - 1, g.estimator, g.interconnection,
+                                                       tuple(i for i in ic.inputs if i in sensors),
+                                                       g.innovation, 0.5 * (g.S + g.S.T), g.nis, rejected=True))
+            return result
+
+        return recorded
 
     def _tap(self, name, est, update):
         def recorded(controls, factors, *, predicted=None):

@@ -182,6 +182,8 @@ class AiconGraph:
         self._last = None
         self.rejections: dict[str, int] = dict.fromkeys(self._gated, 0)
         """Readings each gated interconnection has rejected since the last reset."""
+        self.rejected_innovations: tuple[RejectedInnovation, ...] = ()
+        """The readings the gate rejected in the last step, with their innovations."""
         self._in_row: dict[str, int] = dict.fromkeys(self._gated, 0)
         self._warned: set[str] = set()
 
@@ -240,6 +242,7 @@ class AiconGraph:
             self._last, self.step_count = last, count
             raise
         self._in_row = gate.in_row
+        self.rejected_innovations = tuple(gate.innovations)
         for name in gate.rejected:
             self.rejections[name] += 1
         self._warn(gate)
@@ -324,7 +327,7 @@ class AiconGraph:
                     H_used, R_used, R_rest = (H, R, R) if folded is None else folded
                     frozen = folded is not None
                 if ic.name in self._gated and not gate.admit(ic, r.detach(), H_used.detach(), cov_pred.detach(),
-                                                             R_used.detach(), self._gated[ic.name]):
+                                                             R_used.detach(), self._gated[ic.name], name):
                     continue
                 values = tuple(x_lin.detach() if k == slot else v.detach() for k, v in enumerate(factor.values))
                 bound.append(BoundFactor(ic, slot, values, R_used.detach(), (r.detach()[None], H_used.detach()[None]),
@@ -423,16 +426,32 @@ class _Record:
     """The twin's leaves: action name → tensor, estimator name → :class:`Belief` (values of its belief)."""
 
 
+@dataclass(frozen=True)
+class RejectedInnovation:
+    """A reading the innovation gate rejected: its innovation on the predicted belief (the
+    estimate did not take it). A consistency check counts it with the accepted ones: the NIS of
+    a consistent filter is χ² over every reading, the gated-out tail included."""
+
+    estimator: str
+    interconnection: str
+    innovation: np.ndarray
+    """``(m,)`` ``ν = -h(x⁻, v)``."""
+    S: np.ndarray
+    """``(m, m)`` ``H P⁻ Hᵀ + R``, the covariance the gate judged it against."""
+    nis: float
+
+
 class _GateLog:
     """One step's innovation-gate decisions (committed to the graph only if the step succeeds)."""
 
     def __init__(self, in_row: dict[str, int]):
         self.in_row = in_row
         self.rejected: list[str] = []
+        self.innovations: list[RejectedInnovation] = []
         self.notes: dict[str, str] = {}
 
     def admit(self, ic: Interconnection, r: torch.Tensor, H: torch.Tensor, cov_pred: torch.Tensor,
-              noise: torch.Tensor, probability: float) -> bool:
+              noise: torch.Tensor, probability: float, estimator: str = "") -> bool:
         """Whether the reading passes the gate (or is accepted to re-acquire after :data:`REACQUIRE` rejections).
 
         A non-finite residual or Jacobian is not an outlier but a broken factor: it is admitted, and
@@ -456,6 +475,7 @@ class _GateLog:
         if not reject[0]:
             return True
         self.rejected.append(ic.name)
+        self.innovations.append(RejectedInnovation(estimator, ic.name, -r, S, nis))
         self.notes.setdefault(ic.name, f"rejected a reading: normalised innovation {nis:.3g} > "
                                        f"χ²({ic.dim}) {probability} quantile {limit:.3g}")
         return False
