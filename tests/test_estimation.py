@@ -487,3 +487,56 @@ def test_broad_prior_on_a_static_quantity_with_tiny_process_noise_is_well_posed(
         b = est.update([], [])
     assert torch.allclose(b.mean, torch.tensor([1.0, -1.0], dtype=F64))
     assert torch.allclose(torch.diagonal(b.cov), torch.full((2,), variance + 12 * q, dtype=F64), rtol=1e-9)
+
+
+def _rts(zs, prior_var, q, r):
+    """Textbook Kalman filter + Rauch–Tung–Striebel smoother of a scalar random walk read directly:
+    the smoothed means and variances of states 1..len(zs) (state 0 is the prior's)."""
+    m, P, ms, Ps, mp, Pp = 0.0, prior_var, [], [], [], []
+    for z in zs:
+        m_pred, P_pred = m, P + q
+        K = P_pred / (P_pred + r)
+        m, P = m_pred + K * (z - m_pred), (1 - K) * P_pred
+        mp.append(m_pred), Pp.append(P_pred), ms.append(m), Ps.append(P)
+    for k in range(len(zs) - 2, -1, -1):
+        C = Ps[k] / Pp[k + 1]
+        ms[k] += C * (ms[k + 1] - mp[k + 1])
+        Ps[k] += C * C * (Ps[k + 1] - Pp[k + 1])
+    return np.array(ms), np.array(Ps)
+
+
+@pytest.mark.parametrize("reanchor", [1000, 9])
+def test_smoothed_track_is_the_rts_smoother_over_the_readings_up_to_each_estimate(reanchor):
+    """Linear-Gaussian: each frame's fixed-lag estimate, ``delay`` steps later, equals the RTS smoother of the
+    readings up to then (a textbook reference, numpy); where the smoother restarts, or at the end, it equals the
+    RTS smoother up to that step, with fewer later readings (never more than ``delay``)."""
+    from wtfg.estimation import SmoothedTrack
+
+    q, r, lag, delay, T = 0.05, 0.2, 6, 4, 30
+    g = Graph().add(RecursiveEstimator("x", 1, ([0.0], [1.0]), process_noise=q, lag=lag, reanchor_every=reanchor),
+                    Sensor("z", 1, r), DirectMeasurement("fix", "x", "z", 1, gate=None))
+    world = g.build()
+    track = SmoothedTrack(world.estimators["x"], delay)
+    zs = np.random.default_rng(3).normal(0.0, 1.0, T).cumsum() * 0.3
+    for z in zs:
+        world.step({"z": [float(z)]}, {}, gradients=False)
+        track()
+    track.finish()
+    assert len(track.beliefs) == T and all(b is not None for b in track.beliefs)
+    refs = [_rts(zs[: h + 1], 1.0, q, r) for h in range(T)]
+    for j, b in enumerate(track.beliefs):
+        horizons = [h for h in range(j, min(j + delay, T - 1) + 1)
+                    if abs(refs[h][0][j] - float(b.mean[0])) < 1e-9 and abs(refs[h][1][j] - float(b.cov[0, 0])) < 1e-9]
+        assert horizons, (j, float(b.mean[0]), [refs[h][0][j] for h in range(j, min(j + delay, T - 1) + 1)])
+        if reanchor > T and j + delay < T:
+            assert horizons == [j + delay], (j, horizons)  # no restart: exactly `delay` later readings
+
+
+def test_smoothed_track_refuses_a_delay_beyond_the_smoothers_window():
+    from wtfg.estimation import SmoothedTrack
+
+    world = Graph().add(RecursiveEstimator("x", 1, ([0.0], [1.0]), lag=3)).build()
+    with pytest.raises(ValueError, match="raise its lag"):
+        SmoothedTrack(world.estimators["x"], 4)
+    with pytest.raises(ValueError, match="outside the smoother's window"):
+        world.estimators["x"].smoothed(1)

@@ -240,6 +240,34 @@ class GtsamEstimator:
         self.belief = Belief(torch.from_numpy(mean.copy()), torch.from_numpy(0.5 * (cov + cov.T)))
         return self.belief
 
+    @property
+    def window(self) -> int:
+        """How many updates back the smoother still holds a state: :meth:`smoothed` answers for
+        ``back`` in ``0 … window`` (0 for a filter; fewer than ``lag`` just after a restart)."""
+        if self.spec.lag is None:
+            return 0
+        return sum(1 for k in self._points if k < self._key)
+
+    @property
+    def restarts_next(self) -> bool:
+        """Whether the next update restarts the smoother from its latest marginal, dropping the
+        window's earlier states (their :meth:`smoothed` estimates are final now)."""
+        return self.spec.lag is None or self._since_anchor >= self.spec.reanchor_every
+
+    def smoothed(self, back: int) -> Belief:
+        """The smoother's present estimate of the state ``back`` updates before the latest (0: the
+        current belief): with the readings that came after it inside the window, a fixed-lag
+        smoothed estimate delayed by ``back`` steps. ``back`` must be at most :attr:`window`."""
+        if back == 0:
+            return self.belief
+        if not 0 < back <= self.window:
+            raise ValueError(f"estimator '{self.name}': smoothed({back}) is outside the smoother's window, which "
+                             f"holds the last {self.window} states (lag {self.spec.lag}; fewer just after a restart)")
+        key = self._key - back
+        mean = self._smoother.calculateEstimateVector(key)
+        cov = self._smoother.marginalCovariance(key)
+        return Belief(torch.from_numpy(mean.copy()), torch.from_numpy(0.5 * (cov + cov.T)))
+
     def _moved(self, key: int, x0: np.ndarray) -> int:
         """How many earlier states the last update relinearised: those whose linearisation point is no
         longer the one recorded (the new state ``key`` starts at ``x0``)."""
@@ -328,3 +356,59 @@ class GtsamEstimator:
     @property
     def variable_count(self) -> int:
         return self._smoother.calculateEstimate().size()
+
+
+class SmoothedTrack:
+    """Each step's estimate of one estimator once ``delay`` later steps have been fused: the
+    fixed-lag smoothed trajectory, a recursive estimate delayed by ``delay`` steps.
+
+    Call it after every step of the graph (e.g. as :func:`wtfg.loop.run`'s ``on_step``) and
+    :meth:`finish` after the last; :attr:`beliefs` then holds one :class:`Belief` per step. Where
+    the smoother restarts from its latest marginal (``reanchor_every``) the states still in its
+    window are taken as they are then, with fewer than ``delay`` later steps; the same for the
+    last ``delay`` steps of the run.
+
+    Args:
+        estimator: a :class:`GtsamEstimator` (``world.estimators[name]``) whose ``lag`` is at least ``delay``.
+        delay: the number of later steps each estimate waits for (0: the filter's own estimates).
+
+    Example:
+        >>> import wtfg
+        >>> from wtfg.factors import DirectMeasurement
+        >>> g = wtfg.Graph().add(wtfg.RecursiveEstimator("x", 1, ([0.0], [1.0]), lag=3), wtfg.Sensor("z", 1, 0.1),
+        ...                      DirectMeasurement("fix", "x", "z", 1))
+        >>> world = g.build()
+        >>> track = SmoothedTrack(world.estimators["x"], delay=2)
+        >>> for z in (1.0, 1.2, 0.9, 1.1):
+        ...     _ = world.step({"z": [z]}, {}, gradients=False)
+        ...     track()
+        >>> track.finish()
+        >>> len(track.beliefs), round(float(track.beliefs[0].mean[0]), 3) == round(float(track.beliefs[-1].mean[0]), 3)
+        (4, True)
+    """
+
+    def __init__(self, estimator: GtsamEstimator, delay: int):
+        lag = estimator.spec.lag or 0
+        if not 0 <= delay <= lag:
+            raise ValueError(f"SmoothedTrack: delay {delay} steps needs an estimator whose smoother holds that many "
+                             f"(lag >= {delay}); '{estimator.name}' has lag {estimator.spec.lag}: raise its lag")
+        self.estimator, self.delay = estimator, int(delay)
+        self.beliefs: list[Belief | None] = []
+
+    def __call__(self, *_) -> None:
+        """Record after one step (any arguments, e.g. ``on_step``'s frame and result, are ignored)."""
+        self.beliefs.append(None)
+        est, t = self.estimator, len(self.beliefs) - 1
+        if est.restarts_next:
+            self._take_window(t)
+        elif self.delay <= est.window:
+            self.beliefs[t - self.delay] = est.smoothed(self.delay)
+
+    def finish(self) -> None:
+        """Take the last steps' estimates as the smoother holds them at the end."""
+        if self.beliefs:
+            self._take_window(len(self.beliefs) - 1)
+
+    def _take_window(self, t: int) -> None:
+        for back in range(min(self.estimator.window, self.delay, t) + 1):
+            self.beliefs[t - back] = self.estimator.smoothed(back)

@@ -17,6 +17,7 @@ from wtfg.tasks.plaza.graphs import PlazaConfig, build_graph, odometry_model
 from wtfg.components import RecursiveEstimator
 from wtfg.config import option
 from wtfg.consistency import nees_stats
+from wtfg.estimation import SmoothedTrack
 
 
 @dataclass(frozen=True)
@@ -30,6 +31,8 @@ class RunConfig:
     log: bool = option(True, "write the MCAP log of beliefs")
     interpolate: bool = option(True, "fuse each range at the pose of its own time (the odometry reading around it "
                                      "split there; PlazaDriver)")
+    smoothed_delay: int = option(0, "also report the fixed-lag smoothed track: each frame's estimate once this many "
+                                    "later frames are fused (at most the smoother's --lag; 0: off)")
 
 
 def frame_dead_reckoning(driver: PlazaDriver, model) -> np.ndarray:
@@ -63,6 +66,7 @@ def run_plaza(dataset="Plaza1", graph="localisation", *, bias=False, scale=None,
     spec = build_graph(ds, graph, bias=bias, scale=scale, config=config)
     scale = "scale" in spec.of_kind(RecursiveEstimator)  # the graph's default where not given
     world = spec.build()
+    track = SmoothedTrack(world.estimators["robot"], run.smoothed_delay) if run.smoothed_delay else None
     out = None if out is None else Path(out)
     writer = None
     if out is not None:
@@ -75,7 +79,7 @@ def run_plaza(dataset="Plaza1", graph="localisation", *, bias=False, scale=None,
         writer = RunLogWriter(out / "beliefs.mcap", metadata=meta, dt=max(ds.duration / len(driver), 1e-3))
     t0 = time.perf_counter()
     try:
-        roll = run_loop(world, driver, None, steps=len(driver), writer=writer, progress=progress)
+        roll = run_loop(world, driver, None, steps=len(driver), writer=writer, progress=progress, on_step=track)
     finally:
         if writer is not None:
             writer.close()
@@ -103,6 +107,12 @@ def run_plaza(dataset="Plaza1", graph="localisation", *, bias=False, scale=None,
     # the dataset's own dead-reckoned path (DRp), at the odometry frames
     odo_rows = np.array([i for i, f in enumerate(roll.frames) if not f.measurements])  # the start and the readings
     summary["rmse"]["dataset_DRp"] = _rmse(ds.dead_reckoning[: len(odo_rows), 1:3], truth[odo_rows])
+    if track is not None:
+        track.finish()
+        smoothed = np.array([b.mean[:2].numpy() for b in track.beliefs])
+        summary["smoothed"] = {"delay_frames": track.delay, "rmse": _rmse(smoothed, truth),
+                               "nees": nees_stats(smoothed - truth, np.array([b.cov[:2, :2].numpy()
+                                                                              for b in track.beliefs]))}
     if "bias" in final:
         summary["bias_estimate"] = float(final["bias"].mean[0])
     if "scale" in final:
@@ -124,6 +134,8 @@ def run_plaza(dataset="Plaza1", graph="localisation", *, bias=False, scale=None,
                             "beacon_error": {n: float(np.linalg.norm(v - ds.beacons[int(n[7:])]))
                                              for n, v in batch.beacons.items()}}
         summary["rmse_ratio_recursive_over_batch"] = summary["rmse"]["recursive"] / summary["rmse"]["batch"]
+        if track is not None:
+            summary["smoothed"]["rmse_ratio_over_batch"] = summary["smoothed"]["rmse"] / summary["rmse"]["batch"]
     if out is not None:
         summary["outputs"] = {"summary": str(out / "summary.json"), "plot": str(out / "plaza.png")}
         if run.log:
