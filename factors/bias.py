@@ -89,9 +89,10 @@ class BiasedMeasurement(Interconnection):
         super().__init__(name, (state, bias, measurement), dim, updates=(state,) if updates is None else updates,
                          **kw)
         self.frame, self.eps = frame, float(eps)
-        offset = torch.zeros(dim, dtype=torch.float64) if offset is None else torch.as_tensor(offset, dtype=torch.float64)
+        offset = torch.as_tensor([0.0] * dim if offset is None else offset, dtype=torch.float64)
         if offset.shape != (dim,) or not bool(torch.isfinite(offset).all()):
-            raise ValueError(f"'{name}': offset must be {dim} finite numbers (the error's known mean), got {offset.tolist()}")
+            raise ValueError(f"'{name}': offset must be {dim} finite numbers (the error's known mean), "
+                             f"got {offset.tolist()}")
         self.offset = offset
 
     def _axes(self, x):

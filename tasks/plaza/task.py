@@ -56,9 +56,10 @@ def _report(s, args) -> list[str]:
         sm = s["smoothed"]
         ratio = f"    smoothed / batch {sm['rmse_ratio_over_batch']:.2f}" if "rmse_ratio_over_batch" in sm else ""
         band = sm["nees"].get("mean_bounds_95")
-        band = "" if band is None else f" in [{band[0]:.2f}, {band[1]:.2f}]: {'inside' if sm['nees']['mean_inside'] else 'outside'}"
+        if band is not None:
+            band = f" in [{band[0]:.2f}, {band[1]:.2f}]: {'inside' if sm['nees']['mean_inside'] else 'outside'}"
         lines.append(f"    fixed-lag smoothed     {sm['rmse']:8.3f}{ratio}    (each frame's estimate "
-                     f"{sm['delay_frames']} frames later; NEES {sm['nees']['mean']:.2f}{band})")
+                     f"{sm['delay_frames']} frames later; NEES {sm['nees']['mean']:.2f}{band or ''})")
     n = s["nees"]
     lines.append(f"  position NEES: mean {n['mean']:.2f} (2 if consistent), {100 * n['fraction_inside_95']:.1f} % "
                  f"inside the 95 % chi-square bounds [{n['bounds_95'][0]:.3f}, {n['bounds_95'][1]:.2f}]")
