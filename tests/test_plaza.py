@@ -258,13 +258,14 @@ def test_heading_drift_injected_into_the_odometry_is_recovered_by_both_estimator
 
 @pytest.mark.slow
 def test_full_plaza1_localisation_is_near_batch_and_consistent(tmp_path):
-    """The whole of Plaza1 with the scale estimator (measured: recursive 0.340 m, batch 0.252 m, dead reckoning
-    1.96 m, DRp 20.3 m; NEES 1.95 in its band [1.69, 2.34])."""
+    """The whole of Plaza1 with the scale estimator (measured: recursive 0.340 m, smoothed track 0.281 m, batch
+    0.252 m, dead reckoning 1.96 m, DRp 20.3 m; NEES 1.95 in its band [1.69, 2.34])."""
     s = run_plaza("Plaza1", "localisation", out=tmp_path, run=RunConfig(batch=True))
     r = s["rmse"]
     assert r["recursive"] < 0.1 * r["dataset_DRp"], r
     assert r["recursive"] < 0.25 * r["dead_reckoning"], r
     assert r["recursive"] < 1.5 * r["batch"], r
+    assert s["smoothed"]["rmse"] < 1.5 * r["batch"], (s["smoothed"], r)
     assert s["nees"]["mean_inside"], s["nees"]
     assert abs(s["scale_estimate"] - 1.07) < 0.005, s["scale_estimate"]
 
@@ -272,7 +273,7 @@ def test_full_plaza1_localisation_is_near_batch_and_consistent(tmp_path):
 @pytest.mark.slow
 def test_full_plaza2_localisation_is_consistent_and_beats_the_additive_bias_model(tmp_path):
     """Plaza2 (measured: 0.407 m against the additive bias's 1.05 m; NEES 2.21 in its band [1.70, 2.33];
-    batch 0.252 m, ratio 1.61: ≤ 1.5× the batch does not hold here)."""
+    batch 0.252 m, ratio 1.61: ≤ 1.5× the batch holds for the smoothed track, 0.303 m, not the filter)."""
     s = run_plaza("Plaza2", "localisation", run=RunConfig(batch=True, log=False))
     old = run_plaza("Plaza2", "localisation", scale=False, bias=True,
                     config=PlazaConfig(range_std=3.0, distance_scale=0.05, drift=0.01, heading_drift=False,
@@ -280,5 +281,6 @@ def test_full_plaza2_localisation_is_consistent_and_beats_the_additive_bias_mode
                     run=RunConfig(batch=False, log=False, interpolate=False))
     assert s["rmse"]["recursive"] < 0.5 * old["rmse"]["recursive"], (s["rmse"], old["rmse"])
     assert s["rmse"]["recursive"] < 1.8 * s["rmse"]["batch"], s["rmse"]
+    assert s["smoothed"]["rmse"] < 1.5 * s["rmse"]["batch"], (s["smoothed"], s["rmse"])
     assert s["nees"]["mean_inside"], s["nees"]
     assert abs(s["heading_drift_estimate"] - s["batch"]["heading_drift"]) < 3e-4, s

@@ -31,8 +31,8 @@ class RunConfig:
     log: bool = option(True, "write the MCAP log of beliefs")
     interpolate: bool = option(True, "fuse each range at the pose of its own time (the odometry reading around it "
                                      "split there; PlazaDriver)")
-    smoothed_delay: int = option(0, "also report the fixed-lag smoothed track: each frame's estimate once this many "
-                                    "later frames are fused (at most the smoother's --lag; 0: off)")
+    smoothed: bool = option(True, "also report the fixed-lag smoothed track: each frame's estimate once --lag later "
+                                  "frames are fused (a recursive estimate, delayed by the lag)")
 
 
 def frame_dead_reckoning(driver: PlazaDriver, model) -> np.ndarray:
@@ -66,7 +66,8 @@ def run_plaza(dataset="Plaza1", graph="localisation", *, bias=False, scale=None,
     spec = build_graph(ds, graph, bias=bias, scale=scale, config=config)
     scale = "scale" in spec.of_kind(RecursiveEstimator)  # the graph's default where not given
     world = spec.build()
-    track = SmoothedTrack(world.estimators["robot"], run.smoothed_delay) if run.smoothed_delay else None
+    robot = world.estimators["robot"]
+    track = SmoothedTrack(robot, robot.spec.lag) if run.smoothed and robot.spec.lag else None
     out = None if out is None else Path(out)
     writer = None
     if out is not None:

@@ -32,6 +32,12 @@ prefers less odometry noise (0.1, 0.01) and an overconfident position; ground tr
 
 All range factors use a Huber noise model (``robust=``) and the innovation gate: ranges can have
 outliers (the recorded ones have none beyond 4 σ once calibrated).
+
+**The lag.** Every estimator is a fixed-lag smoother of ``PlazaConfig.lag`` frames (25): its current
+estimate is the filter's (the same at lag 5, 25 or 100 to the millimetre), and the estimate of a
+frame once 25 later ones are fused, the smoothed track (:class:`wtfg.estimation.SmoothedTrack`,
+``wtfg estimate plaza`` reports both), is the recursive estimate that comes within 1.2× of the
+batch smoothing: a filter's estimate cannot use the ranges that come after it, the batch does.
 """
 
 from __future__ import annotations
@@ -78,7 +84,7 @@ class PlazaConfig:
                                      "default): the Plaza radios' calibration, measured on both datasets")
     beacon_std: float = option(5.0, "SLAM: prior std of a beacon initialised from the ranges [m]")
     init_distance: float = option(50.0, "SLAM: metres driven whose ranges and dead reckoning initialise the beacons")
-    lag: int = option(5, "fixed-lag smoother lag [steps]")
+    lag: int = option(25, "fixed-lag smoother lag [frames]; the smoothed track waits this long for each estimate")
 
 
 def odometry_model(config: PlazaConfig) -> PlanarOdometry:
