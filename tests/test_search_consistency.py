@@ -18,7 +18,8 @@ def logs(tmp_path_factory):
     from wtfg.tasks.search.consistency import record_runs
 
     torch.set_num_threads(1)
-    return record_runs(tmp_path_factory.mktemp("search_consistency"), episodes=12, seed=300)
+    # seeds 400-411: disjoint from the runs the consistent configuration was tuned on (100-105, 300-323)
+    return record_runs(tmp_path_factory.mktemp("search_consistency"), episodes=12, seed=400)
 
 
 def _rows(logs, options, dropout=0.0):
@@ -35,6 +36,7 @@ def test_every_group_is_consistent_in_the_consistent_configuration_and_not_witho
     for group, row in consistent.items():
         assert row["nees_mc_runs"] == 48
         assert row["nees_mc_inside"], (group, row["nees_mc_mean"], row["nees_mc_low"], row["nees_mc_high"])
+    # not the ground-frame targets' NIS: the LiDAR fixes' bias model breaks at a change of ray (results/README.md)
     for group in ("drone", "ground", "target"):
         assert consistent[group]["nis_inside"], (group, consistent[group]["nis_mean"])
     # the graph as the policies run it: the fictitious process noise leaves the robots conservative

@@ -118,4 +118,7 @@ measured in results/README.md): re-used estimates folded by the consider update,
 simulator moves the robots (exactly as commanded, stopping at the walls: the process noise is a
 numerical floor), priors of the layout distribution and the LiDAR fixes' measured error: on
 recorded runs it repeats from fix to fix (lag-1 correlation 0.99), a bias of 0.023 m per axis
-per approach plus 0.005 m of white noise, against the nominal 0.05 m taken as white."""
+per approach plus 0.005 m of white noise, against the nominal 0.05 m taken as white. The bias
+model breaks where the fix moves to the next ray (its error then jumps to a new value while the
+model holds it): before the quadrotor has sighted a target, the ground robot's LiDAR alone tracks
+it, and those fixes' innovations reach NIS 20–90 (gated; results/README.md, "Estimation checks")."""
