@@ -379,12 +379,13 @@ class SmoothedTrack:
         ...                      DirectMeasurement("fix", "x", "z", 1))
         >>> world = g.build()
         >>> track = SmoothedTrack(world.estimators["x"], delay=2)
+        >>> filtered = []
         >>> for z in (1.0, 1.2, 0.9, 1.1):
-        ...     _ = world.step({"z": [z]}, {}, gradients=False)
+        ...     filtered.append(round(float(world.step({"z": [z]}, {}, gradients=False).beliefs["x"].mean[0]), 3))
         ...     track()
         >>> track.finish()
-        >>> len(track.beliefs), round(float(track.beliefs[0].mean[0]), 3) == round(float(track.beliefs[-1].mean[0]), 3)
-        (4, True)
+        >>> filtered[0], [round(float(b.mean[0]), 3) for b in track.beliefs]  # the first estimate, then with 2 more readings
+        (0.909, [1.0, 1.024, 1.024, 1.024])
     """
 
     def __init__(self, estimator: GtsamEstimator, delay: int):
