@@ -384,7 +384,7 @@ class SmoothedTrack:
         ...     filtered.append(round(float(world.step({"z": [z]}, {}, gradients=False).beliefs["x"].mean[0]), 3))
         ...     track()
         >>> track.finish()
-        >>> filtered[0], [round(float(b.mean[0]), 3) for b in track.beliefs]  # the first estimate, then with 2 more readings
+        >>> filtered[0], [round(float(b.mean[0]), 3) for b in track.beliefs]  # the track waits for 2 more readings
         (0.909, [1.0, 1.024, 1.024, 1.024])
     """
 
