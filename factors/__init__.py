@@ -3,7 +3,7 @@
 from wtfg.factors.action_state import Displacement, Velocity
 from wtfg.factors.bias import BiasedMeasurement, GaussMarkov
 from wtfg.factors.direct import DirectMeasurement
-from wtfg.factors.distance import Distance, RangeBearing2D
+from wtfg.factors.distance import BeamRange, Distance, RangeBearing2D
 from wtfg.factors.frames import Abs2Rel2D, Abs2Rel3D
 from wtfg.factors.grasp import GraspLikelihood, GraspPointDistance
 from wtfg.factors.kinematics import PandaKinematics
@@ -23,6 +23,7 @@ __all__ = [
     "Abs2Rel2D",
     "Abs2Rel3D",
     "BeaconRange",
+    "BeamRange",
     "BiasedMeasurement",
     "DirectMeasurement",
     "Displacement",

@@ -129,3 +129,48 @@ class RangeBearing2D(Interconnection):
             cols.append(torch.zeros(B, 2, nr - used, dtype=t.dtype))
         J_r = torch.cat(cols, dim=2) if len(cols) > 1 else cols[0]
         return res, (J_t, J_r, torch.eye(2, dtype=t.dtype).expand(B, 2, 2))
+
+
+class BeamRange(Interconnection):
+    """``h = s(x) − (‖z‖ − r)``: a LiDAR beam's range to a disc of radius ``r``, read from a fix ``z``.
+
+    A ray-cast LiDAR returns, per beam, the distance at which the beam meets the first shape; a fix
+    ``z = (s + r) e`` places the disc's centre one radius beyond that hit along the beam ``e = z / ‖z‖``
+    (the search env's ``lidar_targets``). For a disc centred at ``x`` the beam meets its rim at
+    ``s(x) = x·e − sqrt(r² − (x·v)²)`` (``v`` the beam's left normal): the fix's error is not noise but
+    this geometry — exact along the beam, a bounded offset across it that repeats while the beam
+    stays the same and jumps at a change of beam. Read as a range along the known beam, the fix has no
+    error to model; what it says across the beam (the disc meets it: ``|x·v| < r``) is not used.
+    Where the estimate puts the disc off the beam (``|x·v| ≥ 0.9 r``) the rim term is held at its value
+    there (the beam would graze the disc), so the Jacobian stays finite.
+
+    Alone it is not a position fix: it says nothing across the beam, and an estimate still far off
+    the beam (a target's prior) takes the range along the wrong line with the range's small noise. On
+    the search graph it needs the across-beam information beside it (measured in results/README.md).
+
+    Residual dimension 1; Jacobians by autograd. Input order: ``(state, fix)``; ``fix`` a 2-D sensor
+    (its noise, folded, is the range's).
+
+    Args:
+        name: interconnection name.
+        state: the disc's centre relative to the sensor, an estimator ``(B, 2)``.
+        fix: the fix sensor ``(B, 2)``.
+        radius: the disc's radius ``r``.
+        gate, noise, robust: as :class:`wtfg.interconnection.Interconnection`.
+    """
+
+    def __init__(self, name: str, state: str, fix: str, radius: float, **kw):
+        if not radius > 0:
+            raise ValueError(f"'{name}': radius must be > 0 (the disc the beam meets), got {radius}")
+        super().__init__(name, (state, fix), 1, updates=(state,), **kw)
+        self.radius = float(radius)
+
+    def residual(self, x, z):
+        rho = torch.sqrt((z * z).sum(dim=1, keepdim=True) + 1e-18)
+        e = z / rho
+        v = torch.stack((-e[:, 1], e[:, 0]), dim=1)
+        across = (x * v).sum(dim=1, keepdim=True)
+        bound = 0.9 * self.radius
+        across = torch.clamp(across, -bound, bound)
+        s = (x * e).sum(dim=1, keepdim=True) - torch.sqrt(self.radius**2 - across * across)
+        return s - (rho - self.radius)

@@ -251,3 +251,34 @@ def test_lidar_bias_in_the_bearing_frame_has_its_own_stds_along_and_across_the_l
     assert torch.allclose(fix.residual(x, zero, torch.tensor([[0.205, 0.0]], dtype=torch.float64)), zero)
     with pytest.raises(ValueError, match="bearing frame"):
         build_search_graph(env, GraphConfig(lidar_bias_std=0.02, lidar_radial_offset=0.005))
+
+
+def test_beam_range_reads_the_envs_lidar_fixes_exactly_at_the_true_position():
+    """The env's own ray-cast (pymunk) as the reference: on every LiDAR fix of a drive past the targets the
+    beam range's residual at the true relative position is zero, while the fix as a 2-D position is off by
+    centimetres across the beam."""
+    from wtfg.factors import BeamRange
+    from wtfg.tasks.search.env import GROUND, QUADROTOR, SearchEnv
+
+    env = SearchEnv(SearchConfig(targets=5))
+    env.reset(seed=3)
+    c = env.config
+    beam = BeamRange("beam", "x", "z", c.target_radius)
+    residuals, position_errors = [], []
+    for _ in range(120):
+        ground = env.world.position(GROUND)
+        for i, z in env._readings["lidar_targets"].items():
+            rel = env.layout.targets[i] - ground
+            e = z / np.linalg.norm(z)
+            if abs(rel @ np.array([-e[1], e[0]])) < 0.9 * c.target_radius:  # the factor's exact region
+                x, zt = (torch.tensor(v[None], dtype=torch.float64) for v in (rel, z))
+                residuals.append(float(beam.residual(x, zt)[0, 0]))
+                position_errors.append(float(np.linalg.norm(z - rel)))
+        left = [t for k, t in enumerate(env.layout.targets) if not env.collected[k]]
+        if not left:
+            break
+        d = min(left, key=lambda t: np.linalg.norm(t - ground)) - ground
+        env.advance({GROUND: 0.3 * d / np.linalg.norm(d), QUADROTOR: np.zeros(2)})
+    assert len(residuals) > 20
+    assert max(abs(r) for r in residuals) < 1e-9
+    assert max(position_errors) > 0.01
