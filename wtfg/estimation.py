@@ -246,7 +246,7 @@ class GtsamEstimator:
         ``back`` in ``0 … window`` (0 for a filter; fewer than ``lag`` just after a restart)."""
         if self.spec.lag is None:
             return 0
-        return sum(1 for k in self._points if k < self._key)
+        return len(self._points) - 1  # the window's states, the current one included
 
     @property
     def restarts_next(self) -> bool:

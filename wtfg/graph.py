@@ -446,9 +446,13 @@ class _GateLog:
 
     def __init__(self, in_row: dict[str, int]):
         self.in_row = in_row
-        self.rejected: list[str] = []
         self.innovations: list[RejectedInnovation] = []
         self.notes: dict[str, str] = {}
+
+    @property
+    def rejected(self) -> list[str]:
+        """The interconnections whose reading was rejected, in order."""
+        return [i.interconnection for i in self.innovations]
 
     def admit(self, ic: Interconnection, r: torch.Tensor, H: torch.Tensor, cov_pred: torch.Tensor,
               noise: torch.Tensor, probability: float, estimator: str = "") -> bool:
@@ -474,7 +478,6 @@ class _GateLog:
         self.in_row[ic.name] = int(in_row[0])
         if not reject[0]:
             return True
-        self.rejected.append(ic.name)
         self.innovations.append(RejectedInnovation(estimator, ic.name, -r, S, nis))
         self.notes.setdefault(ic.name, f"rejected a reading: normalised innovation {nis:.3g} > "
                                        f"χ²({ic.dim}) {probability} quantile {limit:.3g}")
